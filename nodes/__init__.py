@@ -1,0 +1,1 @@
+"""spikeloop processes: one module per node, each with a short main()."""

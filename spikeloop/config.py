@@ -1,0 +1,305 @@
+"""Experiment configuration: typed sections loaded from TOML presets or files.
+
+Every parameter of an experiment is a TOML field.  A config is resolved once
+(preset or file, then ``--set`` overrides, then validation) and the resolved
+form is what the plant publishes and the recorder stores, so a recording alone
+says exactly what was run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A config file, preset name or override that cannot be used."""
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    # Explicit module index lists win over module_sizes (neurons are numbered
+    # V_ctrl first, then V1, then V2 when only sizes are given).
+    ctrl: tuple[int, ...] = ()
+    v1: tuple[int, ...] = ()
+    v2: tuple[int, ...] = ()
+    module_sizes: tuple[int, int, int] = (5, 5, 5)
+    # Explicit inhibitory indices win over inhibitory_fraction (drawn per seed).
+    inhibitory: tuple[int, ...] | None = None
+    inhibitory_fraction: float = 0.2
+    p_in: float = 0.5
+    p_out: float = 0.125
+    # When in_degree > 0 the edge probabilities are derived from a fixed
+    # expected in-degree instead (scale presets): a fraction out_fraction of a
+    # neuron's expected inputs comes from the other two modules.
+    in_degree: float = 0.0
+    out_fraction: float = 0.2
+    i_ex: float = 15.0
+    i_in: float = -3.0
+
+
+@dataclass(frozen=True)
+class NeuronConfig:
+    # Named parameter set (see spikeloop.izhikevich.NEURON_TYPES); a, b, c, d
+    # override single values of it when set.
+    type: str = "fast_spiking"
+    a: float | None = None
+    b: float | None = None
+    c: float | None = None
+    d: float | None = None
+    v_peak: float = 30.0
+    dt: float = 1.0
+
+
+@dataclass(frozen=True)
+class SynapseConfig:
+    # "soft": the paper's sigmoid synapse (the controller's model).
+    # "hard": I_ex / I_in while the presynaptic neuron fired within the last
+    # tau steps (the continuous problem's synapse; a plant with model mismatch).
+    model: str = "soft"
+    sigma: float = 0.38
+    v_half: float = 20.0
+    tau: int = 1
+
+
+@dataclass(frozen=True)
+class InitConfig:
+    # v = c, u = 0, then a random current into every neuron for `steps` steps.
+    # The paper does not state the distribution: uniform on [0, amplitude) is
+    # our default; "normal" draws N(0, amplitude^2).
+    steps: int = 10
+    distribution: str = "uniform"
+    amplitude: float = 10.0
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    # V1 is targeted on [0, t_s), V2 on [t_s, t_e]; runs longer than 2*t_s
+    # repeat that schedule with period 2*t_s.
+    t_s: float = 10.0
+    t_e: float = 20.0
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    name: str = "default"
+    horizon: int = 10
+    u_min: float = 0.0
+    u_max: float = 40.0
+    iterations: int = 30
+    lr: float = 2.0
+    adam_eps: float = 1e-8
+    incremental: bool = True
+    warm_start: bool = True
+    candidates: int = 64
+    restarts: int = 0
+    grad_scale: bool = True
+    dtype: str = "float64"
+    device: str = "cpu"
+    seed_offset: int = 1_000_003
+    # constant / random baselines
+    constant: float = 20.0
+
+
+@dataclass(frozen=True)
+class ClockConfig:
+    mode: str = "lockstep"
+    speed: float = 1.0
+    staleness_ms: float = 3.0
+    hold: bool = True
+    step_timeout_s: float = 30.0
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str = "custom"
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    neuron: NeuronConfig = field(default_factory=NeuronConfig)
+    synapse: SynapseConfig = field(default_factory=SynapseConfig)
+    init: InitConfig = field(default_factory=InitConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    clock: ClockConfig = field(default_factory=ClockConfig)
+
+    @property
+    def n_steps(self) -> int:
+        """Control steps: inputs for k = 0 .. n_steps-1, potentials up to n_steps."""
+        return int(round(self.task.t_e / self.neuron.dt))
+
+    @property
+    def switch_step(self) -> int:
+        return int(round(self.task.t_s / self.neuron.dt))
+
+    def to_dict(self) -> dict[str, Any]:
+        return _plain(dataclasses.asdict(self))
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    def replace(self, **sections: Any) -> "Config":
+        return dataclasses.replace(self, **sections)
+
+
+_SECTIONS = {
+    "network": NetworkConfig,
+    "neuron": NeuronConfig,
+    "synapse": SynapseConfig,
+    "init": InitConfig,
+    "task": TaskConfig,
+    "controller": ControllerConfig,
+    "clock": ClockConfig,
+}
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def _coerce(cls: type, key: str, value: Any, where: str) -> Any:
+    ftype = {f.name: f.type for f in dataclasses.fields(cls)}[key]
+    text = str(ftype)
+    try:
+        if "tuple" in text:
+            if value is None:
+                return None
+            if not isinstance(value, (list, tuple)):
+                raise TypeError("expected a list")
+            return tuple(int(x) for x in value)
+        if value is None:
+            return None
+        if text.startswith("bool"):
+            if isinstance(value, str):
+                if value.lower() in ("true", "1", "yes"):
+                    return True
+                if value.lower() in ("false", "0", "no"):
+                    return False
+                raise TypeError("expected true/false")
+            return bool(value)
+        if text.startswith("int"):
+            if isinstance(value, float) and not value.is_integer():
+                raise TypeError("expected an integer")
+            return int(value)
+        if "float" in text:
+            return float(value)
+        if text.startswith("str"):
+            return str(value)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}.{key}: {exc} (got {value!r})") from None
+    return value
+
+
+def from_dict(data: dict[str, Any], name: str | None = None) -> Config:
+    """Build a validated Config from plain TOML/JSON data."""
+    unknown = set(data) - set(_SECTIONS) - {"name"}
+    if unknown:
+        raise ConfigError(f"unknown config section(s): {sorted(unknown)}")
+    sections = {}
+    for sec, cls in _SECTIONS.items():
+        raw = data.get(sec, {})
+        if not isinstance(raw, dict):
+            raise ConfigError(f"[{sec}] must be a table")
+        names = {f.name for f in dataclasses.fields(cls)}
+        bad = set(raw) - names
+        if bad:
+            raise ConfigError(f"unknown field(s) in [{sec}]: {sorted(bad)}")
+        sections[sec] = cls(**{k: _coerce(cls, k, v, sec) for k, v in raw.items()})
+    cfg = Config(name=str(data.get("name", name or "custom")), **sections)
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> None:
+    net, task, neu = cfg.network, cfg.task, cfg.neuron
+    if neu.dt <= 0:
+        raise ConfigError("neuron.dt must be > 0")
+    if not 0 < task.t_s < task.t_e:
+        raise ConfigError("task needs 0 < t_s < t_e")
+    for p in ("p_in", "p_out", "inhibitory_fraction", "out_fraction"):
+        if not 0.0 <= getattr(net, p) <= 1.0:
+            raise ConfigError(f"network.{p} must be in [0, 1]")
+    if cfg.synapse.model not in ("soft", "hard"):
+        raise ConfigError("synapse.model must be 'soft' or 'hard'")
+    if cfg.synapse.tau < 1:
+        raise ConfigError("synapse.tau must be >= 1 step")
+    if cfg.init.distribution not in ("uniform", "normal"):
+        raise ConfigError("init.distribution must be 'uniform' or 'normal'")
+    if cfg.clock.mode not in ("lockstep", "realtime"):
+        raise ConfigError("clock.mode must be 'lockstep' or 'realtime'")
+    if cfg.controller.u_min > cfg.controller.u_max:
+        raise ConfigError("controller.u_min must be <= controller.u_max")
+    if cfg.controller.horizon < 1:
+        raise ConfigError("controller.horizon must be >= 1")
+    if net.ctrl or net.v1 or net.v2:
+        mods = [set(net.ctrl), set(net.v1), set(net.v2)]
+        if any(not m for m in mods):
+            raise ConfigError("network.ctrl, v1 and v2 must all be given (non-empty)")
+        allidx = sorted(set().union(*mods))
+        if sum(len(m) for m in mods) != len(allidx) or allidx != list(range(len(allidx))):
+            raise ConfigError("network.ctrl/v1/v2 must partition 0..N-1")
+    elif any(s < 1 for s in net.module_sizes) or len(net.module_sizes) != 3:
+        raise ConfigError("network.module_sizes needs three positive sizes")
+    n = len(net.ctrl) + len(net.v1) + len(net.v2) or sum(net.module_sizes)
+    if net.inhibitory is not None and any(not 0 <= i < n for i in net.inhibitory):
+        raise ConfigError(f"network.inhibitory indices must be in [0, {n})")
+    from .izhikevich import NEURON_TYPES  # local: izhikevich imports nothing from here
+
+    if neu.type not in NEURON_TYPES:
+        raise ConfigError(f"neuron.type must be one of {sorted(NEURON_TYPES)}")
+
+
+def preset_names() -> list[str]:
+    return sorted(
+        p.name[:-5] for p in resources.files("spikeloop.presets").iterdir() if p.name.endswith(".toml")
+    )
+
+
+def _load_raw(spec: str) -> tuple[dict[str, Any], str]:
+    path = Path(spec)
+    if path.suffix == ".toml" or path.exists():
+        try:
+            return tomllib.loads(path.read_text()), path.stem
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {spec}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{spec}: invalid TOML: {exc}") from None
+    res = resources.files("spikeloop.presets") / f"{spec}.toml"
+    if not res.is_file():
+        raise ConfigError(f"unknown preset {spec!r}; presets: {', '.join(preset_names())}")
+    return tomllib.loads(res.read_text()), spec
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """'section.field=value' -> (['section', 'field'], value parsed as TOML)."""
+    if "=" not in text:
+        raise ConfigError(f"--set expects FIELD=VALUE, got {text!r}")
+    key, raw = text.split("=", 1)
+    path = [p for p in key.strip().split(".") if p]
+    if len(path) != 2:
+        raise ConfigError(f"--set field must be section.field, got {key!r}")
+    try:
+        value = tomllib.loads(f"x = {raw}")["x"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # a bare word such as `hard` or `realtime`
+    return path, value
+
+
+def load(spec: str, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Load a preset name or TOML path, apply ``--set`` overrides, validate."""
+    data, name = _load_raw(spec)
+    for text in overrides:
+        (sec, key), value = parse_override(text)
+        data.setdefault(sec, {})[key] = value
+    return from_dict(data, name=name)
+
+
+def from_json(text: str) -> Config:
+    return from_dict(json.loads(text))

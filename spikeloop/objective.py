@@ -1,0 +1,63 @@
+"""Costs, fire counts, the objective (eq. obj) and the success criterion."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import Config
+
+
+def targets_v1(k, switch_step: int):
+    """True where module V1 is the target at control step k (period 2*T_s schedule)."""
+    return (np.asarray(k) // switch_step) % 2 == 0
+
+
+@dataclass(frozen=True)
+class Fires:
+    v1_i1: int
+    v2_i1: int
+    v1_i2: int
+    v2_i2: int
+
+    @property
+    def objective(self) -> int:
+        return (self.v1_i1 - self.v2_i1) + (self.v2_i2 - self.v1_i2)
+
+    @property
+    def success(self) -> bool:
+        """Table I's criterion: the targeted module fires, at least twice as often as the other."""
+        return bool(
+            self.v1_i1 > 0 and self.v1_i1 >= 2 * self.v2_i1 and self.v2_i2 > 0 and self.v2_i2 >= 2 * self.v1_i2
+        )
+
+    def as_dict(self) -> dict[str, int]:
+        return {"v1_i1": self.v1_i1, "v2_i1": self.v2_i1, "v1_i2": self.v1_i2, "v2_i2": self.v2_i2}
+
+
+def fire_counts(v_traj: np.ndarray, cfg: Config, v1, v2) -> Fires:
+    """Fires of V1, V2 on I1 = [0, T_s) and I2 = [T_s, T_e] from potentials v[0..K], shape (K+1, n)."""
+    vp = cfg.neuron.v_peak
+    ks, ke = cfg.switch_step, cfg.n_steps
+    f = np.asarray(v_traj) >= vp
+    i1, i2 = f[:ks], f[ks : ke + 1]
+    return Fires(
+        int(i1[:, v1].sum()), int(i1[:, v2].sum()), int(i2[:, v1].sum()), int(i2[:, v2].sum())
+    )
+
+
+def stage_cost(v, v_next, target_v1, v1, v2, v_peak: float, c: float):
+    """One term of eq. (cost_first) (target_v1 True) or (cost_last) (False).
+
+    Works on numpy arrays and torch tensors with a leading batch axis; the fire
+    indicator delta is a constant (no gradient), as in the paper.
+    """
+    dv = v_next - v
+    amp = v_peak - c
+    fired = (v >= v_peak).to(v.dtype) if hasattr(v, "detach") else (v >= v_peak).astype(v.dtype)
+    drive = ((1 - fired) * (amp - dv))
+    quiet = abs(dv)
+    if target_v1:
+        return drive[..., v1].sum(-1) + quiet[..., v2].sum(-1)
+    return quiet[..., v1].sum(-1) + drive[..., v2].sum(-1)
