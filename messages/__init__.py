@@ -1,0 +1,74 @@
+"""The spikeloop wire contract: key expressions, message types and their codec.
+
+Every channel's publisher and subscriber import this package, and nothing else
+defines a message.
+
+Channels (see :class:`Keys`, prefix ``spikeloop`` by default)::
+
+    <prefix>/plant/potentials     Potentials   plant -> controller, every step
+    <prefix>/controller/currents  Currents     controller -> plant
+    <prefix>/plant/applied        Currents     what the plant applied
+    <prefix>/plant/diagnostics    Diagnostics  plant counters
+    <prefix>/events               Event        any node
+    <prefix>/plant/runinfo        RunInfo      once at start, and a queryable
+    <prefix>/alive/<node>                      liveliness tokens
+
+Steps count simulation steps from the start of initialisation;
+``time_ms = (step - init_steps) * dt`` is negative during initialisation and
+0 when control starts. Messages carry no sequence number: the recorder detects
+loss from ``step`` continuity.
+
+Payloads are ROS 2 CDR (little endian, header ``00 01 00 00``), so MCAP files
+record them with message encoding ``cdr`` and ``ros2msg`` schemas that any ROS 2
+tool can read. Over zenoh a sample's encoding is
+``application/cdr;<schema name>``, e.g.
+``application/cdr;spikeloop_msgs/msg/Potentials``; receivers pass it to
+:func:`decode` to reject samples that claim another type.
+
+:func:`decode` is safe on untrusted bytes: it returns a message or raises
+:class:`DecodeError`, whose ``reason`` is a short code suitable as a counter
+name. Decoded arrays are writeable copies owned by the receiver. The codec
+checks structure only; whether values are finite or in range is for the
+receiver to judge (NaN and Inf decode fine).
+
+Importing this package does not import zenoh; only :func:`zenoh_encoding` does.
+"""
+
+from .codec import (
+    ENCODING,
+    MAX_ELEMENTS,
+    SCHEMA_ENCODING,
+    DecodeError,
+    decode,
+    decode_any,
+    encode,
+    schema_from_encoding,
+    schema_record,
+    schema_text,
+    zenoh_encoding,
+)
+from .keys import DEFAULT_PREFIX, Keys
+from .types import ALL_TYPES, BY_SCHEMA_NAME, Currents, Diagnostics, Event, Potentials, RunInfo
+
+__all__ = [
+    "ALL_TYPES",
+    "BY_SCHEMA_NAME",
+    "DEFAULT_PREFIX",
+    "ENCODING",
+    "MAX_ELEMENTS",
+    "SCHEMA_ENCODING",
+    "Currents",
+    "DecodeError",
+    "Diagnostics",
+    "Event",
+    "Keys",
+    "Potentials",
+    "RunInfo",
+    "decode",
+    "decode_any",
+    "encode",
+    "schema_from_encoding",
+    "schema_record",
+    "schema_text",
+    "zenoh_encoding",
+]

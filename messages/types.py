@@ -1,0 +1,176 @@
+"""Message types of the spikeloop wire contract.
+
+Each type carries its ROS 2 schema name and its ``.msg`` definition. The
+definition text is the single source of truth: the codec derives its layout
+from it and the recorder writes it verbatim into MCAP, so field names, order
+and types here are a public contract and must not change silently.
+
+Arrays may be given as anything numpy accepts; decoded messages always hold
+writeable numpy arrays that the receiver owns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import ClassVar
+
+import numpy as np
+
+
+class _Message:
+    SCHEMA_NAME: ClassVar[str]
+    MSG_DEFINITION: ClassVar[str]
+    # Sequences that must have the same length for the message to make sense
+    # at all; a mismatch is a structural error, not a semantic one.
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
+
+    # The generated dataclass __eq__ compares arrays with ==, which is
+    # ambiguous for numpy arrays; compare element-wise instead. As with
+    # floats, NaN is never equal to itself.
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        for f in fields(self):
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            if isinstance(a, (np.ndarray, list)) or isinstance(b, (np.ndarray, list)):
+                if not np.array_equal(np.asarray(a), np.asarray(b)):
+                    return False
+            elif a != b:
+                return False
+        return True
+
+    __hash__ = None
+
+
+def _empty_f8() -> np.ndarray:
+    return np.zeros(0, dtype=np.float64)
+
+
+def _empty_u4() -> np.ndarray:
+    return np.zeros(0, dtype=np.uint32)
+
+
+def _empty_u8() -> np.ndarray:
+    return np.zeros(0, dtype=np.uint64)
+
+
+@dataclass(eq=False)
+class Potentials(_Message):
+    """All N membrane potentials at plant step ``step``, before it is taken."""
+
+    SCHEMA_NAME: ClassVar[str] = "spikeloop_msgs/msg/Potentials"
+    MSG_DEFINITION: ClassVar[str] = (
+        "# Membrane potentials of all neurons, sampled before plant step `step` is taken.\n"
+        "# Simulation steps counted from the start of initialisation.\n"
+        "uint64 step\n"
+        "# (step - init_steps) * dt: negative during initialisation, 0 when control starts.\n"
+        "float64 time_ms\n"
+        "# One value per neuron, in mV, indexed by neuron id.\n"
+        "float64[] v\n"
+    )
+
+    step: int
+    time_ms: float
+    v: np.ndarray
+
+
+@dataclass(eq=False)
+class Currents(_Message):
+    """Input currents for one plant step: requested (controller) or applied (plant)."""
+
+    SCHEMA_NAME: ClassVar[str] = "spikeloop_msgs/msg/Currents"
+    MSG_DEFINITION: ClassVar[str] = (
+        "# Input currents for a single plant step. Published by the controller as a\n"
+        "# request and echoed by the plant with what it actually applied.\n"
+        "# The plant step these currents apply to.\n"
+        "uint64 step\n"
+        "# Stimulated neuron ids; neurons not listed receive no input.\n"
+        "uint32[] neurons\n"
+        "# Current per listed neuron; same length as neurons.\n"
+        "float64[] amplitude\n"
+        "# Wall time the controller spent computing this input, in ms.\n"
+        "float64 solve_ms\n"
+    )
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ("neurons", "amplitude")
+
+    step: int
+    neurons: np.ndarray = field(default_factory=_empty_u4)
+    amplitude: np.ndarray = field(default_factory=_empty_f8)
+    solve_ms: float = 0.0
+
+
+@dataclass(eq=False)
+class Diagnostics(_Message):
+    """Named counters of a node, e.g. rejected inputs per reason, late or missing inputs."""
+
+    SCHEMA_NAME: ClassVar[str] = "spikeloop_msgs/msg/Diagnostics"
+    MSG_DEFINITION: ClassVar[str] = (
+        "# Cumulative counters of one node at plant step `step`.\n"
+        "uint64 step\n"
+        "float64 time_ms\n"
+        "# Name of the reporting node.\n"
+        "string node\n"
+        "# Counter names and values, pairwise; same length.\n"
+        "string[] names\n"
+        "uint64[] counts\n"
+    )
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ("names", "counts")
+
+    step: int
+    time_ms: float
+    node: str
+    names: list[str] = field(default_factory=list)
+    counts: np.ndarray = field(default_factory=_empty_u8)
+
+
+@dataclass(eq=False)
+class Event(_Message):
+    """Something that happened once: a node started, a phase changed, a fault."""
+
+    SCHEMA_NAME: ClassVar[str] = "spikeloop_msgs/msg/Event"
+    MSG_DEFINITION: ClassVar[str] = (
+        "# A discrete occurrence in a node, stamped with the plant step it relates to.\n"
+        "uint64 step\n"
+        "float64 time_ms\n"
+        "# Name of the node the event comes from.\n"
+        "string node\n"
+        "# Short machine-readable category.\n"
+        "string kind\n"
+        "# Free-form human-readable description.\n"
+        "string detail\n"
+    )
+
+    step: int
+    time_ms: float
+    node: str
+    kind: str
+    detail: str = ""
+
+
+@dataclass(eq=False)
+class RunInfo(_Message):
+    """What a run is: the plant's resolved configuration and network."""
+
+    SCHEMA_NAME: ClassVar[str] = "spikeloop_msgs/msg/RunInfo"
+    MSG_DEFINITION: ClassVar[str] = (
+        "# Published once by the plant at start and served on request.\n"
+        "# Fully resolved configuration, as JSON.\n"
+        "string config_json\n"
+        "# The network the plant simulates, as JSON.\n"
+        "string network_json\n"
+        "# Digest identifying config and network together.\n"
+        "string fingerprint\n"
+        "uint64 seed\n"
+        "# spikeloop version that produced the run.\n"
+        "string version\n"
+    )
+
+    config_json: str
+    network_json: str
+    fingerprint: str
+    seed: int
+    version: str
+
+
+ALL_TYPES: tuple[type[_Message], ...] = (Potentials, Currents, Diagnostics, Event, RunInfo)
+BY_SCHEMA_NAME: dict[str, type[_Message]] = {t.SCHEMA_NAME: t for t in ALL_TYPES}
