@@ -87,18 +87,58 @@ class TaskConfig:
 
 @dataclass(frozen=True)
 class ControllerConfig:
+    # Registered controller: "default" (exact-model search + TDU refinement),
+    # "paper" (TDU-MPC as in Aizawa et al.), or a baseline none/constant/random.
     name: str = "default"
+    # Prediction horizon T in steps (the paper's T = 10).  Both MPCs cut it at
+    # the end of the episode: the task is only defined on [0, T_e].
     horizon: int = 10
+    # "default" plans over everything left of the episode instead of `horizon`:
+    # a fire of V1 late in I1 keeps V1 busy well into I2, which a 10-step
+    # window seen from step 0 cannot see.
+    full_horizon: bool = True
+    # Input bounds, enforced by projection.  Negative currents are not useful
+    # here: with the Euler map a strongly hyperpolarised neuron overshoots
+    # upwards and fires (v^2 term), so u_min stays 0.
     u_min: float = 0.0
     u_max: float = 40.0
-    iterations: int = 30
+    # TDU (gradient) part.  "paper": Adam steps per incremental-learning stage
+    # (stages use horizons 1, 2, .., T).  "default": Adam steps refining the
+    # best sampled plan on the soft model; off by default because on
+    # validation seeds the refined plan never scored higher on the exact model
+    # than the searched one (the soft cost rewards V1 fires that then carry
+    # over into I2) while it made each step ~15x slower.
+    iterations: int = 10
+    refine_iterations: int = 0
     lr: float = 2.0
+    # "paper" keeps torch's Adam eps; "default" uses adam_eps_default because
+    # the sigmoid drive of neurons near rest has gradients ~1e-14 that the
+    # usual 1e-8 swallows.
     adam_eps: float = 1e-8
+    adam_eps_default: float = 1e-30
     incremental: bool = True
     warm_start: bool = True
-    candidates: int = 64
-    restarts: int = 0
-    grad_scale: bool = True
+    # First-call initialisation of the "paper" plan, as a fraction of
+    # [u_min, u_max]: an all-zero plan leaves the control neurons at rest where
+    # the cost's gradient vanishes.
+    init_fraction: float = 0.5
+    # "default" backward pass: the forward drive is the paper's sigmoid
+    # (sigma = synapse.sigma), its gradient is taken from a wider sigmoid of
+    # slope surrogate_sigma centred at surrogate_v_half, so that neurons far
+    # from threshold still tell the optimiser which way to go.
+    surrogate_sigma: float = 0.05
+    surrogate_v_half: float = -20.0
+    # "default" exact-model search: cross-entropy method over input plans with
+    # entries in {u_min, u_max} (half of each batch) and continuous values
+    # (the other half), `candidates` plans per round, `search_rounds` rounds,
+    # every plan simulated by the exact plant model in one batched rollout.
+    candidates: int = 512
+    search_rounds: int = 8
+    elite_fraction: float = 0.1
+    # Plans are scored by the episode's fire counts (observed so far plus
+    # predicted): objective - violation_weight * (shortfall from Table I's
+    # success criterion, counted in fires), so success comes first.
+    violation_weight: float = 30.0
     dtype: str = "float64"
     device: str = "cpu"
     seed_offset: int = 1_000_003

@@ -1,0 +1,167 @@
+"""`spikeloop evaluate`: Table I over many seeded networks, in-process.
+
+Every seed in [A, B) draws a network and an initial random current; the chosen
+controller and the no-control baseline each run the closed loop on it
+(``episode.run``, no Zenoh).  Solve times are pooled over all control steps of
+all seeds before the median and p99 are taken, so one slow seed shows up in
+the p99 instead of being averaged away.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any, Iterable
+
+import numpy as np
+import torch
+
+from spikeloop import config, episode
+from spikeloop.config import ConfigError
+
+# Aizawa et al., Table I and the per-step computation times in Sec. IV.
+PAPER = {
+    "paper-n15": {"fires": {"v1_i1": 8, "v2_i1": 2, "v1_i2": 4, "v2_i2": 16}, "objective": 18, "solve_s": 106.0},
+    "paper-n30": {"fires": {"v1_i1": 12, "v2_i1": 6, "v1_i2": 2, "v2_i2": 23}, "objective": 27, "solve_s": 353.0},
+}
+
+
+def parse_seeds(text: str) -> range:
+    """'A:B' -> range(A, B); a single integer A means just that seed."""
+    try:
+        if ":" in text:
+            a, b = (int(x) for x in text.split(":", 1))
+        else:
+            a = int(text)
+            b = a + 1
+    except ValueError:
+        raise ConfigError(f"--seeds expects A:B with integers, got {text!r}") from None
+    if a < 0 or b <= a:
+        raise ConfigError(f"--seeds A:B needs 0 <= A < B, got {text!r}")
+    return range(a, b)
+
+
+def seed_row(ep: episode.Episode) -> dict[str, Any]:
+    ms = np.asarray(ep.solve_ms, dtype=np.float64)
+    return {
+        "seed": int(ep.seed),
+        "fires": ep.fires.as_dict(),
+        "objective": int(ep.objective),
+        "success": bool(ep.success),
+        "solve_ms_median": float(np.median(ms)) if ms.size else 0.0,
+        "solve_ms_max": float(ms.max()) if ms.size else 0.0,
+    }
+
+
+def summarize(rows: list[dict[str, Any]], solve_ms: Iterable[np.ndarray]) -> dict[str, Any]:
+    """Success rate, median objective and pooled per-step solve-time statistics."""
+    pooled = np.concatenate([np.asarray(m, dtype=np.float64).ravel() for m in solve_ms] or [np.zeros(0)])
+    fires = {key: float(np.median([r["fires"][key] for r in rows])) for key in ("v1_i1", "v2_i1", "v1_i2", "v2_i2")}
+    return {
+        "seeds": len(rows),
+        "success_rate": float(np.mean([r["success"] for r in rows])) if rows else 0.0,
+        "median_objective": float(np.median([r["objective"] for r in rows])) if rows else 0.0,
+        "median_fires": fires,
+        "median_solve_ms": float(np.median(pooled)) if pooled.size else 0.0,
+        "p99_solve_ms": float(np.percentile(pooled, 99)) if pooled.size else 0.0,
+        "steps": int(pooled.size),
+    }
+
+
+def _progress(i: int, n: int, label: str) -> None:
+    width = 30
+    done = int(width * i / n)
+    sys.stderr.write(f"\r{label} [{'#' * done}{'.' * (width - done)}] {i}/{n}")
+    if i == n:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
+def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool = True) -> dict[str, Any]:
+    rows, times, base_rows, base_times = [], [], [], []
+    for i, seed in enumerate(seeds):
+        ep = episode.run(cfg, seed, controller)
+        rows.append(seed_row(ep))
+        times.append(ep.solve_ms)
+        base = episode.run(cfg, seed, "none", net=ep.net)
+        base_rows.append(seed_row(base))
+        base_times.append(base.solve_ms)
+        if progress:
+            _progress(i + 1, len(seeds), f"{cfg.name} {controller}")
+    out = {"config": cfg.name, "controller": controller, "seed_range": [seeds.start, seeds.stop]}
+    out.update(summarize(rows, times))
+    out["per_seed"] = rows
+    out["baseline"] = summarize(base_rows, base_times)
+    out["baseline"]["controller"] = "none"
+    out["baseline"]["per_seed"] = base_rows
+    if cfg.name in PAPER:
+        out["paper"] = PAPER[cfg.name]
+    return out
+
+
+def _fmt_fires(f: dict[str, Any]) -> str:
+    return f"{f['v1_i1']:>5g} {f['v2_i1']:>5g} {f['v1_i2']:>5g} {f['v2_i2']:>5g}"
+
+
+def render(res: dict[str, Any]) -> str:
+    lines = [
+        f"{res['config']}  controller={res['controller']}  seeds {res['seed_range'][0]}:{res['seed_range'][1]}",
+        "",
+        "                 I1: V1    V2  I2: V1    V2   obj  success  solve ms/step (median)",
+    ]
+    for r in res["per_seed"]:
+        lines.append(
+            f"  seed {r['seed']:>6}    {_fmt_fires(r['fires'])}  {r['objective']:>4}  "
+            f"{'yes' if r['success'] else 'no':>7}  {r['solve_ms_median']:>10.2f}"
+        )
+    lines += [
+        "",
+        "                    success  median obj  median fires (V1 V2 | V1 V2)  solve ms/step median  p99",
+    ]
+
+    def summary_line(label: str, s: dict[str, Any]) -> str:
+        return (
+            f"  {label:<16} {100 * s['success_rate']:>6.1f} %  {s['median_objective']:>10g}  "
+            f"{_fmt_fires(s['median_fires']):>29}  {s['median_solve_ms']:>20.3f}  {s['p99_solve_ms']:.3f}"
+        )
+
+    lines.append(summary_line(res["controller"], res))
+    lines.append(summary_line("none (baseline)", res["baseline"]))
+    if "paper" in res:
+        p = res["paper"]
+        lines.append(
+            f"  {'paper (Table I)':<16} {'1 net':>8}  {p['objective']:>10g}  {_fmt_fires(p['fires']):>29}  "
+            f"{1e3 * p['solve_s']:>20.0f}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="spikeloop evaluate", description=__doc__.splitlines()[0])
+    ap.add_argument("config", help="preset name (e.g. paper-n15) or TOML file")
+    ap.add_argument("--seeds", default="0:20", help="seed range A:B (B exclusive), default 0:20")
+    ap.add_argument("--controller", default=None, help="controller name (default: controller.name)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    try:
+        cfg = config.load(args.config, args.overrides)
+        seeds = parse_seeds(args.seeds)
+        from spikeloop import controllers
+
+        name = args.controller or cfg.controller.name
+        if name not in controllers.names():
+            raise ConfigError(f"unknown controller {name!r}; known: {', '.join(controllers.names())}")
+    except ConfigError as exc:
+        print(f"spikeloop evaluate: {exc}", file=sys.stderr)
+        return 2
+    res = evaluate(cfg, seeds, name, progress=not args.no_progress)
+    print(json.dumps(res) if args.json else render(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,297 @@
+"""TDU-MPC controllers for the firing-pattern switching task.
+
+Two controllers share one predictive model, which is the plant's own map
+(``izhikevich.step`` with the sigmoid synapse ``izhikevich.sigmoid_drive``) on
+the known network:
+
+``paper``
+    Temporal deep unfolding MPC as Aizawa et al. describe it: at step l the
+    inputs I_ctrl[l .. l+T-1] of V_ctrl are learned by Adam through the soft
+    model unrolled T steps from the observed v and the reconstructed u, with
+    incremental learning (horizons 1, 2, .., T, keeping what was learned),
+    projection onto [u_min, u_max] after each update, and a warm start from the
+    previous solution shifted by one step.
+
+``default``
+    Keeps the paper's soft model and gradient refinement but puts an
+    exact-model search in front of it.  Candidate input plans (a cross-entropy
+    search, warm-started from the previous plan) are simulated by the exact
+    model in one batched rollout and scored by what the task actually asks for:
+    the fire counts of the episode, observed so far plus predicted.  The best
+    plan is then refined by Adam on the soft cost with surrogate gradients, and
+    the refined plan replaces it only if the exact model scores it higher.
+
+Cost index convention (both controllers): the stage-cost term for the
+transition k -> k+1 uses the phase of step k+1, the step whose fire it
+encourages, so ``targets_v1(k + 1)`` selects eq. (cost_first) or (cost_last).
+The paper sums k = l .. l+T, which needs v[l+T+1]; we sum the T transitions the
+T decided inputs reach, k = l .. l+T-1, and stop at the end of the episode.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import torch
+
+from . import izhikevich as izh
+from .config import Config, ConfigError
+from .controllers import register
+from .network import Network
+from .objective import stage_cost, targets_v1
+from .plant import neuron_params, soft_synapse
+
+
+def _torch_setup(cfg: Config) -> tuple[torch.dtype, torch.device]:
+    torch.set_num_threads(1)
+    names = {"float64": torch.float64, "float32": torch.float32}
+    if cfg.controller.dtype not in names:
+        raise ConfigError(f"controller.dtype must be one of {sorted(names)}")
+    dev = cfg.controller.device
+    if dev.startswith("cuda") and not torch.cuda.is_available():
+        print("spikeloop: controller.device=cuda but CUDA is not available; using cpu", file=sys.stderr)
+        dev = "cpu"
+    elif not (dev == "cpu" or dev.startswith("cuda")):
+        raise ConfigError("controller.device must be 'cpu' or 'cuda'")
+    return names[cfg.controller.dtype], torch.device(dev)
+
+
+class SurrogateDrive(torch.autograd.Function):
+    """Forward: the model's drive S(v).  Backward: the slope of a wider sigmoid."""
+
+    @staticmethod
+    def forward(ctx, v, syn: izh.SoftSynapse, wide: izh.SoftSynapse):
+        ctx.save_for_backward(v)
+        ctx.wide = wide
+        return izh.sigmoid_drive(v, syn)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (v,) = ctx.saved_tensors
+        s = izh.sigmoid_drive(v, ctx.wide)
+        return grad * ctx.wide.sigma * s * (1 - s), None, None
+
+
+class Model:
+    """The plant's equations on a known network, for numpy or torch batches."""
+
+    def __init__(self, cfg: Config, net: Network, dtype=torch.float64, device=torch.device("cpu")):
+        self.cfg, self.net = cfg, net
+        self.p, self.syn = neuron_params(cfg), soft_synapse(cfg)
+        c = cfg.controller
+        self.wide = izh.SoftSynapse(sigma=c.surrogate_sigma, v_half=c.surrogate_v_half)
+        self.w_np = np.asarray(net.weights, dtype=np.float64)
+        self.w_t = torch.as_tensor(self.w_np.T.copy(), dtype=dtype, device=device)
+        self.dtype, self.device = dtype, device
+        # (n_ctrl, n) 0/1 matrix: a plan row times it is the external current
+        scatter = np.zeros((net.ctrl.size, net.n))
+        scatter[np.arange(net.ctrl.size), net.ctrl] = 1.0
+        self.scatter = torch.as_tensor(scatter, dtype=dtype, device=device)
+        self.ctrl, self.v1, self.v2 = net.ctrl, net.v1, net.v2
+        self.k_switch, self.k_end = cfg.switch_step, cfg.n_steps
+
+    def tensor(self, x) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x), dtype=self.dtype, device=self.device)
+
+    def rollout(self, v, u, plan: torch.Tensor, surrogate: bool = False) -> list[torch.Tensor]:
+        """Soft model: v[k..k+H] for plan (B, H, n_ctrl) from state v, u (n,)."""
+        b = plan.shape[0]
+        vs = [v.expand(b, -1)]
+        uu = u.expand(b, -1)
+        for h in range(plan.shape[1]):
+            vv = vs[-1]
+            drive = SurrogateDrive.apply(vv, self.syn, self.wide) if surrogate else izh.sigmoid_drive(vv, self.syn)
+            cur = drive @ self.w_t + plan[:, h] @ self.scatter
+            vn, uu = izh.step(vv, uu, cur, self.p)
+            vs.append(vn)
+        return vs
+
+    def horizon_cost(self, vs: list[torch.Tensor], k: int) -> torch.Tensor:
+        """Sum of the paper's stage costs over the predicted transitions, per batch row."""
+        total = 0.0
+        for h in range(len(vs) - 1):
+            tv1 = bool(targets_v1(k + h + 1, self.k_switch))
+            total = total + stage_cost(vs[h], vs[h + 1], tv1, self.v1, self.v2, self.p.v_peak, self.p.c)
+        return total
+
+    def fires_exact(self, v: np.ndarray, u: np.ndarray, plans: np.ndarray) -> np.ndarray:
+        """Exact-model fire counts of (V1, V2) at each predicted step: (B, H, 2).
+
+        numpy float64, the plant's own arithmetic, so on the nominal plant the
+        prediction of the next step is exact.
+        """
+        b, hz, _ = plans.shape
+        vv = np.broadcast_to(v, (b, v.size)).copy()
+        uu = np.broadcast_to(u, (b, u.size)).copy()
+        out = np.zeros((b, hz, 2))
+        wt = self.w_np.T
+        for h in range(hz):
+            cur = izh.sigmoid_drive(vv, self.syn) @ wt
+            cur[:, self.ctrl] += plans[:, h]
+            vv, uu = izh.step(vv, uu, cur, self.p)
+            f = vv >= self.p.v_peak
+            out[:, h, 0] = f[:, self.v1].sum(1)
+            out[:, h, 1] = f[:, self.v2].sum(1)
+        return out
+
+
+class PaperTDUMPC:
+    """The paper's TDU-MPC (see module docstring)."""
+
+    name = "paper"
+
+    def __init__(self, cfg: Config, net: Network, seed: int):
+        self.cfg, self.net = cfg, net
+        dtype, dev = _torch_setup(cfg)
+        self.model = Model(cfg, net, dtype, dev)
+        c = cfg.controller
+        self.lo, self.hi = c.u_min, c.u_max
+        self.reset()
+
+    def reset(self) -> None:
+        self.plan: torch.Tensor | None = None
+        # introspection: horizons of the incremental stages of the last solve,
+        # and whether it started from the shifted previous solution
+        self.last_stages: list[int] = []
+        self.warm_started = False
+
+    def _initial(self, hz: int) -> torch.Tensor:
+        c = self.cfg.controller
+        x0 = self.lo + c.init_fraction * (self.hi - self.lo)
+        if c.warm_start and self.plan is not None:
+            self.warm_started = True
+            prev = self.plan[1:]
+            pad = prev[-1:] if prev.shape[0] else torch.full((1, self.net.ctrl.size), x0)
+            x = torch.cat([prev, pad.expand(max(0, hz - prev.shape[0]), -1)])[:hz]
+            return x.to(self.model.dtype)
+        self.warm_started = False
+        return torch.full((hz, self.net.ctrl.size), x0, dtype=self.model.dtype, device=self.model.device)
+
+    def act(self, k: int, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        c = self.cfg.controller
+        m = self.model
+        hz = max(1, min(c.horizon, m.k_end - k))
+        x = self._initial(hz).clone().requires_grad_(True)
+        v0, u0 = m.tensor(v), m.tensor(u)
+        stages = range(1, hz + 1) if c.incremental else [hz]
+        self.last_stages = list(stages)
+        for h in stages:
+            opt = torch.optim.Adam([x], lr=c.lr, eps=c.adam_eps)
+            for _ in range(c.iterations):
+                opt.zero_grad()
+                cost = m.horizon_cost(m.rollout(v0, u0, x[None, :h]), k).sum()
+                cost.backward()
+                opt.step()
+                with torch.no_grad():
+                    x.clamp_(self.lo, self.hi)
+        self.plan = x.detach()
+        return self.plan[0].cpu().numpy().astype(np.float64)
+
+
+class DefaultMPC:
+    """Exact-model search + surrogate-gradient TDU refinement (see module docstring)."""
+
+    name = "default"
+
+    def __init__(self, cfg: Config, net: Network, seed: int):
+        self.cfg, self.net = cfg, net
+        dtype, dev = _torch_setup(cfg)
+        self.model = Model(cfg, net, dtype, dev)
+        c = cfg.controller
+        self.lo, self.hi = c.u_min, c.u_max
+        self.seed = [int(seed), int(c.seed_offset)]
+        self.reset()
+
+    def reset(self) -> None:
+        self.rng = np.random.default_rng(self.seed)
+        self.plan: np.ndarray | None = None
+        # fires observed so far: V1 and V2 on I1, V1 and V2 on I2
+        self.seen = np.zeros(4)
+        self.refined = 0  # solves in which the gradient refinement won
+
+    def score(self, k: int, fires: np.ndarray) -> np.ndarray:
+        """Exact-model score of plans from their predicted fires (B, H, 2) at steps k+1..k+H."""
+        m = self.model
+        steps = k + 1 + np.arange(fires.shape[1])
+        in_i1 = steps < m.k_switch
+        f = np.empty((fires.shape[0], 4))
+        f[:, 0:2] = self.seen[0:2] + fires[:, in_i1].sum(1)
+        f[:, 2:4] = self.seen[2:4] + fires[:, ~in_i1].sum(1)
+        objective = f[:, 0] - f[:, 1] + f[:, 3] - f[:, 2]
+        shortfall = (
+            np.maximum(0.0, 2 * f[:, 1] - f[:, 0])
+            + np.maximum(0.0, 2 * f[:, 2] - f[:, 3])
+            + (f[:, 0] == 0)
+            + (f[:, 3] == 0)
+        )
+        return objective - self.cfg.controller.violation_weight * shortfall
+
+    def _observe(self, k: int, v: np.ndarray) -> None:
+        f = v >= self.model.p.v_peak
+        j = 0 if k < self.model.k_switch else 2
+        self.seen[j] += f[self.net.v1].sum()
+        self.seen[j + 1] += f[self.net.v2].sum()
+
+    def _search(self, k: int, v, u, hz: int) -> tuple[np.ndarray, float]:
+        c = self.cfg.controller
+        nc = self.net.ctrl.size
+        lo, hi = self.lo, self.hi
+        if self.plan is not None and c.warm_start:
+            best = np.concatenate([self.plan[1:], self.plan[-1:]])[:hz]
+        else:
+            best = np.full((hz, nc), lo)
+        best_score = float(self.score(k, self.model.fires_exact(v, u, best[None]))[0])
+        on = np.clip(0.15 + 0.7 * (best > (lo + hi) / 2), 0.0, 1.0) if self.plan is not None else np.full((hz, nc), 0.5)
+        mean, sd = lo + on * (hi - lo), np.full((hz, nc), (hi - lo) / 4)
+        n_elite = max(2, int(round(c.elite_fraction * c.candidates)))
+        for _ in range(c.search_rounds):
+            nb = c.candidates // 2
+            binary = np.where(self.rng.random((nb, hz, nc)) < on, hi, lo)
+            cont = np.clip(mean + sd * self.rng.standard_normal((c.candidates - nb, hz, nc)), lo, hi)
+            plans = np.concatenate([best[None], binary, cont])
+            s = self.score(k, self.model.fires_exact(v, u, plans))
+            order = np.argsort(-s, kind="stable")
+            if s[order[0]] > best_score:
+                best, best_score = plans[order[0]].copy(), float(s[order[0]])
+            elite = plans[order[:n_elite]]
+            on = np.clip(0.7 * (elite > (lo + hi) / 2).mean(0) + 0.3 * on, 0.05, 0.95)
+            mean, sd = elite.mean(0), np.maximum(elite.std(0), (hi - lo) / 20)
+        return best, best_score
+
+    def _refine(self, k: int, v, u, plan: np.ndarray) -> np.ndarray:
+        """Adam on the soft horizon cost with surrogate gradients, from the searched plan."""
+        c = self.cfg.controller
+        m = self.model
+        x = m.tensor(plan).clone().requires_grad_(True)
+        v0, u0 = m.tensor(v), m.tensor(u)
+        opt = torch.optim.Adam([x], lr=c.lr, eps=c.adam_eps_default)
+        for _ in range(c.refine_iterations):
+            opt.zero_grad()
+            m.horizon_cost(m.rollout(v0, u0, x[None], surrogate=True), k).sum().backward()
+            opt.step()
+            with torch.no_grad():
+                x.clamp_(self.lo, self.hi)
+        return x.detach().cpu().numpy().astype(np.float64)
+
+    def act(self, k: int, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        c = self.cfg.controller
+        m = self.model
+        v = np.asarray(v, dtype=np.float64)
+        u = np.asarray(u, dtype=np.float64)
+        self._observe(k, v)
+        left = m.k_end - k
+        hz = max(1, left if c.full_horizon else min(c.horizon, left))
+        best, best_score = self._search(k, v, u, hz)
+        if c.refine_iterations > 0:
+            cand = self._refine(k, v, u, best)
+            s = float(self.score(k, m.fires_exact(v, u, cand[None]))[0])
+            if s > best_score:
+                best, best_score = cand, s
+                self.refined += 1
+        self.plan = best
+        return best[0].copy()
+
+
+register("paper", PaperTDUMPC)
+register("default", DefaultMPC)

@@ -1,0 +1,85 @@
+"""`spikeloop evaluate`: JSON report, agreement with episode.run, errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from nodes import evaluate
+from spikeloop import config, episode
+
+SETS = ["controller.candidates=24", "controller.search_rounds=2", "controller.refine_iterations=0"]
+
+
+def run_json(capsys, argv):
+    assert evaluate.main(argv) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_json_report_matches_episode_runs(capsys):
+    argv = ["paper-n15", "--seeds", "0:2", "--json", "--no-progress"]
+    for s in SETS:
+        argv += ["--set", s]
+    res = run_json(capsys, argv)
+    for key in ("success_rate", "median_objective", "median_solve_ms", "p99_solve_ms", "baseline", "per_seed"):
+        assert key in res
+    assert [r["seed"] for r in res["per_seed"]] == [0, 1]
+    cfg = config.load("paper-n15", SETS)
+    objectives = []
+    for row in res["per_seed"]:
+        ep = episode.run(cfg, row["seed"], "default")
+        assert row["fires"] == ep.fires.as_dict()
+        assert row["objective"] == ep.objective
+        assert row["success"] == ep.success
+        objectives.append(ep.objective)
+    assert res["median_objective"] == pytest.approx(float(np.median(objectives)))
+    base = res["baseline"]
+    for key in ("success_rate", "median_objective", "median_solve_ms", "p99_solve_ms"):
+        assert key in base
+    for row in base["per_seed"]:
+        assert row["fires"] == episode.run(cfg, row["seed"], "none").fires.as_dict()
+    assert res["paper"]["objective"] == 18
+
+
+def test_custom_config_shows_no_paper_numbers(capsys, tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text("[network]\nmodule_sizes = [3, 3, 3]\n")
+    res = run_json(capsys, [str(path), "--seeds", "0:1", "--json", "--no-progress",
+                            "--controller", "none"])
+    assert "paper" not in res
+    assert res["controller"] == "none"
+
+
+def test_summary_pools_solve_times_over_seeds():
+    rows = [
+        {"objective": 3, "success": True, "fires": {"v1_i1": 1, "v2_i1": 0, "v1_i2": 0, "v2_i2": 2}},
+        {"objective": 5, "success": False, "fires": {"v1_i1": 0, "v2_i1": 0, "v1_i2": 1, "v2_i2": 6}},
+    ]
+    s = evaluate.summarize(rows, [np.array([1.0, 2.0, 3.0]), np.array([100.0])])
+    assert s["success_rate"] == 0.5
+    assert s["median_objective"] == 4.0
+    assert s["median_solve_ms"] == 2.5  # median of the 4 pooled steps, not of per-seed medians
+    assert s["p99_solve_ms"] == pytest.approx(np.percentile([1, 2, 3, 100], 99))
+
+
+def test_table_output(capsys):
+    assert evaluate.main(["paper-n30", "--seeds", "0:1", "--controller", "none", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "paper (Table I)" in out and "none (baseline)" in out and "seed      0" in out
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["no-such-preset", "--seeds", "0:2"],
+        ["paper-n15", "--seeds", "5:2"],
+        ["paper-n15", "--seeds", "a:b"],
+        ["paper-n15", "--seeds", "0:1", "--controller", "no-such-controller"],
+        ["paper-n15", "--seeds", "0:1", "--set", "controller.nope=1"],
+    ],
+)
+def test_bad_arguments_exit_2(argv, capsys):
+    assert evaluate.main(argv) == 2
+    assert "spikeloop evaluate" in capsys.readouterr().err

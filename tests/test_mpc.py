@@ -1,0 +1,215 @@
+"""TDU-MPC controllers: gradients, determinism, bounds, fast paths, paper features."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from spikeloop import config, controllers, episode, izhikevich as izh, mpc, network
+from spikeloop.objective import targets_v1
+from spikeloop.observer import UObserver
+from spikeloop.plant import Plant
+
+torch.set_num_threads(1)
+
+# Small search / iteration budgets keep the closed loops fast; the code paths
+# are the same as with the defaults.
+FAST = [
+    "controller.candidates=24",
+    "controller.search_rounds=2",
+    "controller.refine_iterations=3",
+    "controller.iterations=2",
+    "controller.horizon=4",
+]
+
+
+def cfg15(extra=()):
+    return config.load("paper-n15", FAST + list(extra))
+
+
+def state_after_init(cfg, seed):
+    """(plant, v, u_hat) at control step 0, as episode.run sees them."""
+    net = network.generate(cfg, seed)
+    pl = Plant(cfg, net)
+    obs = UObserver(net.n, pl.p)
+    for s, cur in enumerate(pl.init_currents(seed)):
+        obs.observe(s, pl.state.v)
+        pl.advance(cur)
+    v = pl.state.v.copy()
+    return pl, v, obs.observe(cfg.init.steps, v)
+
+
+@pytest.mark.parametrize("name", ["paper", "default"])
+def test_gradient_of_horizon_cost_is_finite_and_nonzero_from_initialisation(name):
+    cfg = config.load("paper-n15")
+    pl, v, u = state_after_init(cfg, 0)
+    ctl = controllers.make(cfg, pl.net, 0, name)
+    ctl.reset()
+    m = ctl.model
+    hz = cfg.controller.horizon
+    if name == "paper":
+        x = ctl._initial(hz)
+        surrogate = False
+    else:
+        # the search starts from an all-u_min plan: the hardest case
+        x = torch.full((hz, pl.net.ctrl.size), cfg.controller.u_min, dtype=m.dtype)
+        surrogate = True
+    x = x.clone().requires_grad_(True)
+    cost = m.horizon_cost(m.rollout(m.tensor(v), m.tensor(u), x[None], surrogate=surrogate), 0).sum()
+    cost.backward()
+    g = x.grad
+    assert torch.isfinite(g).all()
+    assert g.abs().max() > 1e-6
+
+
+def test_plain_sigmoid_gradient_vanishes_at_rest_which_is_why_default_uses_a_surrogate():
+    cfg = config.load("paper-n15")
+    pl, v, u = state_after_init(cfg, 0)
+    m = mpc.Model(cfg, pl.net)
+    x = torch.zeros((3, pl.net.ctrl.size), dtype=m.dtype, requires_grad=True)
+    m.horizon_cost(m.rollout(m.tensor(v), m.tensor(u), x[None]), 0).sum().backward()
+    assert x.grad.abs().max() < 1e-6
+
+
+@pytest.mark.parametrize("name", ["paper", "default"])
+def test_same_seed_gives_the_same_episode(name):
+    cfg = cfg15()
+    a = episode.run(cfg, 3, name)
+    b = episode.run(cfg, 3, name)
+    np.testing.assert_array_equal(a.i_ctrl, b.i_ctrl)
+    np.testing.assert_array_equal(a.v, b.v)
+
+
+def test_different_seed_offset_changes_the_default_search():
+    cfg = cfg15()
+    other = cfg15(["controller.seed_offset=7"])
+    a = episode.run(cfg, 3, "default")
+    b = episode.run(other, 3, "default")
+    assert not np.array_equal(a.i_ctrl, b.i_ctrl)
+
+
+@pytest.mark.parametrize("name", ["paper", "default"])
+def test_inputs_stay_in_bounds_and_reach_only_v_ctrl(name):
+    cfg = cfg15(["controller.u_max=25.0"])
+    pl, v, u = state_after_init(cfg, 1)
+    ctl = controllers.make(cfg, pl.net, 1, name)
+    ctl.reset()
+    for k in range(4):
+        i_ctrl = np.asarray(ctl.act(k, v, u))
+        assert i_ctrl.shape == (pl.net.ctrl.size,)
+        assert (i_ctrl >= cfg.controller.u_min).all() and (i_ctrl <= 25.0).all()
+        plan = ctl.model.tensor(np.atleast_2d(i_ctrl))
+        ext = (plan @ ctl.model.scatter).numpy()[0]
+        outside = np.setdiff1d(np.arange(pl.net.n), pl.net.ctrl)
+        assert (ext[outside] == 0.0).all()
+        np.testing.assert_array_equal(ext[pl.net.ctrl], i_ctrl)
+        pl.apply_control(i_ctrl)
+        v = pl.state.v.copy()
+        u = pl.state.u.copy()
+
+
+def _plant_trajectory(cfg, pl, plan):
+    vs = [pl.state.v.copy()]
+    for row in plan:
+        pl.apply_control(row)
+        vs.append(pl.state.v.copy())
+    return np.array(vs)
+
+
+def test_batched_exact_rollout_matches_the_plant():
+    cfg = config.load("paper-n30")
+    rng = np.random.default_rng(0)
+    plans = rng.choice([0.0, 40.0], size=(5, 12, 10)) * rng.random((5, 12, 10))
+    for seed in (0, 1):
+        pl0, v, u = state_after_init(cfg, seed)
+        m = mpc.Model(cfg, pl0.net)
+        fires = m.fires_exact(v, u, plans)
+        for b in range(plans.shape[0]):
+            pl, _, _ = state_after_init(cfg, seed)
+            traj = _plant_trajectory(cfg, pl, plans[b])[1:] >= cfg.neuron.v_peak
+            np.testing.assert_array_equal(fires[b, :, 0], traj[:, pl.net.v1].sum(1))
+            np.testing.assert_array_equal(fires[b, :, 1], traj[:, pl.net.v2].sum(1))
+        assert fires.sum() > 0  # the comparison saw fires, not just silence
+
+
+def test_torch_model_rollout_matches_the_plant():
+    cfg = config.load("paper-n15")
+    pl0, v, u = state_after_init(cfg, 2)
+    m = mpc.Model(cfg, pl0.net)
+    plan = np.random.default_rng(1).uniform(0, 40, size=(8, 5))
+    vs = m.rollout(m.tensor(v), m.tensor(u), m.tensor(plan)[None])
+    got = torch.stack(vs, 1)[0].numpy()
+    pl, _, _ = state_after_init(cfg, 2)
+    want = _plant_trajectory(cfg, pl, plan)
+    # float64 throughout; only the order of the synaptic sums may differ
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
+
+
+def test_surrogate_drive_is_exact_forward_and_wide_sigmoid_backward():
+    syn = izh.SoftSynapse(0.38, 20.0)
+    wide = izh.SoftSynapse(0.05, -20.0)
+    v = torch.linspace(-90, 60, 41, dtype=torch.float64, requires_grad=True)
+    s = mpc.SurrogateDrive.apply(v, syn, wide)
+    assert torch.equal(s.detach(), izh.sigmoid_drive(v.detach(), syn))
+    s.sum().backward()
+    v_ref = v.detach().clone().requires_grad_(True)
+    izh.sigmoid_drive(v_ref, wide).sum().backward()
+    torch.testing.assert_close(v.grad, v_ref.grad, rtol=1e-12, atol=0.0)
+
+
+def test_horizon_cost_uses_the_phase_of_the_step_it_reaches():
+    cfg = config.load("paper-n15")
+    pl, v, u = state_after_init(cfg, 0)
+    m = mpc.Model(cfg, pl.net)
+    vs = m.rollout(m.tensor(v), m.tensor(u), torch.full((1, 3, 5), 30.0, dtype=m.dtype))
+    k = cfg.switch_step - 2  # transitions reach steps T_s-1 (V1 phase), T_s, T_s+1 (V2 phase)
+    from spikeloop.objective import stage_cost
+
+    want = sum(
+        stage_cost(vs[h], vs[h + 1], bool(targets_v1(k + h + 1, cfg.switch_step)), pl.net.v1, pl.net.v2, 30.0, -65.0)
+        for h in range(3)
+    )
+    assert bool(targets_v1(k + 1, cfg.switch_step)) and not bool(targets_v1(k + 2, cfg.switch_step))
+    torch.testing.assert_close(m.horizon_cost(vs, k), want)
+
+
+def test_paper_uses_incremental_learning_and_warm_start():
+    cfg = cfg15()
+    pl, v, u = state_after_init(cfg, 0)
+    ctl = controllers.make(cfg, pl.net, 0, "paper")
+    ctl.reset()
+    ctl.act(0, v, u)
+    assert ctl.last_stages == [1, 2, 3, 4]
+    assert not ctl.warm_started
+    first = ctl.plan.clone()
+    pl.apply_control(first[0].numpy())
+    start = ctl._initial(4)
+    torch.testing.assert_close(start[:3], first[1:])
+    ctl.act(1, pl.state.v.copy(), pl.state.u.copy())
+    assert ctl.warm_started
+    ctl.reset()
+    assert ctl.plan is None and not ctl.warm_started
+
+
+def test_paper_horizon_is_cut_at_the_end_of_the_episode():
+    cfg = cfg15()
+    pl, v, u = state_after_init(cfg, 0)
+    ctl = controllers.make(cfg, pl.net, 0, "paper")
+    ctl.reset()
+    ctl.act(cfg.n_steps - 2, v, u)
+    assert ctl.last_stages == [1, 2]
+
+
+def test_cuda_request_falls_back_to_cpu_with_a_warning(capsys):
+    if torch.cuda.is_available():
+        pytest.skip("CUDA present: nothing to fall back from")
+    cfg = cfg15(["controller.device=cuda"])
+    net = network.generate(cfg, 0)
+    ctl = controllers.make(cfg, net, 0, "default")
+    assert ctl.model.device.type == "cpu"
+    assert "cuda" in capsys.readouterr().err.lower()
+
+
+def test_both_controllers_are_registered():
+    assert {"paper", "default"} <= set(controllers.names())
