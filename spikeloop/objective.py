@@ -9,9 +9,17 @@ import numpy as np
 from .config import Config
 
 
-def targets_v1(k, switch_step: int):
-    """True where module V1 is the target at control step k (period 2*T_s schedule)."""
-    return (np.asarray(k) // switch_step) % 2 == 0
+def targets_v1(k, switch_step: int, n_steps: int | None = None):
+    """True where module V1 is the target at step k.
+
+    V1 is targeted on [0, T_s), V2 on [T_s, 2 T_s), and so on with period
+    2 T_s.  The interval closing a run is closed (Table I's 10 <= t <= 20): the
+    last potential v[n_steps] belongs to the phase of step n_steps - 1.
+    """
+    k = np.asarray(k)
+    if n_steps is not None:
+        k = np.minimum(k, n_steps - 1)
+    return (k // switch_step) % 2 == 0
 
 
 @dataclass(frozen=True)
@@ -37,11 +45,16 @@ class Fires:
 
 
 def fire_counts(v_traj: np.ndarray, cfg: Config, v1, v2) -> Fires:
-    """Fires of V1, V2 on I1 = [0, T_s) and I2 = [T_s, T_e] from potentials v[0..K], shape (K+1, n)."""
-    vp = cfg.neuron.v_peak
-    ks, ke = cfg.switch_step, cfg.n_steps
-    f = np.asarray(v_traj) >= vp
-    i1, i2 = f[:ks], f[ks : ke + 1]
+    """Fires of V1, V2 in the V1-targeted steps (I1) and the V2-targeted steps (I2).
+
+    `v_traj` holds v[0..n_steps], shape (n_steps + 1, n).  For the paper's run
+    (T_e = 2 T_s) I1 = [0, T_s) and I2 = [T_s, T_e]; longer runs pool the
+    repeated phases of the schedule.
+    """
+    ke = cfg.n_steps
+    f = np.asarray(v_traj)[: ke + 1] >= cfg.neuron.v_peak
+    t1 = targets_v1(np.arange(f.shape[0]), cfg.switch_step, ke)
+    i1, i2 = f[t1], f[~t1]
     return Fires(
         int(i1[:, v1].sum()), int(i1[:, v2].sum()), int(i2[:, v1].sum()), int(i2[:, v2].sum())
     )
