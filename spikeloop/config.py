@@ -279,6 +279,8 @@ def validate(cfg: Config) -> None:
     if cfg.controller.horizon < 1:
         raise ConfigError("controller.horizon must be >= 1")
     if net.ctrl or net.v1 or net.v2:
+        if any(len(set(m)) != len(m) for m in (net.ctrl, net.v1, net.v2)):
+            raise ConfigError("network.ctrl/v1/v2 must partition 0..N-1 (an index is repeated)")
         mods = [set(net.ctrl), set(net.v1), set(net.v2)]
         if any(not m for m in mods):
             raise ConfigError("network.ctrl, v1 and v2 must all be given (non-empty)")
