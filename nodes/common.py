@@ -7,27 +7,46 @@ unless told otherwise (``--listen`` / ``--connect`` / ``--zenoh-config``).
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
+import queue
 import signal
 import socket
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
-from messages import DEFAULT_PREFIX, Keys
+from messages import DEFAULT_PREFIX, DecodeError, Keys, RunInfo, decode, encode, zenoh_encoding
+
+try:
+    VERSION = importlib.metadata.version("spikeloop")
+except importlib.metadata.PackageNotFoundError:  # running from a plain checkout
+    VERSION = "0+unknown"
 
 # Loopback, ephemeral port: a node reachable only from this machine.
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 
 
-def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True) -> None:
-    """Options every node takes; `config=False` for nodes that take it from the plant."""
+def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True, explicit: bool = False) -> None:
+    """Options every node takes; `config=False` for nodes that take no config at all.
+
+    `explicit=True` is for nodes that take the run from the plant: --config and
+    --seed then default to None, so that only values the user actually gave
+    are checked against the plant's.
+    """
     if config:
-        parser.add_argument("--config", default="paper-n15", help="preset name or TOML file (default paper-n15)")
-        parser.add_argument("--seed", type=int, default=0, help="network and initial-current seed (default 0)")
+        parser.add_argument(
+            "--config", default=None if explicit else "paper-n15",
+            help="preset name or TOML file" + (" (checked against the plant's)" if explicit else " (default paper-n15)"),
+        )
+        parser.add_argument(
+            "--seed", type=int, default=None if explicit else 0,
+            help="network and initial-current seed" + (" (checked against the plant's)" if explicit else " (default 0)"),
+        )
         parser.add_argument(
             "--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
             help="override a TOML field, e.g. --set synapse.model=hard (repeatable)",
@@ -124,3 +143,120 @@ def sample_time_ns(sample: Any) -> int | None:
     if ts is None:
         return None
     return int(ts.get_time().timestamp() * 1e9)
+
+
+def add_wait_timeout(parser: argparse.ArgumentParser, default: float = 60.0) -> None:
+    parser.add_argument(
+        "--wait-timeout", type=float, default=default, metavar="S",
+        help=f"how long to wait for the other nodes at start-up (default {default:g} s)",
+    )
+
+
+@dataclass(frozen=True)
+class Received:
+    """What a node's loop gets from its inbox: one sample, copied out of Zenoh."""
+
+    tag: str
+    key: str
+    payload: bytes
+    encoding: str
+    kind: zenoh.SampleKind
+    recv_ns: int  # time.time_ns() when it arrived
+    sent_ns: int | None  # the sender's timestamp, if it had one
+
+
+class Inbox:
+    """One queue that every subscription of a node feeds.
+
+    The callbacks only copy the sample and tag it, so all of a node's logic
+    lives in its single loop over `get()`; a sample's bytes are taken in the
+    callback because Zenoh may reuse its buffers once the callback returns.
+    """
+
+    def __init__(self) -> None:
+        self.queue: queue.Queue[Received] = queue.Queue()
+
+    def callback(self, tag: str):
+        def put(sample: zenoh.Sample) -> None:
+            self.queue.put(
+                Received(
+                    tag, str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding),
+                    sample.kind, time.time_ns(), sample_time_ns(sample),
+                )
+            )
+
+        return put
+
+    def subscribe(self, session: zenoh.Session, key: str, tag: str):
+        return session.declare_subscriber(key, self.callback(tag))
+
+    def watch(self, session: zenoh.Session, key: str, tag: str):
+        """Liveliness of `key` (PUT when a token appears, DELETE when it goes), present ones included."""
+        return session.liveliness().declare_subscriber(key, self.callback(tag), history=True)
+
+    def get(self, timeout: float | None) -> Received | None:
+        try:
+            return self.queue.get(timeout=timeout) if timeout is None or timeout > 0 else self.queue.get_nowait()
+        except queue.Empty:
+            return None
+
+
+class Out:
+    """A publisher of one message type, stamped with the session's clock.
+
+    BLOCK rather than Zenoh's default DROP: every message here is something the
+    recorder must keep and the loop must not lose.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, cls: type, express: bool = False):
+        self.session, self.key = session, key
+        self.pub = session.declare_publisher(
+            key, encoding=zenoh_encoding(cls), congestion_control=zenoh.CongestionControl.BLOCK, express=express
+        )
+
+    def put(self, msg: Any) -> None:
+        self.pub.put(encode(msg), timestamp=self.session.new_timestamp())
+
+    @property
+    def matched(self) -> bool:
+        return bool(self.pub.matching_status)
+
+
+def fetch_runinfo(
+    session: zenoh.Session, k: Keys, timeout_s: float, stop: threading.Event | None = None
+) -> RunInfo | None:
+    """Ask the plant what it runs, retrying until it answers; None on timeout or stop."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not (stop and stop.is_set()):
+        for reply in session.get(k.runinfo, timeout=1.0):
+            if reply.ok is None:
+                continue
+            try:
+                return decode(reply.ok.payload.to_bytes(), RunInfo, encoding=reply.ok.encoding)
+            except DecodeError:
+                continue
+        time.sleep(0.1)
+    return None
+
+
+def check_runinfo(args: argparse.Namespace, info: RunInfo) -> str | None:
+    """Why the plant's run is not the one the user asked for with --config/--seed, or None.
+
+    Only the network is compared: it is what a controller or a recording must
+    never silently mix up; the rest of the config is taken from the plant.
+    """
+    if getattr(args, "config", None) is None and getattr(args, "seed", None) is None:
+        return None
+    from spikeloop import config as cfgmod
+    from spikeloop.network import generate
+
+    plant_cfg = cfgmod.from_json(info.config_json)
+    cfg = cfgmod.load(args.config, overrides(args)) if args.config is not None else plant_cfg
+    seed = args.seed if args.seed is not None else int(info.seed)
+    mine = generate(cfg, seed).fingerprint()
+    if mine != info.fingerprint:
+        return (
+            f"network mismatch: --config {args.config or '(plant)'} --seed {seed} gives fingerprint {mine}, "
+            f"the plant runs {info.fingerprint} (seed {info.seed}); refusing to join a different network"
+        )
+    return None

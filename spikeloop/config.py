@@ -135,6 +135,7 @@ class ControllerConfig:
     candidates: int = 512
     search_rounds: int = 8
     elite_fraction: float = 0.1
+    search_prior: float = 0.5
     # Plans are scored by the episode's fire counts (observed so far plus
     # predicted): objective - violation_weight * (shortfall from Table I's
     # success criterion, counted in fires), so success comes first.
@@ -148,10 +149,21 @@ class ControllerConfig:
 
 @dataclass(frozen=True)
 class ClockConfig:
+    # "lockstep": the plant takes step k only once the currents for step k have
+    # arrived (the distributed loop then equals the in-process one exactly).
+    # "realtime": the plant takes a step every neuron.dt / speed of wall time
+    # whether or not the controller has answered, as a living network would.
     mode: str = "lockstep"
+    # Simulated ms per wall-clock ms in realtime mode (2.0 runs twice as fast).
     speed: float = 1.0
+    # Realtime, a step without currents of its own: with hold, the last
+    # accepted currents are applied again (zero-order hold) while they are at
+    # most staleness_ms of simulated time old, zero after that; without hold,
+    # zero at once.
     staleness_ms: float = 3.0
     hold: bool = True
+    # Lockstep: how long the plant waits for valid currents for one step
+    # before it gives up (exit non-zero) rather than hang forever.
     step_timeout_s: float = 30.0
 
 
@@ -274,6 +286,10 @@ def validate(cfg: Config) -> None:
         raise ConfigError("init.distribution must be 'uniform' or 'normal'")
     if cfg.clock.mode not in ("lockstep", "realtime"):
         raise ConfigError("clock.mode must be 'lockstep' or 'realtime'")
+    if not cfg.clock.speed > 0:
+        raise ConfigError("clock.speed must be > 0")
+    if cfg.clock.staleness_ms < 0 or not cfg.clock.step_timeout_s > 0:
+        raise ConfigError("clock.staleness_ms must be >= 0 and clock.step_timeout_s > 0")
     if cfg.controller.u_min > cfg.controller.u_max:
         raise ConfigError("controller.u_min must be <= controller.u_max")
     if cfg.controller.horizon < 1:

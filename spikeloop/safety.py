@@ -1,0 +1,76 @@
+"""What the plant accepts as control input.
+
+Anything on the bus may publish on the currents key, so the plant judges every
+Currents message before a single value of it reaches the network: the current
+may only go into V_ctrl, must be finite and within the configured bounds, and
+must be meant for the step the plant is about to take.  A rejection is a short
+reason string that the plant uses directly as a counter name.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Container
+from dataclasses import dataclass
+
+import numpy as np
+
+# Every reason validate() can return, in the order the checks are made.
+REASONS = (
+    "duplicate_step",  # a message for a step that already had accepted currents
+    "past_step",  # for a step the plant has already taken without it
+    "future_step",  # for a step the plant has not reached yet
+    "length_mismatch",  # neurons and amplitude of different lengths
+    "neuron_out_of_range",  # an id outside [0, N)
+    "neuron_not_ctrl",  # an id of V1 or V2: the controller may not touch them
+    "neuron_repeated",  # the same neuron listed twice (which value would count?)
+    "non_finite",  # NaN or +-Inf
+    "out_of_bounds",  # outside [u_min, u_max]
+)
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    n: int
+    ctrl: np.ndarray  # V_ctrl neuron ids, in the order of the returned vector
+    u_min: float
+    u_max: float
+
+    @classmethod
+    def of(cls, cfg, net) -> "InputSpec":
+        return cls(net.n, np.asarray(net.ctrl, dtype=np.int64), cfg.controller.u_min, cfg.controller.u_max)
+
+
+def validate(msg, spec: InputSpec, awaited: int, accepted: Container[int] = ()) -> np.ndarray | str:
+    """The per-V_ctrl current vector `msg` asks for at step `awaited`, or why it is refused.
+
+    `accepted` holds the steps that already had currents accepted.  V_ctrl
+    neurons the message does not list get zero, as the wire contract says.
+    """
+    step = int(msg.step)
+    if step in accepted:
+        return "duplicate_step"
+    if step < awaited:
+        return "past_step"
+    if step > awaited:
+        return "future_step"
+    neurons = np.asarray(msg.neurons).reshape(-1)
+    amp = np.asarray(msg.amplitude, dtype=np.float64).reshape(-1)
+    if neurons.size != amp.size:
+        return "length_mismatch"
+    ids = neurons.astype(np.int64)
+    if ids.size and (ids.min() < 0 or ids.max() >= spec.n):
+        return "neuron_out_of_range"
+    pos = np.full(spec.n, -1, dtype=np.int64)
+    pos[spec.ctrl] = np.arange(spec.ctrl.size)
+    slot = pos[ids]
+    if (slot < 0).any():
+        return "neuron_not_ctrl"
+    if np.unique(ids).size != ids.size:
+        return "neuron_repeated"
+    if not np.isfinite(amp).all():
+        return "non_finite"
+    if ((amp < spec.u_min) | (amp > spec.u_max)).any():
+        return "out_of_bounds"
+    out = np.zeros(spec.ctrl.size)
+    out[slot] = amp
+    return out
