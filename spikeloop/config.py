@@ -135,7 +135,6 @@ class ControllerConfig:
     candidates: int = 512
     search_rounds: int = 8
     elite_fraction: float = 0.1
-    search_prior: float = 0.5
     # Plans are scored by the episode's fire counts (observed so far plus
     # predicted): objective - violation_weight * (shortfall from Table I's
     # success criterion, counted in fires), so success comes first.

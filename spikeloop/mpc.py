@@ -17,7 +17,8 @@ the known network:
     exact-model search in front of it.  Candidate input plans (a cross-entropy
     search, warm-started from the previous plan) are simulated by the exact
     model in one batched rollout and scored by what the task actually asks for:
-    the fire counts of the episode, observed so far plus predicted.  The best
+    the fire counts of the episode, observed so far plus predicted, pooled by
+    phase as ``objective.fire_counts`` pools them.  The best
     plan is then refined by Adam on the soft cost with surrogate gradients, and
     the refined plan replaces it only if the exact model scores it higher.
 
@@ -111,7 +112,7 @@ class Model:
         """Sum of the paper's stage costs over the predicted transitions, per batch row."""
         total = 0.0
         for h in range(len(vs) - 1):
-            tv1 = bool(targets_v1(k + h + 1, self.k_switch))
+            tv1 = bool(targets_v1(k + h + 1, self.k_switch, self.k_end))
             total = total + stage_cost(vs[h], vs[h + 1], tv1, self.v1, self.v2, self.p.v_peak, self.p.c)
         return total
 
@@ -213,8 +214,7 @@ class DefaultMPC:
     def score(self, k: int, fires: np.ndarray) -> np.ndarray:
         """Exact-model score of plans from their predicted fires (B, H, 2) at steps k+1..k+H."""
         m = self.model
-        steps = k + 1 + np.arange(fires.shape[1])
-        in_i1 = steps < m.k_switch
+        in_i1 = targets_v1(k + 1 + np.arange(fires.shape[1]), m.k_switch, m.k_end)
         f = np.empty((fires.shape[0], 4))
         f[:, 0:2] = self.seen[0:2] + fires[:, in_i1].sum(1)
         f[:, 2:4] = self.seen[2:4] + fires[:, ~in_i1].sum(1)
@@ -229,7 +229,7 @@ class DefaultMPC:
 
     def _observe(self, k: int, v: np.ndarray) -> None:
         f = v >= self.model.p.v_peak
-        j = 0 if k < self.model.k_switch else 2
+        j = 0 if targets_v1(k, self.model.k_switch, self.model.k_end) else 2
         self.seen[j] += f[self.net.v1].sum()
         self.seen[j + 1] += f[self.net.v2].sum()
 

@@ -167,7 +167,7 @@ def test_horizon_cost_uses_the_phase_of_the_step_it_reaches():
     from spikeloop.objective import stage_cost
 
     want = sum(
-        stage_cost(vs[h], vs[h + 1], bool(targets_v1(k + h + 1, cfg.switch_step)), pl.net.v1, pl.net.v2, 30.0, -65.0)
+        stage_cost(vs[h], vs[h + 1], bool(targets_v1(k + h + 1, cfg.switch_step, cfg.n_steps)), pl.net.v1, pl.net.v2, 30.0, -65.0)
         for h in range(3)
     )
     assert bool(targets_v1(k + 1, cfg.switch_step)) and not bool(targets_v1(k + 2, cfg.switch_step))
