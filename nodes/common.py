@@ -194,6 +194,15 @@ class Inbox:
         """Liveliness of `key` (PUT when a token appears, DELETE when it goes), present ones included."""
         return session.liveliness().declare_subscriber(key, self.callback(tag), history=True)
 
+    def drain(self) -> list[Received]:
+        """Everything already waiting, without blocking."""
+        out = []
+        while True:
+            try:
+                out.append(self.queue.get_nowait())
+            except queue.Empty:
+                return out
+
     def get(self, timeout: float | None) -> Received | None:
         try:
             return self.queue.get(timeout=timeout) if timeout is None or timeout > 0 else self.queue.get_nowait()

@@ -1,0 +1,349 @@
+"""`spikeloop plant`: the simulated network as a Zenoh node.
+
+It publishes the potentials before every step, takes the controller's currents
+for that step (after spikeloop.safety has judged them), publishes what it
+actually applied, and ends with the fire counts of the run.  The order of
+operations is that of spikeloop.episode.run, so a lock-step run over Zenoh is
+the in-process run, bit for bit.
+
+The last line the plant prints on stdout is ``SPIKELOOP_SUMMARY <json>``, the
+same JSON as the detail of its final "end" Event.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+import zenoh
+
+from messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials, RunInfo, decode, encode, zenoh_encoding
+from spikeloop import config as cfgmod
+from spikeloop import safety
+from spikeloop.network import generate
+from spikeloop.objective import fire_counts
+from spikeloop.plant import Plant
+
+from . import common
+
+NODE = "plant"
+SUMMARY_TAG = "SPIKELOOP_SUMMARY"
+# A flood of bad input must not flood the log: the counters keep counting.
+LOGGED_PER_REASON = 10
+
+
+class Failure(Exception):
+    """The run cannot go on; the message is the one-line reason."""
+
+
+class Stopped(Exception):
+    """SIGINT / SIGTERM."""
+
+
+def solve_stats(ms: list[float]) -> dict[str, float | int]:
+    if not ms:
+        return {"n": 0}
+    a = np.asarray(ms)
+    return {
+        "n": int(a.size), "mean": float(a.mean()), "median": float(np.median(a)),
+        "p95": float(np.percentile(a, 95)), "max": float(a.max()), "min": float(a.min()),
+    }
+
+
+class PlantNode:
+    def __init__(self, cfg, net, args, session: zenoh.Session, log: common.Log, stop):
+        self.cfg, self.net, self.args, self.session, self.log, self.stop = cfg, net, args, session, log, stop
+        self.k = Keys(args.prefix)
+        self.sim = Plant(cfg, net)
+        self.spec = safety.InputSpec.of(cfg, net)
+        self.dt = cfg.neuron.dt
+        self.init_steps = cfg.init.steps
+        self.realtime = cfg.clock.mode == "realtime"
+        self.expect = ([] if args.open_loop else ["controller"]) + ([] if args.no_recorder else ["recorder"])
+        self.counters: dict[str, int] = {}
+        self.dirty = False
+        self.alive: set[str] = set()
+        self.accepted: set[int] = set()  # steps taken with currents of their own
+        self.pending: dict[int, tuple[np.ndarray, float]] = {}  # step -> (currents, solve_ms)
+        self.solve_ms: list[float] = []
+        self.last: tuple[int, np.ndarray, float] | None = None  # the latest accepted input (realtime hold)
+        self.step = 0
+        info = RunInfo(
+            cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), int(args.seed), common.VERSION
+        )
+        self.runinfo = info
+        self.runinfo_bytes = encode(info)
+
+        self.inbox = common.Inbox()
+        self.subs = [
+            self.inbox.subscribe(session, self.k.currents, "currents"),
+            self.inbox.watch(session, self.k.alive_all, "alive"),
+        ]
+        # The answer never changes, so replying inside Zenoh's callback keeps
+        # the queryable working while the loop blocks waiting for a step.
+        self.queryable = session.declare_queryable(self.k.runinfo, self._answer)
+        self.out_pot = common.Out(session, self.k.potentials, Potentials, express=True)
+        self.out_applied = common.Out(session, self.k.applied, Currents)
+        self.out_diag = common.Out(session, self.k.diagnostics, Diagnostics)
+        self.out_event = common.Out(session, self.k.events, Event)
+        self.out_info = common.Out(session, self.k.runinfo, RunInfo)
+        self.token = session.liveliness().declare_token(self.k.alive(NODE))
+
+    def _answer(self, query: zenoh.Query) -> None:
+        query.reply(self.k.runinfo, self.runinfo_bytes, encoding=zenoh_encoding(RunInfo))
+
+    # -- bookkeeping ---------------------------------------------------------
+
+    @property
+    def time_ms(self) -> float:
+        return (self.step - self.init_steps) * self.dt
+
+    def count(self, name: str, notify: bool = True) -> int:
+        """Bump a counter; `notify` publishes Diagnostics for the change (not for routine counts)."""
+        self.counters[name] = self.counters.get(name, 0) + 1
+        self.dirty |= notify
+        return self.counters[name]
+
+    def publish_diagnostics(self) -> None:
+        names = sorted(self.counters)
+        self.out_diag.put(
+            Diagnostics(self.step, self.time_ms, NODE, names, np.array([self.counters[n] for n in names], dtype=np.uint64))
+        )
+        self.dirty = False
+
+    def event(self, kind: str, detail: str = "") -> None:
+        self.out_event.put(Event(self.step, self.time_ms, NODE, kind, detail))
+
+    def reject(self, key: str, reason: str, msg_step: int | None) -> None:
+        n = self.count(f"rejected.{reason}")
+        if n <= LOGGED_PER_REASON:
+            at = "" if msg_step is None else f" (message for step {msg_step})"
+            more = "; further ones only counted" if n == LOGGED_PER_REASON else ""
+            self.log(f"rejected input on {key} at step {self.step}: {reason}{at}{more}")
+
+    # -- the inbox -----------------------------------------------------------
+
+    def handle(self, m: common.Received) -> None:
+        if m.tag == "alive":
+            node = m.key.rsplit("/", 1)[-1]
+            if m.kind == zenoh.SampleKind.PUT:
+                self.alive.add(node)
+            elif node in self.alive:
+                self.alive.discard(node)
+                if node in self.expect and self.step < self.init_steps + self.cfg.n_steps:
+                    self.log(f"{node} went away at step {self.step}")
+            return
+        try:
+            msg = decode(m.payload, Currents, encoding=m.encoding)
+        except DecodeError as exc:
+            self.reject(m.key, f"decode_{exc.reason}", None)
+            return
+        verdict = safety.validate(msg, self.spec, self.step, self.accepted)
+        if isinstance(verdict, str):
+            if verdict == "past_step" and self.realtime:
+                self.count("late")  # the clock did not wait for it: expected, not an attack
+            else:
+                self.reject(m.key, verdict, int(msg.step))
+            return
+        # Realtime: a newer valid message for the awaited step replaces an older one.
+        self.pending[self.step] = (verdict, float(msg.solve_ms))
+
+    def pump(self, until: float, done=None) -> None:
+        """Handle inbox messages until the monotonic time `until`, or until done() holds."""
+        while not (done and done()):
+            m = self.inbox.get(max(0.0, until - time.monotonic()))
+            if m is not None:
+                self.handle(m)
+            if self.dirty:
+                self.publish_diagnostics()
+            if self.stop.is_set():
+                raise Stopped
+            if m is None or time.monotonic() >= until:
+                return
+
+    # -- phases --------------------------------------------------------------
+
+    def wait_for_peers(self) -> None:
+        deadline = time.monotonic() + self.args.wait_timeout
+        need_match = bool(self.expect)
+
+        def ready() -> bool:
+            if not set(self.expect) <= self.alive:
+                return False
+            if not need_match:
+                return True
+            # The controller and the recorder both listen to potentials; only
+            # the recorder listens to applied.
+            return self.out_pot.matched and (self.args.no_recorder or self.out_applied.matched)
+
+        if self.expect:
+            self.log(f"waiting for {', '.join(self.expect)} (up to {self.args.wait_timeout:g} s)")
+        while not ready():
+            if time.monotonic() >= deadline:
+                missing = [n for n in self.expect if n not in self.alive] or ["a matching subscriber"]
+                raise Failure(f"gave up after {self.args.wait_timeout:g} s waiting for {', '.join(missing)}")
+            self.pump(min(deadline, time.monotonic() + 0.05))
+
+    def control_input(self, s: int, take_at: float | None) -> tuple[np.ndarray, float]:
+        """The currents for step s: waited for (lockstep) or what arrived by `take_at` (realtime)."""
+        if self.args.open_loop and not self.realtime:
+            return np.zeros(self.spec.ctrl.size), 0.0
+        if take_at is not None:
+            self.pump(take_at)
+            return self.realtime_input(s)
+        deadline = time.monotonic() + self.cfg.clock.step_timeout_s
+        while s not in self.pending:
+            if "controller" in self.expect and "controller" not in self.alive:
+                raise Failure(f"the controller vanished; no currents for step {s}")
+            if time.monotonic() >= deadline:
+                raise Failure(
+                    f"no valid currents for step {s} (k={s - self.init_steps}) within "
+                    f"clock.step_timeout_s={self.cfg.clock.step_timeout_s:g} s"
+                )
+            self.pump(deadline, lambda: s in self.pending or "controller" not in self.alive)
+        cur, ms = self.pending.pop(s)
+        self.accepted.add(s)
+        self.count("accepted", notify=False)
+        self.solve_ms.append(ms)
+        return cur, ms
+
+    def realtime_input(self, s: int) -> tuple[np.ndarray, float]:
+        if s in self.pending:
+            cur, ms = self.pending.pop(s)
+            self.accepted.add(s)
+            self.count("accepted", notify=False)
+            self.solve_ms.append(ms)
+            self.last = (s, cur, ms)
+            return cur, ms
+        self.count("missing")
+        last = self.last
+        if self.cfg.clock.hold and last is not None and (s - last[0]) * self.dt <= self.cfg.clock.staleness_ms:
+            self.count("held")
+            return last[1], last[2]
+        self.count("zeroed")
+        return np.zeros(self.spec.ctrl.size), 0.0
+
+    def run(self) -> dict:
+        cfg, n = self.cfg, self.net.n
+        self.wait_for_peers()
+        self.out_info.put(self.runinfo)
+        self.event("start", json.dumps({"clock": cfg.clock.mode, "n_steps": cfg.n_steps, "init_steps": self.init_steps}))
+        self.log(
+            f"stepping: {self.init_steps} init + {cfg.n_steps} control steps, clock {cfg.clock.mode}, "
+            f"network {self.net.fingerprint()} (seed {self.args.seed})"
+        )
+        period = self.dt / cfg.clock.speed / 1e3 if self.realtime else None
+        t0 = time.monotonic()
+        all_n = np.arange(n, dtype=np.uint32)
+        ctrl = self.spec.ctrl.astype(np.uint32)
+        every = self.args.progress if self.args.progress is not None else max(1, cfg.n_steps // 5)
+        vs = []
+        total = self.init_steps + cfg.n_steps
+        init_cur = self.sim.init_currents(self.args.seed)
+        for s in range(total):
+            self.step = s
+            take_at = None
+            if period is not None:
+                take_at = t0 + (s + 1) * period
+                if time.monotonic() > t0 + s * period + period:
+                    self.count("overrun")  # the plant itself fell behind its clock
+            v = self.sim.state.v.copy()
+            self.out_pot.put(Potentials(s, self.time_ms, v))
+            if s < self.init_steps:
+                self.pump(take_at if take_at is not None else time.monotonic())
+                self.out_applied.put(Currents(s, all_n, init_cur[s], 0.0))
+                self.sim.advance(init_cur[s])
+                continue
+            vs.append(v)
+            cur, ms = self.control_input(s, take_at)
+            self.out_applied.put(Currents(s, ctrl, cur, ms))
+            self.sim.apply_control(cur)
+            k = s - self.init_steps + 1
+            if every and (k % every == 0 or k == cfg.n_steps):
+                self.log(f"progress {k}/{cfg.n_steps} steps (t = {k * self.dt:g} ms)")
+        self.step = total
+        v = self.sim.state.v.copy()
+        vs.append(v)
+        self.out_pot.put(Potentials(total, self.time_ms, v))
+        fires = fire_counts(np.array(vs), cfg, self.net.v1, self.net.v2)
+        summary = {
+            "fires": fires.as_dict(),
+            "objective": fires.objective,
+            "success": fires.success,
+            "solve_ms": solve_stats(self.solve_ms),
+            "counters": dict(sorted(self.counters.items())),
+            "clock": cfg.clock.mode,
+            "n_steps": cfg.n_steps,
+            "init_steps": self.init_steps,
+            "t_s": cfg.task.t_s,
+            "t_e": cfg.task.t_e,
+            "seed": int(self.args.seed),
+            "fingerprint": self.net.fingerprint(),
+            "wall_s": time.monotonic() - t0,
+        }
+        self.publish_diagnostics()
+        self.event("end", json.dumps(summary, sort_keys=True))
+        return summary
+
+    def linger(self, timeout_s: float) -> None:
+        """Give the others time to see the end: wait until their tokens are gone."""
+        deadline = time.monotonic() + timeout_s
+        while self.alive & set(self.expect) and time.monotonic() < deadline and not self.stop.is_set():
+            m = self.inbox.get(min(0.1, max(0.0, deadline - time.monotonic())))
+            if m is not None and m.tag == "alive":
+                self.handle(m)
+
+
+def parse(argv) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="spikeloop plant", description=__doc__.split("\n\n")[0])
+    common.add_common_args(p)
+    common.add_wait_timeout(p)
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="overrides clock.mode")
+    p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
+    p.add_argument("--open-loop", action="store_true", help="no controller: lockstep applies zero input")
+    p.add_argument("--progress", type=int, default=None, metavar="N", help="log progress every N control steps (0: never)")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    log, stop = common.Log(NODE), common.stop_on_signals()
+    try:
+        sets = common.overrides(args) + ([f"clock.mode={args.clock}"] if args.clock else [])
+        cfg = cfgmod.load(args.config, sets)
+    except cfgmod.ConfigError as exc:
+        log(f"error: {exc}")
+        return 1
+    session = common.open_session(args)
+    try:
+        node = PlantNode(cfg, generate(cfg, args.seed), args, session, log, stop)
+        try:
+            summary = node.run()
+        except Stopped:
+            log(f"stopped by signal at step {node.step}")
+            node.publish_diagnostics()
+            node.event("stopped", f"signal at step {node.step}")
+            node.linger(2.0)
+            return 0
+        except Failure as exc:
+            log(f"error: {exc}")
+            node.publish_diagnostics()
+            node.event("error", str(exc))
+            return 1
+        f = summary["fires"]
+        log(
+            f"done: V1 {f['v1_i1']}/{f['v1_i2']} V2 {f['v2_i1']}/{f['v2_i2']} fires (I1/I2), objective "
+            f"{summary['objective']}, success {summary['success']}, counters {summary['counters']}"
+        )
+        print(f"{SUMMARY_TAG} {json.dumps(summary, sort_keys=True)}", flush=True)
+        node.linger(5.0)
+        return 0
+    finally:
+        session.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

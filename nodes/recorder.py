@@ -1,0 +1,212 @@
+"""`spikeloop recorder --out FILE.mcap`: every sample under the prefix, to MCAP.
+
+Samples are written byte for byte as they arrived, valid or not: one channel
+per key expression (topic = the key) and transport encoding.  An encoding that
+names a spikeloop schema gets that ros2msg schema and message encoding "cdr";
+any other encoding is kept as the channel's message encoding, with no schema.
+log_time is when the sample arrived, publish_time the sender's timestamp.
+
+The run itself (resolved config, network, fingerprint, seed) is asked from the
+plant and written as metadata "spikeloop.run" plus the attachments
+config.json and network.json, so the file alone suffices to re-simulate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import sys
+import time
+from pathlib import Path
+
+import zenoh
+from mcap.writer import CompressionType, Writer
+
+from messages import BY_SCHEMA_NAME, DecodeError, Event, Keys, Potentials, decode, encode, schema_from_encoding
+from messages import schema_record, zenoh_encoding
+
+from . import common
+
+NODE = "recorder"
+METADATA_NAME = "spikeloop.run"
+CHUNK_BYTES = 1024 * 1024
+# A chunk is only written when it is closed, and a crash loses the open one:
+# closing it at least this often bounds the loss to about this much time.
+CHUNK_SECONDS = 0.5
+
+
+class StepTrack:
+    """Step continuity of one Potentials channel: the loss the wire cannot report."""
+
+    def __init__(self) -> None:
+        self.received = 0
+        self.first: int | None = None
+        self.last: int | None = None
+        self.lost = 0
+        self.out_of_order = 0
+
+    def see(self, step: int) -> None:
+        self.received += 1
+        if self.last is None:
+            # Potentials start at step 0: anything before the first one seen is lost.
+            self.first, self.lost = step, step
+        elif step > self.last:
+            self.lost += step - self.last - 1
+        else:
+            self.out_of_order += 1
+            return
+        self.last = step
+
+    def as_dict(self) -> dict[str, int | None]:
+        return {
+            "received": self.received, "first": self.first, "last": self.last,
+            "lost": self.lost, "out_of_order": self.out_of_order,
+        }
+
+
+class Recording:
+    def __init__(self, path: Path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.stream = open(path, "wb")
+        self.writer = Writer(self.stream, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        self.writer.start(profile="", library=f"spikeloop {common.VERSION}")
+        self.schemas: dict[str, int] = {}
+        self.channels: dict[tuple[str, str], int] = {}
+        self.sequence: dict[int, int] = {}
+        self.tracks: dict[str, StepTrack] = {}
+        self.messages = 0
+        self.unflushed = 0
+        self.flushed_at = time.monotonic()
+
+    def channel(self, topic: str, encoding: str) -> int:
+        cid = self.channels.get((topic, encoding))
+        if cid is None:
+            name = schema_from_encoding(encoding)
+            cls = BY_SCHEMA_NAME.get(name) if name else None
+            if cls is not None:
+                sid = self.schemas.get(cls.SCHEMA_NAME)
+                if sid is None:
+                    sid = self.schemas[cls.SCHEMA_NAME] = self.writer.register_schema(*schema_record(cls))
+                cid = self.writer.register_channel(topic, "cdr", sid)
+            else:
+                cid = self.writer.register_channel(topic, encoding, 0)
+            self.channels[(topic, encoding)] = cid
+            self.sequence[cid] = 0
+        return cid
+
+    def add(self, topic: str, encoding: str, data: bytes, log_ns: int, pub_ns: int | None) -> None:
+        cid = self.channel(topic, encoding)
+        self.sequence[cid] += 1
+        self.writer.add_message(cid, log_ns, data, pub_ns if pub_ns is not None else log_ns, self.sequence[cid])
+        self.messages += 1
+        self.unflushed += 1
+        if schema_from_encoding(encoding) == Potentials.SCHEMA_NAME:
+            try:
+                step = decode(data, Potentials).step
+            except DecodeError:
+                return
+            self.tracks.setdefault(topic, StepTrack()).see(int(step))
+
+    def maybe_flush(self) -> None:
+        if self.unflushed and time.monotonic() - self.flushed_at >= CHUNK_SECONDS:
+            # Writer.flush() closes the open chunk (compressed, indexed) and
+            # writes it out: the time bound on what a crash can lose.
+            self.writer.flush()
+            self.unflushed = 0
+            self.flushed_at = time.monotonic()
+
+    def run_info(self, info, prefix: str) -> None:
+        now = time.time_ns()
+        self.writer.add_metadata(
+            METADATA_NAME,
+            {
+                "config_json": info.config_json,
+                "network_json": info.network_json,
+                "fingerprint": info.fingerprint,
+                "seed": str(info.seed),
+                "prefix": prefix,
+                "version": info.version,
+                "started_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            },
+        )
+        for name, text in (("config.json", info.config_json), ("network.json", info.network_json)):
+            self.writer.add_attachment(now, now, name, "application/json", text.encode("utf-8"))
+
+    def finish(self) -> None:
+        self.writer.finish()
+        self.stream.close()
+
+
+def parse(argv) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="spikeloop recorder", description=__doc__.split("\n\n")[0])
+    common.add_common_args(p, explicit=True)
+    common.add_wait_timeout(p)
+    p.add_argument("--out", required=True, type=Path, metavar="FILE.mcap", help="recording to write")
+    p.add_argument(
+        "--grace", type=float, default=0.5, metavar="S",
+        help="keep recording this long after the plant's end, for samples still in flight (default 0.5)",
+    )
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    log, stop = common.Log(NODE), common.stop_on_signals()
+    k = Keys(args.prefix)
+    session = common.open_session(args)
+    rec = Recording(args.out)
+    try:
+        inbox = common.Inbox()
+        subs = [inbox.subscribe(session, k.all, "data"), inbox.watch(session, k.alive("plant"), "plant")]
+        log(f"recording {k.all} to {args.out}; asking the plant on {k.runinfo} (up to {args.wait_timeout:g} s)")
+        info = common.fetch_runinfo(session, k, args.wait_timeout, stop)
+        if info is None:
+            if stop.is_set():
+                return 0
+            log(f"error: no plant answered on {k.runinfo} within {args.wait_timeout:g} s")
+            return 1
+        problem = common.check_runinfo(args, info)
+        if problem:
+            log(f"error: {problem}")
+            return 1
+        rec.run_info(info, args.prefix)
+        # Only now: the plant waits for this token before its first step.
+        token = session.liveliness().declare_token(k.alive(NODE))  # noqa: F841  (alive while held)
+        finish_at, why, last = None, "signal", (0, 0.0)
+        while not (stop.is_set() or (finish_at is not None and time.monotonic() >= finish_at)):
+            m = inbox.get(0.1)
+            rec.maybe_flush()
+            if m is None:
+                continue
+            if m.tag == "plant":
+                if m.kind == zenoh.SampleKind.DELETE and finish_at is None:
+                    finish_at, why = time.monotonic() + args.grace, "the plant went away"
+                continue
+            rec.add(m.key, m.encoding, m.payload, m.recv_ns, m.sent_ns)
+            if m.key == k.events and finish_at is None:
+                try:
+                    ev = decode(m.payload, Event, encoding=m.encoding)
+                except DecodeError:
+                    continue
+                last = (ev.step, ev.time_ms)
+                if ev.node == "plant" and ev.kind in ("end", "stopped", "error"):
+                    finish_at, why = time.monotonic() + args.grace, f"plant {ev.kind}"
+        for m in inbox.drain():
+            if m.tag == "data":
+                rec.add(m.key, m.encoding, m.payload, m.recv_ns, m.sent_ns)
+        report = {topic: t.as_dict() for topic, t in rec.tracks.items()}
+        lost = sum(t.lost for t in rec.tracks.values())
+        ev = Event(last[0], last[1], NODE, "continuity", json.dumps(report, sort_keys=True))
+        now = time.time_ns()
+        rec.add(k.events, str(zenoh_encoding(Event)), encode(ev), now, now)
+        log(f"finished ({why}): {rec.messages} messages, {lost} potentials steps lost; {json.dumps(report)}")
+        return 0
+    finally:
+        rec.finish()
+        session.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
