@@ -1,0 +1,146 @@
+"""`spikeloop info REC.mcap`: what a recording holds.
+
+Duration, steps, every topic with its message count, rate and schema, the
+run's configuration in brief, the last real-time counters of each node, and
+whether the file was finished or is truncated (a recorder that was killed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from messages import Potentials
+
+from .recording import RecordingError, open_recording
+
+
+def summarize(path: str) -> dict[str, Any]:
+    r = open_recording(path)
+    topics = {}
+    for name, t in sorted(r.topics().items()):
+        span = (t["last_ns"] - t["first_ns"]) / 1e9 if t["count"] > 1 else 0.0
+        topics[name] = {
+            "count": t["count"],
+            "schema": t["schema"],
+            "encoding": t["encoding"],
+            # intervals per second: n samples span n - 1 intervals
+            "rate_hz": (t["count"] - 1) / span if span > 0 else None,
+        }
+    out: dict[str, Any] = {
+        "path": str(r.path),
+        "finished": r.finished,
+        "size_bytes": r.size,
+        "lost_bytes": r.lost_bytes,
+        "stopped": r.stopped,
+        "library": r.header.library if r.header else None,
+        "messages": len(r.records),
+        "duration_s": r.duration_ns / 1e9,
+        "start_ns": r.records[0].log_time if r.records else None,
+        "topics": topics,
+        "metadata": sorted(r.metadata),
+        "attachments": sorted(r.attachments),
+    }
+    try:
+        meta = r.run()
+    except RecordingError as exc:
+        out["run"] = None
+        out["run_error"] = str(exc)
+        return out
+    cfg, net = meta.config, meta.network
+    out["run"] = {
+        "preset": cfg.name,
+        "n": net.n,
+        "ctrl": len(net.ctrl),
+        "v1": len(net.v1),
+        "v2": len(net.v2),
+        "edges": net.n_edges,
+        "seed": meta.seed,
+        "prefix": meta.prefix,
+        "fingerprint": meta.fingerprint,
+        "version": meta.version,
+        "started_at": meta.started_at,
+        "controller": cfg.controller.name,
+        "synapse": cfg.synapse.model,
+        "clock": cfg.clock.mode if cfg.clock.mode == "lockstep" else f"{cfg.clock.mode} x{cfg.clock.speed:g}",
+        "t_s_ms": cfg.task.t_s,
+        "t_e_ms": cfg.task.t_e,
+        "dt_ms": cfg.neuron.dt,
+        "source": meta.source,
+    }
+    steps = sorted({int(m.step) for _, m in r.decoded(meta.prefix + "/plant/potentials", Potentials)})
+    k0 = cfg.init.steps
+    control = [s - k0 for s in steps if s >= k0]
+    out["steps"] = {
+        "first": steps[0] if steps else None,
+        "last": steps[-1] if steps else None,
+        "init": sum(1 for s in steps if s < k0),
+        # inputs are computed for k = 0 .. n_steps-1; the potentials of k = n_steps close the run
+        "control": sum(1 for k in control if k < cfg.n_steps),
+        "expected_control": cfg.n_steps,
+        "missing": sorted(set(range(cfg.n_steps + 1)) - set(control)),
+    }
+    out["counters"] = r.counters()
+    out["end"] = r.end_summary()
+    return out
+
+
+def render(s: dict[str, Any]) -> str:
+    lines = [f"{s['path']}: {s['size_bytes']} bytes, {s['messages']} messages over {s['duration_s']:.3f} s"]
+    if s["finished"]:
+        lines.append("file: finished (indexed)")
+    else:
+        lines.append(f"file: TRUNCATED ({s['stopped']}; {s['lost_bytes']} bytes unreadable) - `spikeloop recover` rewrites it")
+    run = s.get("run")
+    if run:
+        lines.append(
+            f"run: preset {run['preset']}, N={run['n']} (ctrl {run['ctrl']} / V1 {run['v1']} / V2 {run['v2']}, "
+            f"{run['edges']} edges), seed {run['seed']}, controller {run['controller']}, "
+            f"clock {run['clock']}, synapse {run['synapse']}"
+        )
+        lines.append(
+            f"     T_s {run['t_s_ms']:g} ms, T_e {run['t_e_ms']:g} ms, dt {run['dt_ms']:g} ms, "
+            f"prefix {run['prefix']}, fingerprint {run['fingerprint']}, version {run['version']}"
+        )
+        st = s["steps"]
+        missing = st["missing"]
+        lines.append(
+            f"steps: {st['first']}..{st['last']} ({st['init']} init, {st['control']}/{st['expected_control']} control)"
+            + (f", missing k={_short(missing)}" if missing else "")
+        )
+    else:
+        lines.append(f"run: unknown ({s.get('run_error')})")
+    lines.append("topics:")
+    width = max((len(t) for t in s["topics"]), default=10)
+    for name, t in s["topics"].items():
+        rate = f"{t['rate_hz']:9.1f} Hz" if t["rate_hz"] else "        - "
+        lines.append(f"  {name:<{width}}  {t['count']:7d}  {rate}  {t['schema'] or t['encoding']}")
+    for node, counters in (s.get("counters") or {}).items():
+        lines.append(f"counters [{node}]: " + ", ".join(f"{k}={v}" for k, v in counters.items()))
+    if s.get("end"):
+        lines.append(f"end: {json.dumps(s['end'], sort_keys=True)}")
+    return "\n".join(lines)
+
+
+def _short(values: list[int]) -> str:
+    return ",".join(map(str, values[:10])) + (f",... ({len(values)})" if len(values) > 10 else "")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="spikeloop info", description=__doc__.splitlines()[0])
+    p.add_argument("recording", help="an MCAP file written by spikeloop recorder")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    args = p.parse_args(argv)
+    try:
+        s = summarize(args.recording)
+    except RecordingError as exc:
+        print(f"spikeloop info: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(s, indent=2) if args.json else render(s))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,318 @@
+"""Recordings: reading, `spikeloop info`, `report` and `recover`.
+
+Recordings are made here by running the closed loop in-process and writing
+every sample the nodes would publish in the recorder's layout (one channel
+per key, CDR payloads, the ``spikeloop.run`` metadata and attachments), so
+the expected contents are known exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import random
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from mcap_ros2.decoder import DecoderFactory
+
+import messages
+from messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo
+from nodes import info as info_cmd
+from nodes import recover as recover_cmd
+from nodes import report as report_cmd
+from nodes.recording import RUN_METADATA, open_recording, scan
+from spikeloop import config, controllers, episode
+from spikeloop.network import generate
+from spikeloop.observer import UObserver
+from spikeloop.plant import Plant
+
+UNKNOWN_ENCODING = "text/plain;charset=utf-8"
+
+
+def write_recording(
+    path: Path,
+    preset: str = "paper-n15",
+    seed: int = 0,
+    controller: str = "random",
+    overrides: tuple[str, ...] = (),
+    prefix: str = "spikeloop",
+    step_ns: int = 2_000_000,
+    chunk_size: int = 1 << 20,
+    t0_ns: int = 1_700_000_000_000_000_000,
+) -> dict:
+    """Run one closed loop in-process and record it as the recorder would.
+
+    Returns what was written: per-topic counts, the records in order, the
+    fires of the equivalent ``episode.run`` and the "end" summary.
+    """
+    cfg = config.load(preset, list(overrides))
+    net = generate(cfg, seed)
+    k = Keys(prefix)
+    plant = Plant(cfg, net)
+    ctl = controllers.make(cfg, net, seed, controller)
+    ctl.reset()
+    obs = UObserver(net.n, plant.p)
+    written: list[tuple[str, str | None, bytes, int]] = []
+    clock = [t0_ns]
+
+    def emit(topic: str, msg=None, raw: bytes | None = None, gap: int = step_ns // 4) -> None:
+        clock[0] += gap
+        if msg is not None:
+            written.append((topic, msg.SCHEMA_NAME, messages.encode(msg), clock[0]))
+        else:
+            written.append((topic, None, raw, clock[0]))
+
+    def potentials() -> None:
+        s = plant.state.k
+        emit(k.potentials, Potentials(s, (s - cfg.init.steps) * cfg.neuron.dt, plant.state.v.copy()))
+
+    info = RunInfo(cfg.to_json(), json.dumps(net.to_dict()), net.fingerprint(), seed, "test")
+    emit(k.runinfo, info)
+    emit(k.events, Event(0, -cfg.init.steps * cfg.neuron.dt, "plant", "start", ""))
+    emit(f"{prefix}/notes", raw=b"free-form text from some other tool")
+    all_n = np.arange(net.n, dtype=np.uint32)
+    for s, cur in enumerate(plant.init_currents(seed)):
+        potentials()
+        obs.observe(s, plant.state.v)
+        plant.advance(cur)
+        emit(k.applied, Currents(s, all_n, cur, 0.0))
+    k0 = cfg.init.steps
+    ctrl = net.ctrl.astype(np.uint32)
+    for step in range(cfg.n_steps):
+        potentials()
+        v = plant.state.v.copy()
+        u_hat = obs.observe(k0 + step, v)
+        i_ctrl = np.clip(np.asarray(ctl.act(step, v, u_hat), dtype=np.float64), cfg.controller.u_min, cfg.controller.u_max)
+        solve = 0.25 + 0.01 * step
+        emit(k.currents, Currents(k0 + step, ctrl, i_ctrl, solve))
+        plant.apply_control(i_ctrl)
+        emit(k.applied, Currents(k0 + step, ctrl, i_ctrl, 0.0))
+        if step % 5 == 4:
+            emit(k.diagnostics, Diagnostics(k0 + step + 1, (step + 1) * cfg.neuron.dt, "plant",
+                                            ["late", "missing", "rejected"], np.array([0, 0, step // 5], np.uint64)))
+    potentials()
+    ep = episode.run(cfg, seed, controller)
+    end = {"fires": ep.fires.as_dict(), "objective": ep.objective, "success": ep.success, "steps": cfg.n_steps}
+    emit(k.events, Event(plant.state.k, cfg.n_steps * cfg.neuron.dt, "plant", "end", json.dumps(end)))
+
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD, chunk_size=chunk_size)
+        w.start(profile="", library="spikeloop-test")
+        run_md = {
+            "config_json": cfg.to_json(), "network_json": json.dumps(net.to_dict()), "fingerprint": net.fingerprint(),
+            "seed": str(seed), "prefix": prefix, "version": "test", "started_at": "2026-01-01T00:00:00Z",
+        }
+        w.add_metadata(RUN_METADATA, run_md)
+        w.add_attachment(t0_ns, t0_ns, "config.json", "application/json", run_md["config_json"].encode())
+        w.add_attachment(t0_ns, t0_ns, "network.json", "application/json", run_md["network_json"].encode())
+        schema_ids = {}
+        for cls in messages.ALL_TYPES:
+            name, enc, data = messages.schema_record(cls)
+            schema_ids[name] = w.register_schema(name, enc, data)
+        channels, seq = {}, {}
+        for topic, schema, data, t in written:
+            if topic not in channels:
+                if schema is None:
+                    channels[topic] = w.register_channel(topic, UNKNOWN_ENCODING, 0)
+                else:
+                    channels[topic] = w.register_channel(topic, messages.ENCODING, schema_ids[schema])
+                seq[topic] = 0
+            seq[topic] += 1
+            w.add_message(channels[topic], log_time=t, data=data, publish_time=t - 50_000, sequence=seq[topic])
+        w.finish()
+    counts: dict[str, int] = {}
+    for topic, *_ in written:
+        counts[topic] = counts.get(topic, 0) + 1
+    return {"cfg": cfg, "net": net, "episode": ep, "counts": counts, "written": written, "end": end}
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / "run.mcap"
+    made = write_recording(path, chunk_size=2048)
+    return path, made
+
+
+def test_reading_agrees_with_the_mcap_library_and_mcap_ros2(rec):
+    path, made = rec
+    r = open_recording(path)
+    assert r.finished and r.lost_bytes == 0
+    assert [(x.topic, x.data, x.log_time) for x in r.records] == [(t, d, ts) for t, _, d, ts in made["written"]]
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        decoded = [(x, x.decode()) for x in r.records if x.schema_name is not None]
+        ros = list(reader.iter_decoded_messages(topics=sorted({x.topic for x, _ in decoded})))
+    assert len(ros) == len(decoded)
+    seen_schemas = set()
+    for (x, ours), (schema, channel, message, theirs) in zip(decoded, ros):
+        assert channel.topic == x.topic and schema.name == x.schema_name
+        seen_schemas.add(schema.name)
+        for name in (f.name for f in dataclasses.fields(ours)):
+            a, b = getattr(ours, name), getattr(theirs, name)
+            if isinstance(a, np.ndarray):
+                assert np.array_equal(a, np.asarray(b)), (x.topic, name)
+            else:
+                assert a == b, (x.topic, name)
+    assert seen_schemas == set(messages.BY_SCHEMA_NAME)
+
+
+def test_run_metadata_and_trajectory_match_the_in_process_run(rec):
+    path, made = rec
+    r = open_recording(path)
+    meta = r.run()
+    assert meta.config == made["cfg"] and meta.seed == 0 and meta.prefix == "spikeloop"
+    assert meta.network.fingerprint() == made["net"].fingerprint()
+    traj = r.trajectory(meta)
+    ep = made["episode"]
+    assert traj.complete
+    np.testing.assert_array_equal(traj.v, ep.v)
+    np.testing.assert_array_equal(traj.requested, ep.i_ctrl)
+    np.testing.assert_array_equal(traj.applied, ep.i_ctrl)
+    assert r.fires(meta, traj) == ep.fires
+    assert r.end_summary() == made["end"]
+    assert r.counters() == {"plant": {"late": 0, "missing": 0, "rejected": (made["cfg"].n_steps // 5) - 1}}
+
+
+def test_info_counts_equal_the_messages_written(rec, capsys):
+    path, made = rec
+    assert info_cmd.main([str(path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert {t: v["count"] for t, v in out["topics"].items()} == made["counts"]
+    assert out["messages"] == sum(made["counts"].values())
+    assert out["finished"] is True
+    assert out["topics"]["spikeloop/plant/potentials"]["schema"] == Potentials.SCHEMA_NAME
+    assert out["topics"]["spikeloop/notes"]["encoding"] == UNKNOWN_ENCODING
+    assert out["run"]["n"] == 15 and out["run"]["seed"] == 0 and out["run"]["preset"] == "paper-n15"
+    assert out["steps"]["control"] == made["cfg"].n_steps
+    assert info_cmd.main([str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "spikeloop/plant/potentials" in text and "finished" in text
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR"
+    return struct.unpack(">II", data[16:24])
+
+
+def test_report_table_and_plots(rec, tmp_path, capsys):
+    path, made = rec
+    plots = tmp_path / "plots"
+    assert report_cmd.main([str(path), "--plots", str(plots), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    ep = made["episode"]
+    assert out["fires"] == ep.fires.as_dict()
+    assert out["objective"] == ep.objective and out["success"] == ep.success
+    assert out["steps"] == made["cfg"].n_steps
+    assert out["end_event_agrees"] is True
+    assert out["solve_ms"]["count"] == made["cfg"].n_steps
+    files = [Path(p) for p in out["plots"]]
+    assert {p.name for p in files} == set(report_cmd.PLOTS)
+    for p in files:
+        assert p.stat().st_size > 1000
+        assert _png_size(p) == report_cmd.PLOTS[p.name]
+    assert report_cmd.main([str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "5-9" in text and "10-14" in text and f"objective {ep.objective}" in text
+
+
+def test_report_of_a_different_controller_differs(tmp_path, capsys):
+    # The table is computed, not a constant: two controllers, two tables.
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    ma = write_recording(a, controller="none")
+    mb = write_recording(b, controller="constant")
+    assert ma["episode"].fires != mb["episode"].fires
+    for path, made in ((a, ma), (b, mb)):
+        assert report_cmd.main([str(path), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["fires"] == made["episode"].fires.as_dict()
+
+
+def _stream_messages(data: bytes) -> list[tuple]:
+    out = []
+    for r in StreamReader(io.BytesIO(data)).records:
+        if type(r).__name__ == "Message":
+            out.append((r.channel_id, r.log_time, r.sequence, bytes(r.data)))
+    return out
+
+
+def test_recover_yields_a_readable_prefix_at_any_cut(tmp_path, capsys):
+    src = tmp_path / "long.mcap"
+    write_recording(src, overrides=("task.t_e=60", "task.t_s=30"), chunk_size=1500)
+    whole = src.read_bytes()
+    original = [(r.topic, r.log_time, r.sequence, r.data) for r in open_recording(src).records]
+    rng = random.Random(1234)
+    cuts = sorted(rng.sample(range(8, len(whole)), 50))
+    kept_counts = []
+    for i, cut in enumerate(cuts):
+        broken, fixed = tmp_path / f"cut{i}.mcap", tmp_path / f"fixed{i}.mcap"
+        broken.write_bytes(whole[:cut])
+        assert open_recording(broken).finished is False
+        assert recover_cmd.main([str(broken), str(fixed)]) == 0
+        with open(fixed, "rb") as f:
+            reader = make_reader(f)
+            assert reader.get_summary() is not None
+            got = [(c.topic, m.log_time, m.sequence, bytes(m.data)) for _, c, m in reader.iter_messages()]
+            md = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert got == original[: len(got)]
+        if cut > len(whole) // 2:
+            assert RUN_METADATA in md and len(got) > 0
+        kept_counts.append(len(got))
+    assert kept_counts == sorted(kept_counts)
+    assert kept_counts[-1] > kept_counts[0]
+    report = capsys.readouterr().out
+    assert "kept" in report and "bytes" in report
+
+
+def test_recover_of_a_finished_file_keeps_everything(rec, tmp_path, capsys):
+    path, made = rec
+    fixed = tmp_path / "same.mcap"
+    assert recover_cmd.main([str(path), str(fixed)]) == 0
+    a, b = open_recording(path), open_recording(fixed)
+    assert [(r.topic, r.data, r.log_time, r.publish_time, r.sequence, r.encoding) for r in a.records] == [
+        (r.topic, r.data, r.log_time, r.publish_time, r.sequence, r.encoding) for r in b.records
+    ]
+    assert b.metadata == a.metadata and b.attachments == a.attachments
+    assert "lost 0 bytes" in capsys.readouterr().out
+
+
+def test_truncated_recording_reads_as_far_as_it_goes(rec, tmp_path, capsys):
+    path, made = rec
+    whole = path.read_bytes()
+    broken = tmp_path / "half.mcap"
+    broken.write_bytes(whole[: len(whole) * 2 // 3])
+    s = scan(broken)
+    assert not s.footer and s.lost_bytes > 0
+    r = open_recording(broken)
+    assert not r.finished and 0 < len(r.records) < len(made["written"])
+    assert r.run().config == made["cfg"]
+    traj = r.trajectory()
+    assert not traj.complete
+    assert info_cmd.main([str(broken), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["finished"] is False and out["lost_bytes"] == s.lost_bytes
+    assert report_cmd.main([str(broken), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["complete"] is False
+
+
+def test_not_an_mcap_file_is_an_error(tmp_path, capsys):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"hello world" * 10)
+    assert info_cmd.main([str(bad)]) == 2
+    assert recover_cmd.main([str(bad), str(tmp_path / "out.mcap")]) == 2
+    assert "not an MCAP file" in capsys.readouterr().err
+
+
+def test_cli_dispatch_runs_info(rec):
+    path, _ = rec
+    out = subprocess.run([sys.executable, "-m", "nodes.cli", "info", str(path)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "paper-n15" in out.stdout
