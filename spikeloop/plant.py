@@ -1,14 +1,30 @@
-"""The simulated plant: a network of Izhikevich neurons stepped with numpy float64."""
+"""The simulated plant: a network of Izhikevich neurons stepped with numpy float64.
+
+Small networks (the paper's presets) keep the dense synaptic matrix and plain
+``W @ drive``.  Above SPARSE_ABOVE neurons the step avoids the generic sparse
+API: the soft drive is formed in preallocated buffers and multiplied with
+scipy's compiled CSR kernel in place, and the hard synapse is event driven
+(only the out-edges of neurons inside their tau window are summed).  Both give
+the same float64 result as ``W @ drive`` with the CSR matrix: every row is
+summed sequentially in ascending presynaptic order in either case.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import _sparsetools
 
 from . import izhikevich as izh
 from .config import Config
 from .network import Network
+
+# Below this the dense matrix is both fast and what the paper presets' pinned
+# results were computed with; above it CSR wins by far (N = 1,000, in-degree
+# 10: ~8 us against ~150 us for the dense matvec).
+SPARSE_ABOVE = 256
 
 
 def neuron_params(cfg: Config) -> izh.IzhikevichParams:
@@ -31,15 +47,28 @@ class PlantState:
 class Plant:
     """Steps the network; the control input is only ever applied to V_ctrl."""
 
-    def __init__(self, cfg: Config, net: Network):
+    def __init__(self, cfg: Config, net: Network, sparse: bool | None = None):
         self.cfg, self.net = cfg, net
         self.p = neuron_params(cfg)
         self.syn = soft_synapse(cfg)
         self.hard = cfg.synapse.model == "hard"
         self.tau = cfg.synapse.tau
-        self.w = net.weights
+        self.sparse = net.n > SPARSE_ABOVE if sparse is None else bool(sparse)
+        if self.sparse:
+            w = net.weights
+            self.w = w if sp.issparse(w) else sp.csr_matrix(w)
+            self.w.sort_indices()
+            # out-edges by presynaptic neuron, each column in ascending target order
+            csc = self.w.tocsc()
+            csc.sort_indices()
+            self._out_ptr, self._out_dst, self._out_w = csc.indptr, csc.indices, csc.data
+            self._drive = np.empty(net.n)
+            self._current = np.empty(net.n)
+        else:
+            self.w = net.weights
         self.ctrl_mask = np.zeros(net.n, dtype=bool)
         self.ctrl_mask[net.ctrl] = True
+        self._ext = np.zeros(net.n)
         self.state = self.reset()
 
     def reset(self) -> PlantState:
@@ -48,19 +77,49 @@ class Plant:
         return self.state
 
     def internal_current(self) -> np.ndarray:
+        return self._internal().copy() if self.sparse else self._internal()
+
+    def _internal(self) -> np.ndarray:
+        """The synaptic current; on the sparse path a buffer that the next call overwrites."""
         s = self.state
+        if not self.sparse:
+            if self.hard:
+                drive = (s.k - s.last_fire < self.tau).astype(np.float64)
+            else:
+                drive = izh.sigmoid_drive(s.v, self.syn)
+            return self.w @ drive
+        out = self._current
         if self.hard:
-            drive = (s.k - s.last_fire < self.tau).astype(np.float64)
-        else:
-            drive = izh.sigmoid_drive(s.v, self.syn)
-        return self.w @ drive
+            active = np.flatnonzero(s.k - s.last_fire < self.tau)
+            if active.size == 0:
+                out.fill(0.0)
+                return out
+            starts, ends = self._out_ptr[active], self._out_ptr[active + 1]
+            lens = ends - starts
+            # edge ids of the active columns, columns in ascending order, so that
+            # bincount adds into each row in the same order as the CSR matvec
+            edges = np.repeat(ends - np.cumsum(lens), lens) + np.arange(lens.sum())
+            out[:] = np.bincount(self._out_dst[edges], weights=self._out_w[edges], minlength=self.net.n)
+            return out
+        d = self._drive
+        # the same operations, in the same order, as izh.sigmoid_drive
+        np.subtract(s.v, self.syn.v_half, out=d)
+        np.multiply(d, -self.syn.sigma, out=d)
+        with np.errstate(over="ignore"):
+            np.exp(d, out=d)
+        np.add(d, 1.0, out=d)
+        np.divide(1.0, d, out=d)
+        out.fill(0.0)
+        w = self.w
+        _sparsetools.csr_matvec(self.net.n, self.net.n, w.indptr, w.indices, w.data, d, out)
+        return out
 
     def advance(self, external: np.ndarray) -> None:
         """Take step k with `external` current into every neuron (length n)."""
         s = self.state
-        fired = izh.fired(s.v, self.p)
-        s.last_fire = np.where(fired, s.k, s.last_fire)
-        current = self.internal_current() + external
+        np.putmask(s.last_fire, izh.fired(s.v, self.p), s.k)
+        current = self._internal()
+        current += external
         s.v, s.u = izh.step(s.v, s.u, current, self.p)
         s.k += 1
 
@@ -74,6 +133,6 @@ class Plant:
 
     def apply_control(self, i_ctrl: np.ndarray) -> None:
         """Take a control step; i_ctrl has one value per V_ctrl neuron."""
-        ext = np.zeros(self.net.n)
+        ext = self._ext
         ext[self.net.ctrl] = i_ctrl
         self.advance(ext)
