@@ -135,6 +135,11 @@ class ControllerConfig:
     candidates: int = 512
     search_rounds: int = 8
     elite_fraction: float = 0.1
+    # Rounds for the first solve of an episode (0: search_rounds).  With the
+    # full horizon that solve plans the whole run and every later solve starts
+    # from it, so search spent there pays off most (validation seeds 100:120,
+    # N = 30: 25 % -> 60 % success); it sets the p99 solve time.
+    first_search_rounds: int = 80
     # Plans are scored by the episode's fire counts (observed so far plus
     # predicted): objective - violation_weight * (shortfall from Table I's
     # success criterion, counted in fires), so success comes first.

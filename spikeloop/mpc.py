@@ -245,7 +245,8 @@ class DefaultMPC:
         on = np.clip(0.15 + 0.7 * (best > (lo + hi) / 2), 0.0, 1.0) if self.plan is not None else np.full((hz, nc), 0.5)
         mean, sd = lo + on * (hi - lo), np.full((hz, nc), (hi - lo) / 4)
         n_elite = max(2, int(round(c.elite_fraction * c.candidates)))
-        for _ in range(c.search_rounds):
+        rounds = c.first_search_rounds if self.plan is None and c.first_search_rounds > 0 else c.search_rounds
+        for _ in range(rounds):
             nb = c.candidates // 2
             binary = np.where(self.rng.random((nb, hz, nc)) < on, hi, lo)
             cont = np.clip(mean + sd * self.rng.standard_normal((c.candidates - nb, hz, nc)), lo, hi)
