@@ -1,0 +1,421 @@
+"""`spikeloop replay REC.mcap`: republish a recording on Zenoh.
+
+Samples go out in log-time order with their recorded spacing scaled by
+1/--rate (or back to back with --as-fast-as-possible), with the recorded
+bytes and encodings, under the recorded prefix or the one given by --prefix.
+Publishing waits until every topic has a matching subscriber (or the nodes
+named by --wait-for are alive) so nothing is lost at start, and uses BLOCK
+congestion control so a fast replay drops nothing.
+
+``--replace plant`` makes the recording stand in for the plant in front of a
+live controller: it serves the recorded RunInfo on the plant's queryable,
+feeds the recorded potentials step by step, waits for the controller's
+currents for each control step (lock-step), and compares them with the
+recorded ones: a regression check for controller changes.
+
+--start / --end select by time since the first recorded sample, in ms of
+recording (wall) time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+import messages
+from messages import BY_SCHEMA_NAME, Currents, DecodeError, Event, Keys, Potentials, RunInfo, decode, encode
+from spikeloop import config as sl_config
+
+from . import common
+from .recording import Record, Recording, RecordingError, open_recording
+
+NODE = "replay"
+
+
+def parse(argv) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="spikeloop replay", description=__doc__.split("\n\n")[0])
+    p.add_argument("recording", help="an MCAP file written by spikeloop recorder")
+    speed = p.add_mutually_exclusive_group()
+    speed.add_argument("--rate", type=float, default=1.0, metavar="R", help="speed factor (default 1: as recorded)")
+    speed.add_argument("--as-fast-as-possible", action="store_true", help="no pauses between samples")
+    p.add_argument("--loop", action="store_true", help="start over at the end, until interrupted")
+    p.add_argument("--topics", nargs="+", default=None, metavar="KEY",
+                   help="only these keys (full, or relative to the recorded prefix, e.g. plant/potentials)")
+    p.add_argument("--start", type=float, default=None, metavar="MS", help="skip samples before this time")
+    p.add_argument("--end", type=float, default=None, metavar="MS", help="stop before this time")
+    p.add_argument("--wait-for", action="append", default=[], metavar="NODE",
+                   help="wait for this node's liveliness token instead of matching subscribers (repeatable)")
+    p.add_argument("--no-wait", action="store_true", help="start at once, subscribers or not")
+    p.add_argument("--linger", type=float, default=0.5, metavar="S",
+                   help="keep the session open this long after the last sample so queued ones get out (default 0.5)")
+    p.add_argument("--replace", choices=("plant",), default=None, help="stand in for a node against live ones")
+    p.add_argument("--controller", default=None, metavar="NAME", help="--replace plant: serve controller.name=NAME")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                   help="--replace plant: override a field of the served config (repeatable)")
+    p.add_argument("--spawn-controller", action="store_true",
+                   help="--replace plant: start `python -m nodes.controller` connected to this replay")
+    p.add_argument("--step-timeout", type=float, default=120.0, metavar="S",
+                   help="--replace plant: how long to wait for the currents of one step (default 120)")
+    p.add_argument("--strict", action="store_true", help="--replace plant: exit 1 when any currents differ")
+    p.add_argument("--json", action="store_true", help="--replace plant: print the comparison as JSON")
+    common.add_common_args(p, config=False)
+    common.add_wait_timeout(p, default=10.0)
+    # None: the recorded prefix
+    p.set_defaults(prefix=None)
+    args = p.parse_args(argv)
+    if args.rate <= 0:
+        p.error("--rate must be > 0")
+    if args.replace is None and (args.controller or args.overrides or args.spawn_controller or args.strict):
+        p.error("--controller, --set, --spawn-controller and --strict need --replace plant")
+    return args
+
+
+def rewrite_prefix(topic: str, old: str, new: str) -> str:
+    if topic == old or topic.startswith(old + "/"):
+        return new + topic[len(old) :]
+    return topic
+
+
+def recorded_prefix(rec: Recording) -> str | None:
+    try:
+        return rec.run().prefix
+    except RecordingError:
+        return None
+
+
+def select(rec: Recording, args: argparse.Namespace) -> list[Record]:
+    if not rec.records:
+        return []
+    base = rec.records[0].log_time
+    prefix = recorded_prefix(rec)
+    wanted = None
+    if args.topics:
+        wanted = set(args.topics) | ({f"{prefix}/{t}" for t in args.topics} if prefix else set())
+    out = []
+    for r in rec.records:
+        t_ms = (r.log_time - base) / 1e6
+        if wanted is not None and r.topic not in wanted:
+            continue
+        if args.start is not None and t_ms < args.start:
+            continue
+        if args.end is not None and t_ms >= args.end:
+            continue
+        out.append(r)
+    return out
+
+
+_ENCODINGS: dict[tuple[str | None, str], zenoh.Encoding] = {}
+
+
+def zenoh_encoding_of(r: Record) -> zenoh.Encoding:
+    """What the sample carried on Zenoh: CDR tagged with the schema, or the raw encoding string."""
+    key = (r.schema_name, r.encoding)
+    enc = _ENCODINGS.get(key)
+    if enc is None:
+        if r.schema_name in BY_SCHEMA_NAME and r.encoding == messages.ENCODING:
+            enc = messages.zenoh_encoding(BY_SCHEMA_NAME[r.schema_name])
+        elif r.schema_name and r.encoding == messages.ENCODING:
+            enc = zenoh.Encoding.APPLICATION_CDR.with_schema(r.schema_name)
+        else:
+            enc = zenoh.Encoding(r.encoding)
+        _ENCODINGS[key] = enc
+    return enc
+
+
+class Publishers:
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+        self.pubs: dict[str, zenoh.Publisher] = {}
+
+    def get(self, key: str) -> zenoh.Publisher:
+        pub = self.pubs.get(key)
+        if pub is None:
+            pub = self.pubs[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+            )
+        return pub
+
+    def unmatched(self) -> list[str]:
+        return [k for k, p in self.pubs.items() if not p.matching_status.matching]
+
+
+def wait_for_subscribers(session, pubs: Publishers, k: Keys, args, log, stop) -> None:
+    if args.no_wait:
+        return
+    if args.wait_for:
+        missing = common.wait_for_tokens(session, k, args.wait_for, args.wait_timeout, stop)
+        if missing:
+            log(f"warning: no liveliness token of {', '.join(missing)} after {args.wait_timeout:g} s; replaying anyway")
+        return
+    deadline = time.monotonic() + args.wait_timeout
+    while pubs.unmatched() and time.monotonic() < deadline and not stop.is_set():
+        stop.wait(0.02)
+    missing = pubs.unmatched()
+    if missing:
+        log(f"warning: no subscriber for {', '.join(missing)} after {args.wait_timeout:g} s; replaying anyway")
+
+
+def replay(rec: Recording, args: argparse.Namespace, log, stop: threading.Event) -> int:
+    plan = select(rec, args)
+    if not plan:
+        log("nothing to replay (no samples selected)")
+        return 1
+    old = recorded_prefix(rec)
+    new = args.prefix or old or messages.DEFAULT_PREFIX
+    out_keys = [rewrite_prefix(r.topic, old, new) if old else r.topic for r in plan]
+    encodings = [zenoh_encoding_of(r) for r in plan]
+    session = common.open_session(args)
+    try:
+        pubs = Publishers(session)
+        pub_of = [pubs.get(key) for key in out_keys]
+        token = session.liveliness().declare_token(Keys(new).alive(NODE))  # noqa: F841  (alive while held)
+        wait_for_subscribers(session, pubs, Keys(new), args, log, stop)
+        scale = 0.0 if args.as_fast_as_possible else 1.0 / args.rate
+        base = plan[0].log_time
+        sent, rounds = 0, 0
+        t_begin = time.monotonic()
+        while not stop.is_set():
+            t0 = time.monotonic()
+            for r, pub, enc in zip(plan, pub_of, encodings):
+                if scale:
+                    delay = t0 + (r.log_time - base) * 1e-9 * scale - time.monotonic()
+                    if delay > 0 and stop.wait(delay):
+                        break
+                elif stop.is_set():
+                    break
+                pub.put(r.data, encoding=enc)
+                sent += 1
+            rounds += 1
+            if not args.loop:
+                break
+        wall = time.monotonic() - t_begin
+        log(f"replayed {sent} samples on {len(pubs.pubs)} keys in {wall:.3f} s ({rounds} round(s), prefix {new})")
+        if args.linger > 0:
+            time.sleep(args.linger)
+        return 0
+    finally:
+        session.close()
+
+
+# --- --replace plant ------------------------------------------------------------
+
+
+def served_runinfo(rec: Recording, args: argparse.Namespace) -> RunInfo:
+    """The recorded RunInfo, with --controller / --set applied to its config."""
+    meta = rec.run()
+    info = None
+    for r, msg in rec.decoded(Keys(meta.prefix).runinfo, RunInfo):
+        info = msg
+        break
+    if info is None:
+        md = rec.metadata.get("spikeloop.run", {})
+        info = RunInfo(md.get("config_json", meta.config.to_json()), md.get("network_json", ""),
+                       meta.fingerprint, meta.seed, meta.version)
+    sets = list(args.overrides) + ([f"controller.name={args.controller}"] if args.controller else [])
+    if not sets:
+        return info
+    data = json.loads(info.config_json)
+    for text in sets:
+        (sec, key), value = sl_config.parse_override(text)
+        data.setdefault(sec, {})[key] = value
+    cfg = sl_config.from_dict(data)
+    return RunInfo(cfg.to_json(), info.network_json, info.fingerprint, info.seed, info.version)
+
+
+def compare(recorded: dict[int, Currents], live: dict[int, Currents], k0: int, steps: list[int]) -> dict[str, Any]:
+    identical, max_abs, first, differing, missing = 0, 0.0, None, [], []
+    for s in steps:
+        a, b = recorded.get(s), live.get(s)
+        if b is None:
+            missing.append(s - k0)
+            continue
+        if a is None:
+            differing.append(s - k0)
+            first = s - k0 if first is None else first
+            continue
+        same_neurons = np.array_equal(a.neurons, b.neurons)
+        if same_neurons and np.array_equal(a.amplitude, b.amplitude):
+            identical += 1
+            continue
+        differing.append(s - k0)
+        first = s - k0 if first is None else first
+        if same_neurons:
+            max_abs = max(max_abs, float(np.max(np.abs(a.amplitude - b.amplitude))))
+        else:
+            max_abs = float("inf")
+    rec_ms = [recorded[s].solve_ms for s in steps if s in recorded]
+    live_ms = [live[s].solve_ms for s in steps if s in live]
+    return {
+        "steps_compared": len(steps) - len(missing),
+        "identical": identical,
+        "differing": len(differing),
+        "differing_steps": differing,
+        "missing_steps": missing,
+        "max_abs_diff": max_abs,
+        "first_differing_step": first,
+        "recorded_solve_ms_mean": float(np.mean(rec_ms)) if rec_ms else None,
+        "live_solve_ms_mean": float(np.mean(live_ms)) if live_ms else None,
+    }
+
+
+def replace_plant(rec: Recording, args: argparse.Namespace, log, stop: threading.Event) -> int:
+    meta = rec.run()
+    cfg = meta.config
+    k0, n_steps = cfg.init.steps, cfg.n_steps
+    old = meta.prefix
+    new = args.prefix or old
+    k_old, k = Keys(old), Keys(new)
+    info = served_runinfo(rec, args)
+    info_bytes = encode(info)
+    recorded = {int(m.step): m for _, m in rec.decoded(k_old.currents, Currents)}
+    # Everything the plant sent, in order; the controller's own samples come live.
+    plant_topics = {k_old.potentials, k_old.applied, k_old.diagnostics, k_old.runinfo}
+    feed: list[tuple[Record, Any]] = []
+    for r in rec.records:
+        if r.topic in plant_topics:
+            feed.append((r, None))
+        elif r.topic == k_old.events and r.schema_name == Event.SCHEMA_NAME:
+            try:
+                ev = r.decode()
+            except DecodeError:
+                continue
+            if ev.node == "plant":
+                feed.append((r, ev))
+    control_steps = list(range(k0, k0 + n_steps))
+    listen = list(args.listen)
+    if args.spawn_controller and not listen and not args.zenoh_config:
+        listen = [f"tcp/127.0.0.1:{common.free_port()}"]
+        args.listen = listen
+    session = common.open_session(args)
+    child = None
+    live: dict[int, Currents] = {}
+    try:
+        inbox = common.Inbox()
+        subs = [inbox.subscribe(session, k.currents, "currents"), inbox.watch(session, k.alive("controller"), "controller")]  # noqa: F841
+        queryable = session.declare_queryable(  # noqa: F841  (serving while held)
+            k.runinfo, lambda q: q.reply(k.runinfo, info_bytes, encoding=messages.zenoh_encoding(RunInfo))
+        )
+        pubs = Publishers(session)
+        for r, _ in feed:
+            pubs.get(rewrite_prefix(r.topic, old, new))
+        tokens = [session.liveliness().declare_token(k.alive(n)) for n in ("plant", NODE)]  # noqa: F841
+        if args.spawn_controller:
+            cmd = [sys.executable, "-m", "nodes.controller", "--prefix", new]
+            for ep in listen:
+                cmd += ["--connect", ep]
+            if args.zenoh_config:
+                cmd += ["--zenoh-config", args.zenoh_config]
+            log(f"starting {' '.join(cmd)}")
+            child = subprocess.Popen(cmd)
+        else:
+            log(f"waiting for a controller on {k.alive('controller')} (up to {args.wait_timeout:g} s)")
+        missing = common.wait_for_tokens(session, k, ["controller"], args.wait_timeout, stop)
+        pot_pub = pubs.get(k.potentials)
+        deadline = time.monotonic() + args.wait_timeout
+        while not pot_pub.matching_status.matching and time.monotonic() < deadline and not stop.is_set():
+            stop.wait(0.02)
+        if missing or not pot_pub.matching_status.matching:
+            log(f"error: no controller within {args.wait_timeout:g} s")
+            return 1
+        log(f"feeding {len(feed)} recorded plant samples, lock-step over {n_steps} control steps")
+        failure = None
+        t0 = time.monotonic()
+        for r, ev in feed:
+            if stop.is_set():
+                failure = "stopped by signal"
+                break
+            data = info_bytes if r.topic == k_old.runinfo else r.data
+            pubs.get(rewrite_prefix(r.topic, old, new)).put(data, encoding=zenoh_encoding_of(r))
+            if r.topic != k_old.potentials or r.schema_name != Potentials.SCHEMA_NAME:
+                continue
+            step = int(decode(r.data, Potentials).step)
+            if not k0 <= step < k0 + n_steps:
+                continue
+            failure = _await_currents(inbox, live, step, args.step_timeout, stop)
+            if failure:
+                break
+        wall = time.monotonic() - t0
+        if child is not None and failure is None:
+            try:
+                child.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                failure = "the spawned controller did not exit after the end event"
+    finally:
+        if child is not None and child.poll() is None:
+            child.terminate()
+            child.wait(timeout=10)
+        session.close()
+    result = compare(recorded, live, k0, control_steps)
+    result["wall_s"] = wall
+    result["controller"] = json.loads(info.config_json)["controller"]["name"]
+    result["failure"] = failure
+    if child is not None:
+        result["controller_exit"] = child.returncode
+    print(json.dumps(result, indent=2) if args.json else render_comparison(result, n_steps))
+    if failure:
+        return 1
+    return 1 if args.strict and (result["differing"] or result["missing_steps"]) else 0
+
+
+def _await_currents(inbox: common.Inbox, live: dict[int, Currents], step: int, timeout: float, stop) -> str | None:
+    deadline = time.monotonic() + timeout
+    while step not in live:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return f"no currents for step {step} within {timeout:g} s"
+        m = inbox.get(min(left, 0.5))
+        if stop.is_set():
+            return "stopped by signal"
+        if m is None:
+            continue
+        if m.tag == "controller":
+            if m.kind == zenoh.SampleKind.DELETE:
+                return f"the controller went away while step {step} was pending"
+            continue
+        try:
+            cur = decode(m.payload, Currents, encoding=m.encoding)
+        except DecodeError:
+            continue
+        live.setdefault(int(cur.step), cur)
+    return None
+
+
+def render_comparison(r: dict[str, Any], n_steps: int) -> str:
+    lines = [
+        f"controller {r['controller']}: {r['steps_compared']}/{n_steps} control steps compared, "
+        f"{r['identical']} identical, {r['differing']} differing, max |diff| {r['max_abs_diff']:.6g}"
+    ]
+    if r["first_differing_step"] is not None:
+        lines.append(f"first differing step: k={r['first_differing_step']} (steps {r['differing_steps'][:20]})")
+    if r["missing_steps"]:
+        lines.append(f"no live currents for k={r['missing_steps'][:20]}")
+    if r["recorded_solve_ms_mean"] is not None and r["live_solve_ms_mean"] is not None:
+        lines.append(f"solve time per step: recorded {r['recorded_solve_ms_mean']:.3f} ms, live {r['live_solve_ms_mean']:.3f} ms")
+    if r["failure"]:
+        lines.append(f"FAILED: {r['failure']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    log, stop = common.Log(NODE), common.stop_on_signals()
+    try:
+        rec = open_recording(args.recording)
+        if args.replace == "plant":
+            return replace_plant(rec, args, log, stop)
+        return replay(rec, args, log, stop)
+    except (RecordingError, sl_config.ConfigError) as exc:
+        log(f"error: {exc}")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,199 @@
+"""`spikeloop replay`: timing, completeness, prefix rewriting and --replace plant.
+
+Every check listens with its own Zenoh session, independent of the replay
+process it starts, so what is measured is what a subscriber on the network
+gets.
+
+Timing tolerance at --rate 1, relative to the recorded log-time spacing after
+removing the constant start offset: median |jitter| < 5 ms and max |jitter|
+< 50 ms (two shared CPU cores, other test processes running).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from nodes.common import free_port, zenoh_config
+from nodes.recording import open_recording
+from tests.test_recordings import write_recording
+
+MEDIAN_JITTER_MS = 5.0
+MAX_JITTER_MS = 50.0
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class Listener:
+    """A subscriber session of its own, listening on a fresh loopback port."""
+
+    def __init__(self, key: str = "**"):
+        self.port = free_port()
+        self.session = zenoh.open(zenoh_config([f"tcp/127.0.0.1:{self.port}"]))
+        self.got: list[tuple[str, bytes, str, int]] = []
+        self.lock = threading.Lock()
+        self.sub = self.session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        t = time.monotonic_ns()
+        with self.lock:
+            self.got.append((str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), t))
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+@pytest.fixture
+def listener():
+    lst = Listener()
+    yield lst
+    lst.close()
+
+
+def spikeloop(*argv: str, timeout: float = 90) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "nodes.cli", *argv], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=env)
+
+
+def test_rate_one_keeps_the_recorded_spacing(tmp_path, listener):
+    path = tmp_path / "timed.mcap"
+    write_recording(path, overrides=("task.t_e=200", "task.t_s=100"), step_ns=8_000_000)
+    rec = open_recording(path)
+    out = spikeloop("replay", str(path), "--rate", "1", "--connect", listener.endpoint, "--listen", "tcp/127.0.0.1:0")
+    assert out.returncode == 0, out.stderr
+    time.sleep(0.2)
+    got = listener.got
+    assert [(k, d) for k, d, _, _ in got] == [(r.topic, r.data) for r in rec.records]
+    expected = np.array([r.log_time for r in rec.records], dtype=np.float64)
+    arrived = np.array([t for *_, t in got], dtype=np.float64)
+    lag = (arrived - arrived[0]) - (expected - expected[0])
+    jitter_ms = np.abs(lag - np.median(lag)) / 1e6
+    print(f"replay jitter over {len(got)} samples: median {np.median(jitter_ms):.3f} ms, max {jitter_ms.max():.3f} ms")
+    assert np.median(jitter_ms) < MEDIAN_JITTER_MS
+    assert jitter_ms.max() < MAX_JITTER_MS
+    # the spacing really is the recorded one, not just the order
+    span = (expected[-1] - expected[0]) / 1e9
+    assert span > 1.0 and abs((arrived[-1] - arrived[0]) / 1e9 - span) < MAX_JITTER_MS / 1e3
+
+
+def test_rate_scales_the_spacing(tmp_path, listener):
+    path = tmp_path / "rate.mcap"
+    write_recording(path, overrides=("task.t_e=100", "task.t_s=50"), step_ns=8_000_000)
+    rec = open_recording(path)
+    span = (rec.records[-1].log_time - rec.records[0].log_time) / 1e9
+    out = spikeloop("replay", str(path), "--rate", "4", "--connect", listener.endpoint)
+    assert out.returncode == 0, out.stderr
+    time.sleep(0.2)
+    t = [x[-1] for x in listener.got]
+    assert len(t) == len(rec.records)
+    assert abs((t[-1] - t[0]) / 1e9 - span / 4) < MAX_JITTER_MS / 1e3
+
+
+def test_as_fast_as_possible_loses_nothing(tmp_path, listener):
+    path = tmp_path / "big.mcap"
+    write_recording(path, preset="paper-n30", overrides=("task.t_e=1000", "task.t_s=500"))
+    rec = open_recording(path)
+    assert len(rec.records) > 3000
+    t0 = time.monotonic()
+    out = spikeloop("replay", str(path), "--as-fast-as-possible", "--connect", listener.endpoint)
+    assert out.returncode == 0, out.stderr
+    deadline = time.monotonic() + 10
+    while len(listener.got) < len(rec.records) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert time.monotonic() - t0 < 30
+    assert [(k, d) for k, d, _, _ in listener.got] == [(r.topic, r.data) for r in rec.records]
+
+
+def test_encodings_prefix_rewrite_and_topic_filter(tmp_path, listener):
+    path = tmp_path / "small.mcap"
+    made = write_recording(path, prefix="lab/run1")
+    rec = open_recording(path)
+    out = spikeloop("replay", str(path), "--as-fast-as-possible", "--prefix", "lab/run2",
+                    "--topics", "plant/potentials", "lab/run1/notes", "--connect", listener.endpoint)
+    assert out.returncode == 0, out.stderr
+    time.sleep(0.3)
+    want = [r for r in rec.records if r.topic in ("lab/run1/plant/potentials", "lab/run1/notes")]
+    assert [(k, d) for k, d, _, _ in listener.got] == [(r.topic.replace("lab/run1", "lab/run2"), r.data) for r in want]
+    encodings = {k: e for k, _, e, _ in listener.got}
+    assert encodings["lab/run2/plant/potentials"] == "application/cdr;spikeloop_msgs/msg/Potentials"
+    assert encodings["lab/run2/notes"] == "text/plain;charset=utf-8"
+    assert made["counts"]["lab/run1/plant/potentials"] == sum(1 for k, *_ in listener.got if k.endswith("potentials"))
+
+
+def test_start_end_window(tmp_path, listener):
+    path = tmp_path / "win.mcap"
+    write_recording(path, step_ns=4_000_000)
+    rec = open_recording(path)
+    base = rec.records[0].log_time
+    want = [r for r in rec.records if 20 <= (r.log_time - base) / 1e6 < 60]
+    out = spikeloop("replay", str(path), "--as-fast-as-possible", "--start", "20", "--end", "60",
+                    "--connect", listener.endpoint)
+    assert out.returncode == 0, out.stderr
+    time.sleep(0.3)
+    assert 0 < len(want) < len(rec.records)
+    assert [d for _, d, _, _ in listener.got] == [r.data for r in want]
+
+
+def _replace_plant(path: Path, *extra: str, controller_args: tuple[str, ...] = ()) -> tuple[subprocess.CompletedProcess, int]:
+    port = free_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    ctl = subprocess.Popen([sys.executable, "-m", "nodes.controller", "--connect", f"tcp/127.0.0.1:{port}",
+                            "--wait-timeout", "60", *controller_args],
+                           cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        out = spikeloop("replay", str(path), "--replace", "plant", "--listen", f"tcp/127.0.0.1:{port}",
+                        "--wait-timeout", "60", "--json", *extra, timeout=180)
+        rc = ctl.wait(timeout=60)
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+            ctl.wait()
+    return out, rc
+
+
+def test_replace_plant_reproduces_a_deterministic_controller(tmp_path):
+    path = tmp_path / "random.mcap"
+    made = write_recording(path, controller="random", overrides=("controller.name=random",))
+    out, ctl_rc = _replace_plant(path)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)
+    n = made["cfg"].n_steps
+    assert r["steps_compared"] == n and r["identical"] == n and r["differing"] == 0
+    assert r["max_abs_diff"] == 0.0 and r["first_differing_step"] is None and r["failure"] is None
+    assert ctl_rc == 0
+
+
+def test_replace_plant_reports_a_different_controller(tmp_path):
+    path = tmp_path / "random.mcap"
+    made = write_recording(path, controller="random", overrides=("controller.name=random",))
+    out, _ = _replace_plant(path, "--controller", "constant", "--strict")
+    assert out.returncode == 1, out.stderr
+    r = json.loads(out.stdout)
+    assert r["controller"] == "constant" and r["failure"] is None
+    assert r["steps_compared"] == made["cfg"].n_steps
+    assert r["differing"] > 0 and r["first_differing_step"] == 0 and r["max_abs_diff"] > 0
+
+
+def test_replace_plant_with_the_default_controller(tmp_path):
+    path = tmp_path / "default.mcap"
+    made = write_recording(path, controller="default")
+    out, ctl_rc = _replace_plant(path)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)
+    assert r["controller"] == "default"
+    assert r["identical"] == made["cfg"].n_steps, r
+    assert ctl_rc == 0
