@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         info = common.fetch_runinfo(session, k, args.wait_timeout, stop)
         if info is None:
             if stop.is_set():
+                log("stopped by signal before the plant answered")
                 return 0
             log(f"error: no plant answered on {k.runinfo} within {args.wait_timeout:g} s")
             return 1

@@ -63,7 +63,9 @@ class PlantNode:
         self.init_steps = cfg.init.steps
         self.realtime = cfg.clock.mode == "realtime"
         self.expect = ([] if args.open_loop else ["controller"]) + ([] if args.no_recorder else ["recorder"])
-        self.counters: dict[str, int] = {}
+        # Realtime clock counters exist from the start, so a recording shows "0 late" rather than nothing.
+        self.counters: dict[str, int] = dict.fromkeys(("late", "missing", "held", "zeroed", "overrun"), 0) if (
+            cfg.clock.mode == "realtime") else {}
         self.dirty = False
         self.alive: set[str] = set()
         self.accepted: set[int] = set()  # steps taken with currents of their own

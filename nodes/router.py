@@ -1,0 +1,43 @@
+"""`spikeloop router`: a Zenoh router, for nodes on several hosts.
+
+Nodes stay peers; pointing each at the router (--connect) lets them find each
+other across hosts where multicast scouting is off.  The router listens on
+loopback unless told otherwise, and runs until SIGINT / SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from . import common
+
+NODE = "router"
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="spikeloop router", description=__doc__.split("\n\n")[0])
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help=f"(repeatable; default {DEFAULT_LISTEN})")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="another router to join")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file (secure profile)")
+    args = p.parse_args(argv)
+    log, stop = common.Log(NODE), common.stop_on_signals()
+    listen = args.listen or ([] if args.zenoh_config else [DEFAULT_LISTEN])
+    try:
+        session = common.zenoh.open(common.zenoh_config(listen, args.connect, mode="router", file=args.zenoh_config))
+    except Exception as exc:  # zenoh raises its own ZError, e.g. for a port in use
+        log(f"error: cannot start the router on {', '.join(listen) or 'the configured endpoints'}: {exc}")
+        return 1
+    try:
+        log(f"routing on {', '.join(listen) or 'the configured endpoints'} (zenoh id {session.info.zid()}); Ctrl-C to stop")
+        while not stop.wait(0.5):
+            pass
+        log("stopped by signal")
+        return 0
+    finally:
+        session.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

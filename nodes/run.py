@@ -1,0 +1,216 @@
+"""`spikeloop run PRESET_OR_TOML`: one closed-loop experiment as three OS processes.
+
+The launcher picks a free loopback port and a fresh key prefix, starts the
+recorder listening on that port, then the controller and the plant connecting
+to it, prints their log lines tagged with the node's name, and at the end the
+Table I layout of the run from the plant's summary.  Ctrl-C / SIGTERM stops
+every node cleanly and leaves a finished MCAP file.
+
+The same system started by hand, in three terminals:
+
+    spikeloop recorder --listen tcp/127.0.0.1:7447 --prefix demo --out recordings/demo.mcap
+    spikeloop controller --connect tcp/127.0.0.1:7447 --prefix demo
+    spikeloop plant --connect tcp/127.0.0.1:7447 --prefix demo --config paper-n15 --seed 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from spikeloop import config as cfgmod
+
+from . import common
+from .plant import SUMMARY_TAG
+
+ORDER = ("recorder", "controller", "plant")
+# How long the others may take to wind down once the plant has finished.
+WIND_DOWN_S = 15.0
+
+
+def parse(argv) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="spikeloop run", description=__doc__.split("\n\n")[0])
+    p.add_argument("spec", metavar="PRESET_OR_TOML", help=f"preset ({', '.join(cfgmod.preset_names())}) or TOML file")
+    p.add_argument("--out", type=Path, default=None, help="recording (default recordings/<preset>-s<seed>-<time>.mcap)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="overrides clock.mode")
+    p.add_argument("--controller", default=None, metavar="NAME", help="policy (default: the config's)")
+    p.add_argument("--t-end", type=float, default=None, metavar="MS", help="run length (task.t_e) in ms")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument("--prefix", default=None, help="key prefix (default: a fresh one per run)")
+    p.add_argument("--port", type=int, default=None, help="loopback port of the recorder (default: a free one)")
+    p.add_argument("--wait-timeout", type=float, default=60.0, metavar="S")
+    p.add_argument("--progress", type=int, default=None, metavar="N", help="plant progress every N control steps")
+    return p.parse_args(argv)
+
+
+def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> bool:
+    """Until the recorder accepts connections, so the others connect at once rather than on retry."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+class Node:
+    def __init__(self, name: str, argv: list[str], summary: dict):
+        self.name = name
+        self.signalled = False
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", f"nodes.{name}", *argv],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        )
+        self.readers = [
+            threading.Thread(target=self._pump, args=(self.proc.stdout, sys.stdout, summary), daemon=True),
+            threading.Thread(target=self._pump, args=(self.proc.stderr, sys.stderr, summary), daemon=True),
+        ]
+        for t in self.readers:
+            t.start()
+
+    def _pump(self, pipe, sink, summary: dict) -> None:
+        tag = f"[{self.name}] "
+        for line in pipe:
+            line = line.rstrip("\n")
+            if line.startswith(SUMMARY_TAG + " "):
+                summary.update(json.loads(line[len(SUMMARY_TAG) + 1:]))
+                continue
+            print(f"{self.name:<10} | {line.removeprefix(tag)}", file=sink, flush=True)
+
+    def signal(self, sig: int = signal.SIGINT) -> None:
+        if self.proc.poll() is None:
+            self.signalled = True
+            self.proc.send_signal(sig)
+
+    @property
+    def failed(self) -> bool:
+        rc = self.proc.returncode
+        # SIGINT that lands before the node has set up its handler (while it
+        # still imports) ends it by the signal itself: a stop, not a failure.
+        return rc not in (None, 0) and not (self.signalled and rc in (-signal.SIGINT, 128 + signal.SIGINT))
+
+
+def wait_for(nodes: list[Node], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while any(nd.proc.poll() is None for nd in nodes) and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
+def table(summary: dict, spec_name: str) -> str:
+    f, s = summary["fires"], summary.get("solve_ms", {})
+    t_s, t_e = summary["t_s"], summary["t_e"]
+    if abs(t_e - 2 * t_s) < 1e-9:
+        h1, h2 = f"I1: 0 <= t < {t_s:g}", f"I2: {t_s:g} <= t <= {t_e:g}"
+    else:  # longer runs pool the repeated phases of the schedule
+        h1, h2 = "I1: V1 targeted", "I2: V2 targeted"
+    lines = [
+        f"Table I ({spec_name}, seed {summary['seed']}, clock {summary['clock']})",
+        f"  {'':<10}{h1:>22}{h2:>22}",
+        f"  {'V1 fires':<10}{f['v1_i1']:>22}{f['v1_i2']:>22}",
+        f"  {'V2 fires':<10}{f['v2_i1']:>22}{f['v2_i2']:>22}",
+        f"  objective {summary['objective']}   success {'yes' if summary['success'] else 'no'}",
+    ]
+    if s.get("n"):
+        lines.append(
+            f"  solve time over {s['n']} steps [ms]: mean {s['mean']:.2f}  median {s['median']:.2f}  "
+            f"p95 {s['p95']:.2f}  max {s['max']:.2f}"
+        )
+    lines.append(f"  plant counters: {json.dumps(summary.get('counters', {}))}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    try:
+        sets = common.overrides(args) + ([f"clock.mode={args.clock}"] if args.clock else [])
+        cfg = cfgmod.load(args.spec, sets)
+    except cfgmod.ConfigError as exc:
+        print(f"spikeloop run: {exc}", file=sys.stderr)
+        return 2
+    name = Path(args.spec).stem
+    out = args.out or Path("recordings") / f"{name}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    port = args.port or common.free_port()
+    prefix = args.prefix or f"spikeloop/run-{secrets.token_hex(4)}"
+    bus = ["--prefix", prefix, "--wait-timeout", str(args.wait_timeout)]
+    here = ["--connect", f"tcp/127.0.0.1:{port}"]
+    cfg_args = ["--config", args.spec, "--seed", str(args.seed)] + [a for s in sets for a in ("--set", s)]
+    argvs = {
+        "recorder": ["--listen", f"tcp/127.0.0.1:{port}", "--out", str(out), *bus],
+        "controller": [*here, *bus] + (["--controller", args.controller] if args.controller else []),
+        "plant": [*here, *bus, *cfg_args] + (["--progress", str(args.progress)] if args.progress is not None else []),
+    }
+    stop = common.stop_on_signals()
+    print(f"run {name} seed {args.seed}, clock {cfg.clock.mode}, prefix {prefix}, port {port}, recording {out}")
+    summary: dict = {}
+    nodes: dict[str, Node] = {}
+    failed: list[str] = []
+    plant_done_at = None
+    nodes["recorder"] = Node("recorder", argvs["recorder"], summary)
+    if not wait_listening(port, nodes["recorder"].proc, 15.0):
+        print(f"spikeloop run: the recorder is not listening on port {port}", file=sys.stderr)
+        failed.append("recorder")
+    for n in ORDER[1:]:
+        if not failed:
+            nodes[n] = Node(n, argvs[n], summary)
+    while any(nd.proc.poll() is None for nd in nodes.values()):
+        if stop.is_set() or failed:
+            break
+        for n, nd in nodes.items():
+            if nd.proc.poll() is not None and nd.failed and n not in failed:
+                failed.append(n)
+        if nodes["plant"].proc.poll() == 0 and plant_done_at is None:
+            plant_done_at = time.monotonic()
+        if plant_done_at is not None and time.monotonic() - plant_done_at > WIND_DOWN_S:
+            break
+        time.sleep(0.1)
+    # Plant first: its "stopped" event tells the recorder to finish on its own;
+    # the recorder is only signalled if it has not done so shortly after.
+    for n in ("plant", "controller"):
+        if n in nodes:
+            nodes[n].signal()
+    wait_for([nd for n, nd in nodes.items() if n != "recorder"], 10.0)
+    wait_for([nodes["recorder"]], 3.0)
+    nodes["recorder"].signal()
+    wait_for(list(nodes.values()), 7.0)
+    for nd in nodes.values():
+        if nd.proc.poll() is None:
+            print(f"spikeloop run: {nd.name} did not stop, killing it", file=sys.stderr)
+            nd.proc.kill()
+        nd.proc.wait()
+        for t in nd.readers:
+            t.join(timeout=2.0)
+    for n, nd in nodes.items():
+        if nd.failed and n not in failed:
+            failed.append(n)
+    if summary:
+        print(table(summary, name))
+    print(f"recording: {out}")
+    if failed:
+        codes = ", ".join(f"{n} (exit {nodes[n].proc.returncode})" for n in failed)
+        print(f"spikeloop run: failed: {codes}; first to fail: {failed[0]}", file=sys.stderr)
+        return 1
+    if stop.is_set():
+        print("spikeloop run: interrupted; every node stopped", file=sys.stderr)
+        return 130
+    if not summary:
+        print("spikeloop run: the plant ended without a summary", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,230 @@
+"""The plant's input validation, and single nodes driven by this test process over Zenoh."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo, decode, encode, zenoh_encoding
+from nodes import common
+from spikeloop import config, safety
+from spikeloop.network import generate
+
+CTRL = np.array([0, 1, 2, 3, 4])
+SPEC = safety.InputSpec(n=15, ctrl=CTRL, u_min=0.0, u_max=40.0)
+
+
+def cur(step=7, neurons=(0, 1, 2, 3, 4), amp=(1.0, 2.0, 3.0, 4.0, 5.0)):
+    return Currents(step, np.asarray(neurons), np.asarray(amp, dtype=np.float64))
+
+
+# -- spikeloop.safety ----------------------------------------------------------
+
+
+def test_valid_input_maps_onto_ctrl_order():
+    out = safety.validate(cur(neurons=(4, 0, 2), amp=(4.0, 0.5, 40.0)), SPEC, awaited=7)
+    np.testing.assert_array_equal(out, [0.5, 0.0, 40.0, 0.0, 4.0])
+
+
+def test_bounds_are_inclusive_and_empty_input_means_zero():
+    np.testing.assert_array_equal(safety.validate(cur(amp=(0, 40, 0, 40, 0)), SPEC, 7), [0, 40, 0, 40, 0])
+    np.testing.assert_array_equal(safety.validate(cur(neurons=(), amp=()), SPEC, 7), np.zeros(5))
+
+
+@pytest.mark.parametrize(
+    "msg, accepted, reason",
+    [
+        (cur(step=7), {7}, "duplicate_step"),
+        (cur(step=3), {3}, "duplicate_step"),
+        (cur(step=6), {5}, "past_step"),
+        (cur(step=8), set(), "future_step"),
+        (cur(step=10**9), set(), "future_step"),
+        (Currents(7, np.array([0, 1]), np.array([1.0])), set(), "length_mismatch"),
+        (cur(neurons=(0, 1, 2, 3, 15)), set(), "neuron_out_of_range"),
+        (cur(neurons=(0, 1, 2, 3, -1)), set(), "neuron_out_of_range"),
+        (cur(neurons=(0, 1, 2, 3, 5)), set(), "neuron_not_ctrl"),
+        (cur(neurons=(0, 1, 2, 3, 14)), set(), "neuron_not_ctrl"),
+        (cur(neurons=(0, 1, 2, 3, 3)), set(), "neuron_repeated"),
+        (cur(amp=(1, 2, np.nan, 4, 5)), set(), "non_finite"),
+        (cur(amp=(1, 2, np.inf, 4, 5)), set(), "non_finite"),
+        (cur(amp=(1, 2, 3, 4, 40.000001)), set(), "out_of_bounds"),
+        (cur(amp=(1, 2, 3, -1e-9, 5)), set(), "out_of_bounds"),
+    ],
+)
+def test_every_rejection_reason(msg, accepted, reason):
+    assert safety.validate(msg, SPEC, awaited=7, accepted=accepted) == reason
+    assert reason in safety.REASONS
+
+
+def test_reasons_are_counter_names():
+    assert all(r.isidentifier() for r in safety.REASONS)
+    assert len(set(safety.REASONS)) == len(safety.REASONS)
+
+
+def test_spec_from_config_and_network():
+    cfg = config.load("paper-n15")
+    spec = safety.InputSpec.of(cfg, generate(cfg, 0))
+    assert spec.n == 15 and spec.ctrl.tolist() == [0, 1, 2, 3, 4] and (spec.u_min, spec.u_max) == (0.0, 40.0)
+
+
+# -- nodes against this process ----------------------------------------------
+
+
+def session_on(port: int) -> zenoh.Session:
+    return zenoh.open(common.zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]))
+
+
+def runinfo(cfg, seed: int) -> RunInfo:
+    net = generate(cfg, seed)
+    return RunInfo(cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), seed, common.VERSION)
+
+
+def serve_runinfo(session: zenoh.Session, k: Keys, info: RunInfo):
+    data = encode(info)
+    return session.declare_queryable(k.runinfo, lambda q: q.reply(k.runinfo, data, encoding=zenoh_encoding(RunInfo)))
+
+
+def test_plant_rejects_bad_input_and_gives_up_when_no_valid_input_comes(spawn, port, prefix):
+    """This process plays the controller: bad messages first, then valid ones, then silence."""
+    k = Keys(prefix)
+    cfg = config.load("paper-n15")
+    init = cfg.init.steps
+    ses = session_on(port)
+    try:
+        inbox = common.Inbox()
+        subs = [inbox.subscribe(ses, k.potentials, "pot"), inbox.subscribe(ses, k.applied, "applied"),
+                inbox.subscribe(ses, k.diagnostics, "diag")]
+        out = common.Out(ses, k.currents, Currents)
+        plant = spawn.node(
+            "plant", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder",
+            "--set", "clock.step_timeout_s=2", "--wait-timeout", "60",
+        )
+        token = ses.liveliness().declare_token(k.alive("controller"))
+        good = np.full(5, 5.0)
+        applied, diag = {}, None
+        deadline = time.monotonic() + 90
+        while plant.popen.poll() is None and time.monotonic() < deadline:
+            m = inbox.get(0.2)
+            if m is None:
+                continue
+            if m.tag == "applied":
+                a = decode(m.payload, Currents)
+                applied[int(a.step)] = a
+                continue
+            if m.tag == "diag":
+                diag = decode(m.payload, Diagnostics)
+                continue
+            s = int(decode(m.payload, Potentials).step)
+            if s == init:
+                bad = [
+                    Currents(s, CTRL, np.array([1.0, np.nan, 1, 1, 1])),
+                    Currents(s, np.array([0, 1, 2, 3, 5]), good),
+                    Currents(s, np.array([0, 1, 2, 3, 999]), good),
+                    Currents(s, CTRL, np.array([1.0, 1, 1, 1, 41])),
+                    Currents(s + 5, CTRL, good),
+                    Currents(3, CTRL, good),  # an initialisation step, long taken
+                ]
+                for b in bad:
+                    out.put(b)
+                ses.put(k.currents, b"\x00\x01", encoding=zenoh_encoding(Currents))
+                ses.put(k.currents, encode(Currents(s, CTRL, good)), encoding=zenoh_encoding(Potentials))
+            if init <= s < init + 3:
+                out.put(Currents(s, CTRL, good, 1.5))
+                out.put(Currents(s, CTRL, np.zeros(5)))  # a second answer for a step already taken
+        assert plant.wait(10) == 1
+    finally:
+        ses.close()
+    err = plant.err
+    assert f"no valid currents for step {init + 3}" in err
+    assert f"rejected input on {k.currents} at step {init}: non_finite" in err
+    for s in range(init, init + 3):
+        np.testing.assert_array_equal(applied[s].amplitude, good)
+        assert applied[s].neurons.tolist() == CTRL.tolist() and applied[s].solve_ms == 1.5
+    assert all(applied[s].neurons.size == 15 for s in range(init))
+    counts = dict(zip(diag.names, diag.counts.tolist()))
+    for reason in ("non_finite", "neuron_not_ctrl", "neuron_out_of_range", "out_of_bounds", "future_step",
+                   "past_step", "decode_truncated", "decode_encoding"):
+        assert counts.get(f"rejected.{reason}") == 1, (reason, counts)
+    assert counts["rejected.duplicate_step"] == 3 and counts["accepted"] == 3
+
+
+def test_recorder_keeps_every_sample_unchanged(spawn, port, prefix, tmp_path):
+    """This process plays the plant; the recording must hold exactly what was sent."""
+    k = Keys(prefix)
+    cfg = config.load("paper-n15")
+    info = runinfo(cfg, 4)
+    path = tmp_path / "rec.mcap"
+    ses = session_on(port)
+    try:
+        qa = serve_runinfo(ses, k, info)
+        plant_token = ses.liveliness().declare_token(k.alive("plant"))
+        rec = spawn.node("recorder", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--out", str(path))
+        assert not common.wait_for_tokens(ses, k, ["recorder"], 60)
+        pot = common.Out(ses, k.potentials, Potentials)
+        stamp = ses.new_timestamp()
+        for s in (0, 1, 3):  # step 2 never sent: the recorder must count it lost
+            pot.pub.put(encode(Potentials(s, s - 10.0, np.arange(15.0) + s)), timestamp=stamp)
+        ses.put(k.potentials, b"\x00\x01\x00\x00garbage", encoding=zenoh_encoding(Potentials))
+        ses.put(f"{prefix}/elsewhere", b"hello", encoding="text/plain;odd")
+        ses.put(f"{prefix}/raw", b"\xff\xfe")
+        stamp_ns = int(stamp.get_time().timestamp() * 1e9)
+        common.Out(ses, k.events, Event).put(Event(31, 20.0, "plant", "end", "{}"))
+        assert rec.wait(30) == 0
+    finally:
+        ses.close()
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        assert summary is not None  # finished, with its footer
+        assert r.get_header().library == f"spikeloop {common.VERSION}" and r.get_header().profile == ""
+        meta = {m.name: m.metadata for m in r.iter_metadata()}
+        assert meta["spikeloop.run"]["fingerprint"] == info.fingerprint
+        assert meta["spikeloop.run"]["seed"] == "4" and meta["spikeloop.run"]["prefix"] == prefix
+        assert config.from_json(meta["spikeloop.run"]["config_json"]) == cfg
+        att = {a.name: a for a in r.iter_attachments()}
+        assert att["network.json"].media_type == "application/json"
+        assert json.loads(att["network.json"].data) == json.loads(info.network_json)
+        rows = [(ch.topic, ch.message_encoding, ch.schema_id, sc.name if sc else None, m)
+                for sc, ch, m in r.iter_messages(log_time_order=False)]
+    by_topic: dict[str, list] = {}
+    for row in rows:
+        by_topic.setdefault(row[0], []).append(row)
+    pots = [row for row in by_topic[k.potentials] if row[1] == "cdr"]
+    assert [decode(row[4].data, Potentials).step for row in pots[:3]] == [0, 1, 3]
+    assert pots[3][4].data == b"\x00\x01\x00\x00garbage" and pots[3][3] == Potentials.SCHEMA_NAME
+    assert [row[4].sequence for row in pots] == [1, 2, 3, 4]
+    assert all(row[4].publish_time == stamp_ns for row in pots[:3])
+    (odd,) = by_topic[f"{prefix}/elsewhere"]
+    assert (odd[1], odd[2], odd[4].data) == ("text/plain;odd", 0, b"hello")
+    (raw,) = by_topic[f"{prefix}/raw"]
+    assert raw[2] == 0 and raw[4].data == b"\xff\xfe"
+    events = [decode(row[4].data, Event) for row in by_topic[k.events]]
+    assert [e.kind for e in events] == ["end", "continuity"]
+    assert json.loads(events[-1].detail)[k.potentials]["lost"] == 1
+
+
+def test_controller_refuses_a_network_other_than_the_plants(spawn, port, prefix):
+    k = Keys(prefix)
+    ses = session_on(port)
+    try:
+        qa = serve_runinfo(ses, k, runinfo(config.load("paper-n15"), 0))
+        ctl = spawn.node("controller", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--seed", "1")
+        assert ctl.wait(60) == 1
+    finally:
+        ses.close()
+    assert "network mismatch" in ctl.err and "refusing" in ctl.err
+
+
+def test_router_serves_until_sigint(spawn, port):
+    router = spawn.node("router", "--listen", f"tcp/127.0.0.1:{port}")
+    router.wait_for_text("routing on", 30)
+    with socket.create_connection(("127.0.0.1", port), timeout=5):
+        pass
+    router.interrupt()
+    assert router.wait(10) == 0
