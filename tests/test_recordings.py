@@ -12,6 +12,7 @@ import dataclasses
 import io
 import json
 import random
+import re
 import struct
 import subprocess
 import sys
@@ -133,6 +134,69 @@ def write_recording(
     for topic, *_ in written:
         counts[topic] = counts.get(topic, 0) + 1
     return {"cfg": cfg, "net": net, "episode": ep, "counts": counts, "written": written, "end": end}
+
+
+def spikeloop_run(out: Path, seed: int = 3, controller: str = "default", timeout: float = 120) -> dict:
+    """A real run: plant, controller and recorder as processes over Zenoh (`spikeloop run`).
+
+    Returns the fires of the Table I the run printed and the recorder's message count.
+    """
+    proc = subprocess.run(
+        [sys.executable, "-m", "nodes.cli", "run", "paper-n15", "--seed", str(seed), "--controller", controller,
+         "--out", str(out)],
+        capture_output=True, text=True, timeout=timeout, cwd=Path(__file__).resolve().parent.parent,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    text = proc.stdout + proc.stderr
+    v1 = re.search(r"V1 fires\s+(\d+)\s+(\d+)", text)
+    v2 = re.search(r"V2 fires\s+(\d+)\s+(\d+)", text)
+    count = re.search(r"recorder\s+\| finished \([^)]*\): (\d+) messages", text)
+    assert v1 and v2 and count, text
+    return {
+        "fires": {"v1_i1": int(v1[1]), "v1_i2": int(v1[2]), "v2_i1": int(v2[1]), "v2_i2": int(v2[2])},
+        "messages": int(count[1]),
+        "output": text,
+    }
+
+
+@pytest.fixture(scope="module")
+def real(tmp_path_factory):
+    path = tmp_path_factory.mktemp("real") / "run.mcap"
+    return path, spikeloop_run(path)
+
+
+def test_real_run_report_equals_what_the_run_printed_and_the_in_process_run(real, capsys):
+    path, ran = real
+    assert report_cmd.main([str(path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    cfg = config.load("paper-n15")
+    ep = episode.run(cfg, 3, "default")
+    assert out["fires"] == ran["fires"] == ep.fires.as_dict()
+    assert out["objective"] == ep.objective and out["success"] == ep.success
+    assert out["complete"] and out["end_event_agrees"] is True
+    assert out["solve_ms"]["count"] == cfg.n_steps
+
+
+def test_real_run_info_counts_and_ros2_decoding(real, capsys):
+    path, ran = real
+    assert info_cmd.main([str(path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["finished"] and out["messages"] == ran["messages"]
+    k = Keys(out["run"]["prefix"])
+    counts = {t: v["count"] for t, v in out["topics"].items()}
+    cfg = config.load("paper-n15")
+    assert counts[k.potentials] == cfg.init.steps + cfg.n_steps + 1
+    assert counts[k.applied] == cfg.init.steps + cfg.n_steps
+    assert counts[k.currents] == cfg.n_steps
+    r = open_recording(path)
+    with open(path, "rb") as f:
+        ros = list(make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    assert len(ros) == len(r.records)
+    for x, (schema, _, _, theirs) in zip(r.records, ros):
+        ours = x.decode()
+        assert schema.name == x.schema_name
+        for name in (f.name for f in dataclasses.fields(ours)):
+            assert np.array_equal(np.asarray(getattr(ours, name)), np.asarray(getattr(theirs, name)))
 
 
 @pytest.fixture(scope="module")

@@ -25,7 +25,7 @@ import zenoh
 
 from nodes.common import free_port, zenoh_config
 from nodes.recording import open_recording
-from tests.test_recordings import write_recording
+from tests.test_recordings import spikeloop_run, write_recording
 
 MEDIAN_JITTER_MS = 5.0
 MAX_JITTER_MS = 50.0
@@ -188,12 +188,12 @@ def test_replace_plant_reports_a_different_controller(tmp_path):
     assert r["differing"] > 0 and r["first_differing_step"] == 0 and r["max_abs_diff"] > 0
 
 
-def test_replace_plant_with_the_default_controller(tmp_path):
-    path = tmp_path / "default.mcap"
-    made = write_recording(path, controller="default")
-    out, ctl_rc = _replace_plant(path)
+def test_replace_plant_reproduces_a_real_run_with_the_default_controller(tmp_path):
+    path = tmp_path / "real.mcap"
+    spikeloop_run(path, seed=3, controller="default")
+    out = spikeloop("replay", str(path), "--replace", "plant", "--spawn-controller", "--json", timeout=180)
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout)
-    assert r["controller"] == "default"
-    assert r["identical"] == made["cfg"].n_steps, r
-    assert ctl_rc == 0
+    n = open_recording(path).run().config.n_steps
+    assert r["controller"] == "default" and r["controller_exit"] == 0
+    assert r["steps_compared"] == n and r["identical"] == n and r["max_abs_diff"] == 0.0, r
