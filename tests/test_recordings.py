@@ -380,3 +380,31 @@ def test_cli_dispatch_runs_info(rec):
     out = subprocess.run([sys.executable, "-m", "nodes.cli", "info", str(path)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert "paper-n15" in out.stdout
+
+
+def test_foxglove_layout_paths_name_recorded_topics_and_fields():
+    layout = json.loads((Path(__file__).resolve().parent.parent / "recordings" / "foxglove-layout.json").read_text())
+    k = Keys("spikeloop")
+    schema_of = {k.potentials: Potentials, k.currents: Currents, k.applied: Currents, k.diagnostics: Diagnostics,
+                 k.events: Event, k.runinfo: RunInfo}
+    paths = []
+    for panel_id, panel in layout["configById"].items():
+        paths += [p["value"] for p in panel.get("paths", [])]
+        if "topicPath" in panel:
+            paths.append(panel["topicPath"])
+    assert len(paths) > 10
+    panels = set(layout["configById"])
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert set(leaves(layout["layout"])) == panels
+    for p in paths:
+        m = re.fullmatch(r'"([^"]+)"(?:\.(\w+)(?:\[(\d+)\])?)?', p)
+        assert m, p
+        topic, fname, index = m.groups()
+        assert topic in schema_of, p
+        if fname:
+            assert fname in {f.name for f in dataclasses.fields(schema_of[topic])}, p
+        if index is not None:
+            assert int(index) < 15
