@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
             net = Network.from_dict(json.loads(info.network_json))
             ctl = controllers.make(cfg, net, int(info.seed), args.controller)
         except (cfgmod.ConfigError, KeyError) as exc:
-            log(f"error: {exc}")
+            log(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}")  # KeyError's str() adds quotes
             return 1
         if problem:
             log(f"error: {problem}")

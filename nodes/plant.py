@@ -250,7 +250,7 @@ class PlantNode:
             take_at = None
             if period is not None:
                 take_at = t0 + (s + 1) * period
-                if time.monotonic() > t0 + s * period + period:
+                if time.monotonic() > take_at:
                     self.count("overrun")  # the plant itself fell behind its clock
             v = self.sim.state.v.copy()
             self.out_pot.put(Potentials(s, self.time_ms, v))

@@ -155,8 +155,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     log, stop = common.Log(NODE), common.stop_on_signals()
     k = Keys(args.prefix)
+    try:
+        rec = Recording(args.out)
+    except OSError as exc:
+        log(f"error: cannot write {args.out}: {exc.strerror}")
+        return 1
     session = common.open_session(args)
-    rec = Recording(args.out)
     try:
         inbox = common.Inbox()
         subs = [inbox.subscribe(session, k.all, "data"), inbox.watch(session, k.alive("plant"), "plant")]

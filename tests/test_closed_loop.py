@@ -1,0 +1,175 @@
+"""The distributed closed loop: plant, controller and recorder as separate processes over Zenoh."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from messages import Currents, Diagnostics, Event, Keys, Potentials, decode
+from spikeloop import config, episode
+from spikeloop.objective import fire_counts
+
+from .conftest import REPO, launch
+
+CFG = config.load("paper-n15")
+INIT, N = CFG.init.steps, CFG.n_steps
+
+
+def read(path):
+    """(summary, metadata, {topic: [(schema name, message)]}) of a recording."""
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        meta = {m.name: m.metadata for m in r.iter_metadata()}
+        topics: dict[str, list] = {}
+        for sc, ch, m in r.iter_messages(log_time_order=False):
+            topics.setdefault(ch.topic, []).append((sc.name if sc else None, m))
+    return summary, meta, topics
+
+
+def by_suffix(topics, suffix):
+    """The messages of the one topic ending in `suffix` (the launcher picks the prefix)."""
+    (key,) = [t for t in topics if t.endswith("/" + suffix)]
+    return topics[key]
+
+
+def decoded(topics, suffix, cls):
+    return [decode(m.data, cls) for _, m in by_suffix(topics, suffix)]
+
+
+@pytest.fixture(scope="module")
+def paper_run(tmp_path_factory):
+    """One lock-step paper-n15 run with the real default controller, shared by the tests below."""
+    d = tmp_path_factory.mktemp("paper")
+    rc, out, err = launch(["paper-n15", "--seed", "0", "--out", str(d / "a.mcap")], 150, d)
+    return {"rc": rc, "out": out, "err": err, "path": d / "a.mcap", "dir": d}
+
+
+def test_lockstep_paper_run_exits_0_with_a_finished_recording(paper_run):
+    assert paper_run["rc"] == 0, paper_run["err"][-3000:]
+    out = paper_run["out"]
+    assert "Table I" in out and "V1 fires" in out and "objective" in out and "solve time over 20 steps" in out
+    summary, meta, topics = read(paper_run["path"])
+    assert summary is not None
+    assert {"config_json", "network_json", "fingerprint", "seed", "prefix", "version", "started_at"} <= set(
+        meta["spikeloop.run"]
+    )
+    assert [p.step for p in decoded(topics, "plant/potentials", Potentials)] == list(range(INIT + N + 1))
+    assert [c.step for c in decoded(topics, "controller/currents", Currents)] == list(range(INIT, INIT + N))
+    assert [c.step for c in decoded(topics, "plant/applied", Currents)] == list(range(INIT + N))
+    assert all(sc == "spikeloop_msgs/msg/Potentials" for sc, _ in by_suffix(topics, "plant/potentials"))
+
+
+def test_distributed_run_equals_the_in_process_episode(paper_run):
+    assert paper_run["rc"] == 0
+    _, meta, topics = read(paper_run["path"])
+    ep = episode.run(config.from_json(meta["spikeloop.run"]["config_json"]), 0)
+    v = np.array([p.v for p in decoded(topics, "plant/potentials", Potentials)])[INIT:]
+    np.testing.assert_array_equal(v, ep.v)  # bit for bit, not approximately
+    applied = np.array([c.amplitude for c in decoded(topics, "plant/applied", Currents)[INIT:]])
+    np.testing.assert_array_equal(applied, ep.i_ctrl)
+    assert fire_counts(v, CFG, ep.net.v1, ep.net.v2) == ep.fires
+    (end,) = [e for e in decoded(topics, "events", Event) if e.kind == "end"]
+    assert json.loads(end.detail)["fires"] == ep.fires.as_dict()
+    assert f"objective {ep.objective} " in paper_run["out"]
+
+
+def test_two_lockstep_runs_have_identical_payloads(paper_run):
+    assert paper_run["rc"] == 0
+    d = paper_run["dir"]
+    rc, _, err = launch(["paper-n15", "--seed", "0", "--out", str(d / "b.mcap")], 150, d)
+    assert rc == 0, err[-3000:]
+    _, _, a = read(paper_run["path"])
+    _, _, b = read(d / "b.mcap")
+    assert [m.data for _, m in by_suffix(a, "plant/potentials")] == [m.data for _, m in by_suffix(b, "plant/potentials")]
+    for suffix in ("controller/currents", "plant/applied"):
+        # solve_ms, the last field, is a wall-clock measurement: 8 bytes that may differ.
+        da, db = ([m.data[:-8] for _, m in by_suffix(t, suffix)] for t in (a, b))
+        assert da == db and len(da) > 0
+
+
+def test_realtime_run_reports_its_clock_counters(tmp_path):
+    path = tmp_path / "rt.mcap"
+    rc, out, err = launch(
+        ["paper-n15", "--clock", "realtime", "--t-end", "40", "--controller", "random", "--out", str(path)], 120, tmp_path
+    )
+    assert rc == 0, err[-3000:]
+    assert "clock realtime" in out and '"late"' in out and '"missing"' in out
+    summary, _, topics = read(path)
+    assert summary is not None
+    diag = decoded(topics, "plant/diagnostics", Diagnostics)[-1]
+    counts = dict(zip(diag.names, diag.counts.tolist()))
+    assert {"late", "missing", "held", "zeroed", "overrun", "accepted"} <= set(counts)
+    # Every control step either had its own input or is counted as missing.
+    assert counts["accepted"] + counts["missing"] == 40
+    (end,) = [e for e in decoded(topics, "events", Event) if e.kind == "end"]
+    assert json.loads(end.detail)["counters"] == counts
+
+
+def test_controller_started_late_loses_nothing(spawn, port, prefix, tmp_path):
+    path = tmp_path / "late.mcap"
+    ep = f"tcp/127.0.0.1:{port}"
+    rec = spawn.node("recorder", "--listen", ep, "--prefix", prefix, "--out", str(path))
+    plant = spawn.node("plant", "--connect", ep, "--prefix", prefix, "--set", "controller.name=constant")
+    plant.wait_for_text("waiting for controller", 60)
+    time.sleep(3.0)
+    ctl = spawn.node("controller", "--connect", ep, "--prefix", prefix)
+    assert plant.wait(90) == 0, plant.err[-3000:]
+    assert ctl.wait(20) == 0 and rec.wait(20) == 0
+    summary, _, topics = read(path)
+    assert summary is not None
+    assert set(topics) >= {Keys(prefix).potentials, Keys(prefix).currents}
+    assert [p.step for p in decoded(topics, "plant/potentials", Potentials)] == list(range(INIT + N + 1))
+    cur = decoded(topics, "controller/currents", Currents)
+    assert [c.step for c in cur] == list(range(INIT, INIT + N))
+    assert all(np.all(c.amplitude == CFG.controller.constant) for c in cur)
+
+
+def test_sigint_mid_run_leaves_a_finished_recording(tmp_path):
+    path = tmp_path / "int.mcap"
+    log = tmp_path / "run.err"
+    with open(tmp_path / "run.out", "w") as fo, open(log, "w") as fe:
+        p = subprocess.Popen(
+            [sys.executable, "-m", "nodes.run", "paper-n15", "--clock", "realtime", "--t-end", "600000",
+             "--controller", "constant", "--progress", "0", "--out", str(path)],
+            stdout=fo, stderr=fe, cwd=REPO, start_new_session=True,
+        )
+        try:
+            deadline = time.monotonic() + 90
+            while "stepping:" not in log.read_text():
+                assert p.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
+                time.sleep(0.1)
+            time.sleep(1.5)
+            p.send_signal(signal.SIGINT)
+            rc = p.wait(timeout=40)
+        finally:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+    err = log.read_text()
+    assert rc == 130, err[-3000:]
+    assert "failed" not in err
+    summary, _, topics = read(path)
+    assert summary is not None and summary.statistics.message_count > 0
+    events = decoded(topics, "events", Event)
+    assert any(e.node == "plant" and e.kind == "stopped" for e in events)
+    (cont,) = [e for e in events if e.kind == "continuity"]
+    report = next(iter(json.loads(cont.detail).values()))
+    assert report["lost"] == 0 and report["received"] > INIT
+
+
+def test_run_names_the_node_that_failed(tmp_path):
+    rc, _, err = launch(["paper-n15", "--controller", "no-such-policy", "--out", str(tmp_path / "f.mcap")], 90, tmp_path)
+    assert rc == 1
+    assert "unknown controller 'no-such-policy'" in err
+    assert "first to fail: controller" in err
+    with open(tmp_path / "f.mcap", "rb") as f:
+        assert make_reader(f).get_summary() is not None
