@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+import zenoh
+
 from . import common
 
 NODE = "router"
@@ -25,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     log, stop = common.Log(NODE), common.stop_on_signals()
     listen = args.listen or ([] if args.zenoh_config else [DEFAULT_LISTEN])
     try:
-        session = common.zenoh.open(common.zenoh_config(listen, args.connect, mode="router", file=args.zenoh_config))
+        session = zenoh.open(common.zenoh_config(listen, args.connect, mode="router", file=args.zenoh_config))
     except Exception as exc:  # zenoh raises its own ZError, e.g. for a port in use
         log(f"error: cannot start the router on {', '.join(listen) or 'the configured endpoints'}: {exc}")
         return 1
