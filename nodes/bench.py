@@ -1,0 +1,197 @@
+"""`spikeloop bench`: speed figures, each beside a baseline measured in the same run.
+
+Parts (``--only`` picks some):
+
+* controller: per-step solve time (median, p99) and the quality of the same
+  episodes for the ``default`` and ``paper`` controllers at N = 15 and 30,
+  against the paper's published 106 s / 353 s per step (a constant).
+* loop: Zenoh closed-loop overhead against a raw ping-pong of the same payload
+  (benchmarks/zenoh_loop.py), plus the real plant and ``none`` controller nodes.
+* plant: plant step time at N = 1,000 and 10,000 against Brian2 on the same
+  network and against the plant's generic step (benchmarks/plant_vs_brian2.py).
+* recorder: not measured yet (see the skip reason).
+* cuda: whether the controller could run with controller.device = cuda.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+PARTS = ("controller", "loop", "plant", "recorder", "cuda")
+# Aizawa et al., Sec. IV: mean computation time of one control input (1 ms of plant time).
+PAPER_SOLVE_S = {"paper-n15": 106.0, "paper-n30": 353.0}
+
+
+def machine() -> dict:
+    import scipy
+    import torch
+
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+        "numpy": np.__version__, "scipy": scipy.__version__, "torch": torch.__version__,
+        "platform": platform.platform(), "load_avg": list(os.getloadavg()),
+    }
+
+
+def _benchmarks():
+    if str(ROOT / "benchmarks") not in sys.path:
+        sys.path.insert(0, str(ROOT / "benchmarks"))
+
+
+def part_controller(quick: bool, log) -> dict:
+    from spikeloop import config, episode
+    from nodes import evaluate
+
+    seeds = range(1) if quick else range(3)
+    out = {"seeds": list(seeds), "baseline": "paper's published mean solve time per step (constant, not re-measured)"}
+    for preset in ("paper-n15", "paper-n30"):
+        cfg = config.load(preset)
+        for ctl in ("default", "paper"):
+            log(f"controller: {preset} {ctl} seeds {seeds.start}..{seeds.stop - 1}")
+            eps = [episode.run(cfg, s, ctl) for s in seeds]
+            summ = evaluate.summarize([evaluate.seed_row(e) for e in eps], [e.solve_ms for e in eps])
+            paper_ms = PAPER_SOLVE_S[preset] * 1e3
+            out[f"{preset}/{ctl}"] = {
+                "median_solve_ms": summ["median_solve_ms"], "p99_solve_ms": summ["p99_solve_ms"],
+                "steps": summ["steps"], "success_rate": summ["success_rate"],
+                "median_objective": summ["median_objective"],
+                "paper_solve_ms": paper_ms, "speedup_vs_paper": paper_ms / summ["median_solve_ms"],
+            }
+    return out
+
+
+def part_loop(quick: bool, log) -> dict:
+    _benchmarks()
+    import zenoh_loop
+
+    log("loop: raw ping-pong, thin loop and real nodes over loopback zenoh")
+    r = zenoh_loop.bench(30, 500 if quick else 3000, real=True, t_end_ms=300.0 if quick else 2000.0)
+    p = r["pingpong"]
+    r["goals"] = {
+        "thin_median_le_1.2x_raw": p["thin_over_raw_median"] <= 1.2,
+        "thin_p99_le_300us": p["thin"]["p99_us"] <= 300.0,
+    }
+    return r
+
+
+def part_plant(quick: bool, log) -> dict:
+    _benchmarks()
+    import plant_vs_brian2 as pvb
+
+    have = pvb.venv_python().exists()
+    if quick and not have:
+        log("plant: quick mode does not create the Brian2 venv; timing spikeloop only")
+    rows = pvb.bench([1000, 10000], 200 if quick else 1000, "cython", brian2=have or not quick, log=log)
+    return {"rows": rows, "goal": "plant >= 25x faster than Brian2 at N = 10,000"}
+
+
+def part_recorder(quick: bool, log) -> dict:
+    return {"skipped": "not measured: the recorder only records after a plant answers its runinfo query, "
+                       "and the stand-in publisher for that is not written yet"}
+
+
+def part_cuda(quick: bool, log) -> dict:
+    import torch
+
+    if not torch.cuda.is_available():
+        return {"skipped": f"cuda unavailable (torch {torch.__version__}, built without CUDA or no GPU present)"}
+    return {"available": True, "device": torch.cuda.get_device_name(0), "note": "run with --set controller.device=cuda"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="spikeloop bench", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object with every figure")
+    ap.add_argument("--quick", action="store_true", help="fewer seeds and steps: about a minute")
+    ap.add_argument("--only", nargs="+", choices=PARTS, default=None, metavar="NAME", help=f"parts: {', '.join(PARTS)}")
+    args = ap.parse_args(argv)
+    log = lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True)  # noqa: E731
+    funcs = {"controller": part_controller, "loop": part_loop, "plant": part_plant,
+             "recorder": part_recorder, "cuda": part_cuda}
+    result = {"machine": machine(), "quick": args.quick}
+    t0 = time.monotonic()
+    for name in args.only or PARTS:
+        try:
+            result[name] = funcs[name](args.quick, log)
+        except Exception as exc:  # one broken part must not hide the others' figures
+            result[name] = {"skipped": f"failed: {type(exc).__name__}: {exc}"}
+    result["wall_s"] = time.monotonic() - t0
+    if args.json:
+        print(json.dumps(result, indent=2, default=float))
+    else:
+        print(render(result))
+    return 0
+
+
+def render(r: dict) -> str:
+    m = r["machine"]
+    lines = [f"machine: {m['cpu']}, {m['cores']} cores, python {m['python']}, numpy {m['numpy']}, torch {m['torch']}"]
+    if "controller" in r:
+        c = r["controller"]
+        lines.append("controller solve time per step (baseline: the paper's published time, a constant):")
+        for k, v in c.items():
+            if isinstance(v, dict) and "median_solve_ms" in v:
+                lines.append(
+                    f"  {k:<20} median {v['median_solve_ms']:9.1f} ms  p99 {v['p99_solve_ms']:9.1f} ms  "
+                    f"vs paper {v['paper_solve_ms'] / 1e3:.0f} s: {v['speedup_vs_paper']:,.0f}x faster; "
+                    f"success {100 * v['success_rate']:.0f}%  median objective {v['median_objective']:g} "
+                    f"({v['steps']} steps)"
+                )
+            elif isinstance(v, dict) and "skipped" in v:
+                lines.append(f"  skipped: {v['skipped']}")
+    if "loop" in r:
+        lp = r["loop"]
+        if "skipped" in lp:
+            lines.append(f"loop: skipped: {lp['skipped']}")
+        else:
+            p = lp["pingpong"]
+            lines.append(f"closed loop over zenoh, N = {p['n']} ({p['trips']} round trips each):")
+            lines.append(f"  raw ping-pong (baseline) median {p['raw']['median_us']:7.1f} us  p99 {p['raw']['p99_us']:7.1f} us")
+            lines.append(
+                f"  thin loop (codec+observer) median {p['thin']['median_us']:7.1f} us  p99 {p['thin']['p99_us']:7.1f} us"
+                f"  = {p['thin_over_raw_median']:.2f}x / {p['thin_over_raw_p99']:.2f}x raw"
+            )
+            rl = lp.get("real", {})
+            if "mean_step_us" in rl:
+                lines.append(
+                    f"  real plant + none controller: mean {rl['mean_step_us']:.1f} us per step over {rl['steps']} steps"
+                    f" = {rl['over_raw_mean']:.2f}x raw mean"
+                )
+            else:
+                lines.append(f"  real nodes: {rl.get('skipped', 'not run')}")
+    if "plant" in r:
+        _benchmarks()
+        import plant_vs_brian2 as pvb
+
+        pl = r["plant"]
+        if "skipped" in pl:
+            lines.append(f"plant: skipped: {pl['skipped']}")
+        else:
+            lines.append("plant step time (baselines: Brian2 on the same network; the plant's generic step):")
+            lines += ["  " + pvb.format_row(x) for x in pl["rows"]]
+    for name in ("recorder", "cuda"):
+        if name in r:
+            v = r[name]
+            lines.append(f"{name}: " + (f"skipped: {v['skipped']}" if "skipped" in v else json.dumps(v)))
+    lines.append(f"(bench took {r['wall_s']:.0f} s)")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
