@@ -12,7 +12,7 @@ import json
 import sys
 from typing import Any
 
-from messages import Potentials
+from messages import Keys, Potentials
 
 from .recording import RecordingError, open_recording
 
@@ -70,7 +70,7 @@ def summarize(path: str) -> dict[str, Any]:
         "dt_ms": cfg.neuron.dt,
         "source": meta.source,
     }
-    steps = sorted({int(m.step) for _, m in r.decoded(meta.prefix + "/plant/potentials", Potentials)})
+    steps = sorted({int(m.step) for _, m in r.decoded(Keys(meta.prefix).potentials, Potentials)})
     k0 = cfg.init.steps
     control = [s - k0 for s in steps if s >= k0]
     out["steps"] = {

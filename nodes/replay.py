@@ -336,7 +336,10 @@ def replace_plant(rec: Recording, args: argparse.Namespace, log, stop: threading
             pubs.get(rewrite_prefix(r.topic, old, new)).put(data, encoding=zenoh_encoding_of(r))
             if r.topic != k_old.potentials or r.schema_name != Potentials.SCHEMA_NAME:
                 continue
-            step = int(decode(r.data, Potentials).step)
+            try:
+                step = int(decode(r.data, Potentials).step)
+            except DecodeError:
+                continue
             if not k0 <= step < k0 + n_steps:
                 continue
             failure = _await_currents(inbox, live, step, args.step_timeout, stop)
