@@ -1,6 +1,7 @@
 """`spikeloop run PRESET_OR_TOML`: one closed-loop experiment as three OS processes.
 
-The launcher picks a free loopback port and a fresh key prefix, starts the
+The launcher picks a free loopback port (the run is private to it, so the
+default prefix `spikeloop` matches the shipped Foxglove layout), starts the
 recorder listening on that port, then the controller and the plant connecting
 to it, prints their log lines tagged with the node's name, and at the end the
 Table I layout of the run from the plant's summary.  Ctrl-C / SIGTERM stops
@@ -18,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import secrets
 import signal
 import socket
 import subprocess
@@ -27,6 +27,7 @@ import threading
 import time
 from pathlib import Path
 
+from messages import DEFAULT_PREFIX
 from spikeloop import config as cfgmod
 
 from . import common
@@ -46,7 +47,7 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--controller", default=None, metavar="NAME", help="policy (default: the config's)")
     p.add_argument("--t-end", type=float, default=None, metavar="MS", help="run length (task.t_e) in ms")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
-    p.add_argument("--prefix", default=None, help="key prefix (default: a fresh one per run)")
+    p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})")
     p.add_argument("--port", type=int, default=None, help="loopback port of the recorder (default: a free one)")
     p.add_argument("--wait-timeout", type=float, default=60.0, metavar="S")
     p.add_argument("--progress", type=int, default=None, metavar="N", help="plant progress every N control steps")
@@ -144,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path("recordings") / f"{name}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
     out.parent.mkdir(parents=True, exist_ok=True)
     port = args.port or common.free_port()
-    prefix = args.prefix or f"spikeloop/run-{secrets.token_hex(4)}"
+    prefix = args.prefix
     bus = ["--prefix", prefix, "--wait-timeout", str(args.wait_timeout)]
     here = ["--connect", f"tcp/127.0.0.1:{port}"]
     cfg_args = ["--config", args.spec, "--seed", str(args.seed)] + [a for s in sets for a in ("--set", s)]

@@ -106,6 +106,8 @@ def spawn(tmp_path):
 
 def launch(args: list[str], timeout: float, logdir: Path) -> tuple[int, str, str]:
     """`python -m nodes.run args...`; on timeout its whole process group (the nodes too) is killed."""
+    if "--prefix" not in args:
+        args = [*args, "--prefix", f"test/run-{secrets.token_hex(4)}"]
     out, err = logdir / "run.out", logdir / "run.err"
     with open(out, "w") as fo, open(err, "w") as fe:
         p = subprocess.Popen(

@@ -133,13 +133,13 @@ def test_controller_started_late_loses_nothing(spawn, port, prefix, tmp_path):
     assert all(np.all(c.amplitude == CFG.controller.constant) for c in cur)
 
 
-def test_sigint_mid_run_leaves_a_finished_recording(tmp_path):
+def test_sigint_mid_run_leaves_a_finished_recording(tmp_path, prefix):
     path = tmp_path / "int.mcap"
     log = tmp_path / "run.err"
     with open(tmp_path / "run.out", "w") as fo, open(log, "w") as fe:
         p = subprocess.Popen(
             [sys.executable, "-m", "nodes.run", "paper-n15", "--clock", "realtime", "--t-end", "600000",
-             "--controller", "constant", "--progress", "0", "--out", str(path)],
+             "--controller", "constant", "--progress", "0", "--prefix", prefix, "--out", str(path)],
             stdout=fo, stderr=fe, cwd=REPO, start_new_session=True,
         )
         try:
