@@ -130,8 +130,9 @@ class ControllerConfig:
     surrogate_v_half: float = -20.0
     # "default" exact-model search: cross-entropy method over input plans with
     # entries in {u_min, u_max} (half of each batch) and continuous values
-    # (the other half), `candidates` plans per round, `search_rounds` rounds,
-    # every plan simulated by the exact plant model in one batched rollout.
+    # (the other half), `candidates` plans per round, `search_rounds` rounds
+    # per re-plan, every plan simulated by the exact plant model in one
+    # batched rollout.
     candidates: int = 512
     search_rounds: int = 8
     elite_fraction: float = 0.1
@@ -144,6 +145,19 @@ class ControllerConfig:
     # predicted): objective - violation_weight * (shortfall from Table I's
     # success criterion, counted in fires), so success comes first.
     violation_weight: float = 30.0
+    # Event-triggered re-planning ("default"): while the observed v and the
+    # reconstructed u stay within event_tolerance of what the current plan
+    # predicted, the controller follows that plan and runs only steady_rounds
+    # search rounds; a larger deviation (model mismatch, a missed step)
+    # triggers a full re-plan with search_rounds.  A negative tolerance
+    # re-plans at every step.  On the nominal plant the prediction differs
+    # from the plant only by the summation order of the synaptic currents.
+    # Validation (N = 15 seeds 100:140, N = 30 seeds 100:130), steady_rounds
+    # 0 against 8: success 82.5 / 66.7 % against 82.5 / 70 %, median
+    # objective 22.5 / 28.5 against 24.5 / 38.5, median solve 0.03 ms
+    # against 22 / 52 ms per step.
+    event_tolerance: float = 1e-6
+    steady_rounds: int = 0
     dtype: str = "float64"
     device: str = "cpu"
     seed_offset: int = 1_000_003

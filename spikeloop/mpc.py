@@ -18,7 +18,10 @@ the known network:
     search, warm-started from the previous plan) are simulated by the exact
     model in one batched rollout and scored by what the task actually asks for:
     the fire counts of the episode, observed so far plus predicted, pooled by
-    phase as ``objective.fire_counts`` pools them.  The best
+    phase as ``objective.fire_counts`` pools them.  Re-planning is event
+    triggered: the model is exact, so while the plant stays on the predicted
+    path of the current plan the shifted plan is executed as it is, and a
+    deviation (model mismatch) triggers a new search.  The best
     plan is then refined by Adam on the soft cost with surrogate gradients, and
     the refined plan replaces it only if the exact model scores it higher.
 
@@ -90,6 +93,12 @@ class Model:
         scatter[np.arange(net.ctrl.size), net.ctrl] = 1.0
         self.scatter = torch.as_tensor(scatter, dtype=dtype, device=device)
         self.ctrl, self.v1, self.v2 = net.ctrl, net.v1, net.v2
+        # [S(v), plan row] @ w_ext is the whole input current of one step
+        self.w_ext = np.vstack([self.w_np.T, scatter])
+        # fired mask @ count = (V1 fires, V2 fires)
+        self.count = np.zeros((net.n, 2))
+        self.count[net.v1, 0] = 1.0
+        self.count[net.v2, 1] = 1.0
         self.k_switch, self.k_end = cfg.switch_step, cfg.n_steps
 
     def tensor(self, x) -> torch.Tensor:
@@ -119,22 +128,35 @@ class Model:
     def fires_exact(self, v: np.ndarray, u: np.ndarray, plans: np.ndarray) -> np.ndarray:
         """Exact-model fire counts of (V1, V2) at each predicted step: (B, H, 2).
 
-        numpy float64, the plant's own arithmetic, so on the nominal plant the
-        prediction of the next step is exact.
+        numpy float64 and the plant's own map (izh.sigmoid_drive, izh.step);
+        synaptic and external currents come from one matmul per step, which
+        may sum in another order than the plant's matvec (ulps, never a fire
+        count in the tests).
         """
-        b, hz, _ = plans.shape
-        vv = np.broadcast_to(v, (b, v.size)).copy()
-        uu = np.broadcast_to(u, (b, u.size)).copy()
-        out = np.zeros((b, hz, 2))
-        wt = self.w_np.T
+        return self._rollout(v, u, plans, keep=False)[0]
+
+    def trajectory(self, v: np.ndarray, u: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted v, u at steps k+1..k+H of one plan (H, n_ctrl), the same arithmetic as fires_exact."""
+        _, vs, us = self._rollout(v, u, plan[None], keep=True)
+        return vs[0], us[0]
+
+    def _rollout(self, v, u, plans, keep):
+        b, hz, nc = plans.shape
+        n = v.size
+        x = np.empty((b, n + nc))
+        vv = np.broadcast_to(v, (b, n))
+        uu = np.broadcast_to(u, (b, n))
+        out = np.empty((b, hz, 2))
+        vs = np.empty((b, hz, n)) if keep else None
+        us = np.empty((b, hz, n)) if keep else None
         for h in range(hz):
-            cur = izh.sigmoid_drive(vv, self.syn) @ wt
-            cur[:, self.ctrl] += plans[:, h]
-            vv, uu = izh.step(vv, uu, cur, self.p)
-            f = vv >= self.p.v_peak
-            out[:, h, 0] = f[:, self.v1].sum(1)
-            out[:, h, 1] = f[:, self.v2].sum(1)
-        return out
+            x[:, :n] = izh.sigmoid_drive(vv, self.syn)
+            x[:, n:] = plans[:, h]
+            vv, uu = izh.step(vv, uu, x @ self.w_ext, self.p)
+            np.matmul(vv >= self.p.v_peak, self.count, out=out[:, h])
+            if keep:
+                vs[:, h], us[:, h] = vv, uu
+        return out, vs, us
 
 
 class PaperTDUMPC:
@@ -207,9 +229,13 @@ class DefaultMPC:
     def reset(self) -> None:
         self.rng = np.random.default_rng(self.seed)
         self.plan: np.ndarray | None = None
+        # the current plan's predicted v, u at the steps it reaches
+        self.pred_v: np.ndarray | None = None
+        self.pred_u: np.ndarray | None = None
         # fires observed so far: V1 and V2 on I1, V1 and V2 on I2
         self.seen = np.zeros(4)
         self.refined = 0  # solves in which the gradient refinement won
+        self.searches = 0  # solves that ran the search (the rest followed the plan)
 
     def score(self, k: int, fires: np.ndarray) -> np.ndarray:
         """Exact-model score of plans from their predicted fires (B, H, 2) at steps k+1..k+H."""
@@ -233,19 +259,21 @@ class DefaultMPC:
         self.seen[j] += f[self.net.v1].sum()
         self.seen[j + 1] += f[self.net.v2].sum()
 
-    def _search(self, k: int, v, u, hz: int) -> tuple[np.ndarray, float]:
+    def _on_plan(self, v: np.ndarray, u: np.ndarray) -> bool:
+        """Whether the plant is where the current plan said it would be."""
+        tol = self.cfg.controller.event_tolerance
+        if tol < 0 or self.pred_v is None or self.pred_v.shape[0] < 2:
+            return False
+        return bool(np.abs(v - self.pred_v[0]).max() <= tol and np.abs(u - self.pred_u[0]).max() <= tol)
+
+    def _search(self, k: int, v, u, best: np.ndarray, rounds: int) -> tuple[np.ndarray, float]:
         c = self.cfg.controller
-        nc = self.net.ctrl.size
+        hz, nc = best.shape
         lo, hi = self.lo, self.hi
-        if self.plan is not None and c.warm_start:
-            best = np.concatenate([self.plan[1:], self.plan[-1:]])[:hz]
-        else:
-            best = np.full((hz, nc), lo)
         best_score = float(self.score(k, self.model.fires_exact(v, u, best[None]))[0])
         on = np.clip(0.15 + 0.7 * (best > (lo + hi) / 2), 0.0, 1.0) if self.plan is not None else np.full((hz, nc), 0.5)
         mean, sd = lo + on * (hi - lo), np.full((hz, nc), (hi - lo) / 4)
         n_elite = max(2, int(round(c.elite_fraction * c.candidates)))
-        rounds = c.first_search_rounds if self.plan is None and c.first_search_rounds > 0 else c.search_rounds
         for _ in range(rounds):
             nb = c.candidates // 2
             binary = np.where(self.rng.random((nb, hz, nc)) < on, hi, lo)
@@ -283,14 +311,34 @@ class DefaultMPC:
         self._observe(k, v)
         left = m.k_end - k
         hz = max(1, left if c.full_horizon else min(c.horizon, left))
-        best, best_score = self._search(k, v, u, hz)
-        if c.refine_iterations > 0:
-            cand = self._refine(k, v, u, best)
-            s = float(self.score(k, m.fires_exact(v, u, cand[None]))[0])
-            if s > best_score:
-                best, best_score = cand, s
-                self.refined += 1
+        nc = self.net.ctrl.size
+        if self.plan is not None and c.warm_start:
+            start = np.concatenate([self.plan[1:], self.plan[-1:]])[:hz]
+        else:
+            start = np.full((hz, nc), self.lo)
+        if self._on_plan(v, u):
+            # The model is exact: on the plan's predicted path the shifted plan
+            # keeps its predicted fires, hence its score; searching again can
+            # only find what the earlier, larger search missed.
+            rounds = c.steady_rounds
+            pred = (self.pred_v[1:], self.pred_u[1:])
+        else:
+            rounds = c.first_search_rounds if self.plan is None and c.first_search_rounds > 0 else c.search_rounds
+            pred = None
+        best = start
+        if rounds > 0:
+            self.searches += 1
+            best, best_score = self._search(k, v, u, start, rounds)
+            if c.refine_iterations > 0:
+                cand = self._refine(k, v, u, best)
+                s = float(self.score(k, m.fires_exact(v, u, cand[None]))[0])
+                if s > best_score:
+                    best, best_score = cand, s
+                    self.refined += 1
+        if pred is None or best is not start:
+            pred = m.trajectory(v, u, best)
         self.plan = best
+        self.pred_v, self.pred_u = pred
         return best[0].copy()
 
 

@@ -133,6 +133,59 @@ def test_batched_exact_rollout_matches_the_plant():
         assert fires.sum() > 0  # the comparison saw fires, not just silence
 
 
+def test_predicted_trajectory_matches_the_plant():
+    cfg = config.load("paper-n30")
+    plan = np.random.default_rng(3).choice([0.0, 40.0], size=(15, 10))
+    pl, v, u = state_after_init(cfg, 1)
+    m = mpc.Model(cfg, pl.net)
+    pv, pu = m.trajectory(v, u, plan)
+    fires = m.fires_exact(v, u, plan[None])[0]
+    want_v, want_u = [], []
+    for row in plan:
+        pl.apply_control(row)
+        want_v.append(pl.state.v.copy())
+        want_u.append(pl.state.u.copy())
+    want_v = np.array(want_v)
+    # only the summation order of the currents may differ
+    np.testing.assert_allclose(pv, want_v, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(pu, np.array(want_u), rtol=0, atol=1e-9)
+    f = want_v >= cfg.neuron.v_peak
+    np.testing.assert_array_equal(fires, np.stack([f[:, pl.net.v1].sum(1), f[:, pl.net.v2].sum(1)], 1))
+    assert f.any()
+
+
+def closed_loop(cfg, seed):
+    """The controller after a whole in-process episode on the plant cfg describes."""
+    net = network.generate(cfg, seed)
+    pl = Plant(cfg, net)
+    obs = UObserver(net.n, pl.p)
+    for s, cur in enumerate(pl.init_currents(seed)):
+        obs.observe(s, pl.state.v)
+        pl.advance(cur)
+    ctl = controllers.make(cfg, net, seed, "default")
+    ctl.reset()
+    for k in range(cfg.n_steps):
+        v = pl.state.v.copy()
+        pl.apply_control(ctl.act(k, v, obs.observe(cfg.init.steps + k, v)))
+    return ctl
+
+
+def test_nominal_plant_follows_the_first_plan_without_searching_again():
+    ctl = closed_loop(cfg15(["controller.steady_rounds=0"]), 4)
+    assert ctl.searches == 1
+
+
+def test_model_mismatch_triggers_replanning():
+    # the hard synapse plant departs from the soft model's prediction
+    ctl = closed_loop(cfg15(["controller.steady_rounds=0", "synapse.model=hard"]), 4)
+    assert ctl.searches > 1
+
+
+def test_negative_event_tolerance_searches_at_every_step():
+    cfg = cfg15(["controller.steady_rounds=0", "controller.event_tolerance=-1"])
+    assert closed_loop(cfg, 4).searches == cfg.n_steps
+
+
 def test_torch_model_rollout_matches_the_plant():
     cfg = config.load("paper-n15")
     pl0, v, u = state_after_init(cfg, 2)
