@@ -18,9 +18,10 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import zenoh
 
-from messages import DEFAULT_PREFIX, DecodeError, Keys, RunInfo, decode, encode, zenoh_encoding
+from messages import DEFAULT_PREFIX, DecodeError, Diagnostics, Keys, RunInfo, decode, encode, zenoh_encoding
 
 try:
     VERSION = importlib.metadata.version("spikeloop")
@@ -102,6 +103,37 @@ class Log:
 
     def __call__(self, msg: str) -> None:
         print(f"[{self.node}] {msg}", file=sys.stderr, flush=True)
+
+
+class RejectLog:
+    """One line per rejected input, without letting a flood of them flood the log.
+
+    The first `burst` of each reason are logged; after that at most one line
+    per reason every `every_s`, saying how many were only counted meanwhile.
+    The node's counters count every one.
+    """
+
+    def __init__(self, log: "Log", burst: int = 10, every_s: float = 5.0):
+        self.log, self.burst, self.every_s = log, burst, every_s
+        self.seen: dict[str, int] = {}
+        self.logged: dict[str, tuple[int, float]] = {}  # reason -> (count, monotonic time) at its last line
+
+    def note(self, key: str, reason: str, step: int | None, msg_step: int | None = None) -> bool:
+        """Count one rejection; returns whether it was logged."""
+        n = self.seen[reason] = self.seen.get(reason, 0) + 1
+        now = time.monotonic()
+        at = "" if step is None else f" at step {step}"
+        about = "" if msg_step is None else f" (message for step {msg_step})"
+        if n <= self.burst:
+            more = f"; further {reason} rejections at most every {self.every_s:g} s" if n == self.burst else ""
+        else:
+            last_n, last_t = self.logged[reason]
+            if now - last_t < self.every_s:
+                return False
+            more = f"; {n - last_n - 1} more since the last line, counted"
+        self.logged[reason] = (n, now)
+        self.log(f"rejected input on {key}{at}: {reason}{about}{more}")
+        return True
 
 
 def stop_on_signals() -> threading.Event:
@@ -231,21 +263,81 @@ class Out:
         return bool(self.pub.matching_status)
 
 
+def runinfo_problem(info: RunInfo) -> str | None:
+    """Why a decoded RunInfo cannot be what a plant serves (a counter name), or None.
+
+    The bytes decoded, but the JSON inside is anyone's: it must give a valid
+    config and a network whose fingerprint is the one claimed.
+    """
+    from spikeloop import config as cfgmod
+    from spikeloop.network import Network
+
+    try:
+        cfgmod.from_json(info.config_json)
+    except (cfgmod.ConfigError, ValueError, TypeError, AttributeError):
+        return "runinfo_config"
+    try:
+        net = Network.from_dict(json.loads(info.network_json))
+    # Untrusted JSON can break a constructor in any way; every way means the same: not a network.
+    except Exception:  # noqa: BLE001
+        return "runinfo_network"
+    if net.fingerprint() != info.fingerprint:
+        return "runinfo_fingerprint"
+    return None
+
+
 def fetch_runinfo(
-    session: zenoh.Session, k: Keys, timeout_s: float, stop: threading.Event | None = None
+    session: zenoh.Session, k: Keys, timeout_s: float, stop: threading.Event | None = None, reject=None
 ) -> RunInfo | None:
-    """Ask the plant what it runs, retrying until it answers; None on timeout or stop."""
+    """Ask the plant what it runs, retrying until it answers; None on timeout or stop.
+
+    A reply that is not a valid RunInfo is skipped and passed to
+    `reject(key, reason)`, so a stranger answering the query can delay the
+    start but not choose the run.
+    """
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not (stop and stop.is_set()):
         for reply in session.get(k.runinfo, timeout=1.0):
             if reply.ok is None:
                 continue
+            key = str(reply.ok.key_expr)
             try:
-                return decode(reply.ok.payload.to_bytes(), RunInfo, encoding=reply.ok.encoding)
-            except DecodeError:
+                info = decode(reply.ok.payload.to_bytes(), RunInfo, encoding=reply.ok.encoding)
+            except DecodeError as exc:
+                if reject:
+                    reject(key, f"decode_{exc.reason}")
                 continue
+            problem = runinfo_problem(info)
+            if problem is None:
+                return info
+            if reject:
+                reject(key, problem)
         time.sleep(0.1)
     return None
+
+
+class Counters:
+    """A node's named counters, published as Diagnostics when they change (at most every `every_s`)."""
+
+    def __init__(self, node: str, out: "Out | None" = None, every_s: float = 0.5):
+        self.node, self.out, self.every_s = node, out, every_s
+        self.counts: dict[str, int] = {}
+        self.dirty = False
+        self.sent_at = 0.0
+
+    def count(self, name: str) -> None:
+        self.counts[name] = self.counts.get(name, 0) + 1
+        self.dirty = True
+
+    def message(self, step: int, time_ms: float):
+        names = sorted(self.counts)
+        return Diagnostics(int(step), float(time_ms), self.node, names, np.array([self.counts[n] for n in names], dtype=np.uint64))
+
+    def maybe_publish(self, step: int, time_ms: float, force: bool = False) -> None:
+        now = time.monotonic()
+        if self.out is not None and (force or (self.dirty and now - self.sent_at >= self.every_s)):
+            self.out.put(self.message(step, time_ms))
+            self.dirty, self.sent_at = False, now
 
 
 def check_runinfo(args: argparse.Namespace, info: RunInfo) -> str | None:

@@ -5,6 +5,13 @@ builds its model from that answer, so it cannot control a network other than
 the plant's; --config / --seed, when given, are only checked against it.  It
 observes the potentials of every step, initialisation included (u is
 reconstructed from v), and answers each control step with Currents.
+
+Input it cannot use (undecodable samples, potentials of the wrong size, not
+finite, for a step already seen or outside the run, invalid RunInfo replies)
+is dropped with a rate-limited log line and counted per reason; the counters
+go out as Diagnostics on ``<prefix>/controller/diagnostics``.  Exit status: 0
+when the plant ends or stops the run, 1 on an error, including a plant that
+goes away (liveliness) before its end event.
 """
 
 from __future__ import annotations
@@ -17,7 +24,7 @@ import time
 import numpy as np
 import zenoh
 
-from messages import Currents, DecodeError, Event, Keys, Potentials, decode
+from messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials, decode
 from spikeloop import config as cfgmod
 from spikeloop import controllers
 from spikeloop.network import Network
@@ -43,8 +50,16 @@ def main(argv: list[str] | None = None) -> int:
     k = Keys(args.prefix)
     session = common.open_session(args)
     try:
+        counters = common.Counters(NODE, common.Out(session, f"{args.prefix}/{NODE}/diagnostics", Diagnostics))
+        rejections = common.RejectLog(log)
+        last_step = -1  # the newest potentials observed
+
+        def reject(key: str, reason: str, msg_step: int | None = None) -> None:
+            counters.count(f"rejected.{reason}")
+            rejections.note(key, reason, None if last_step < 0 else last_step, msg_step)
+
         log(f"asking the plant on {k.runinfo} (up to {args.wait_timeout:g} s)")
-        info = common.fetch_runinfo(session, k, args.wait_timeout, stop)
+        info = common.fetch_runinfo(session, k, args.wait_timeout, stop, reject)
         if info is None:
             if stop.is_set():
                 log("stopped by signal before the plant answered")
@@ -81,8 +96,10 @@ def main(argv: list[str] | None = None) -> int:
         log(f"controlling network {info.fingerprint} (seed {info.seed}) with {getattr(ctl, 'name', args.controller)}")
 
         acted = 0
+        final = init_steps + n_steps
         while not stop.is_set():
             m = inbox.get(0.2)
+            counters.maybe_publish(max(last_step, 0), (max(last_step, 0) - init_steps) * cfg.neuron.dt)
             if m is None:
                 continue
             # Observe every step that is waiting but answer only the newest: a
@@ -97,23 +114,35 @@ def main(argv: list[str] | None = None) -> int:
                 elif m.tag == "events":
                     try:
                         ev = decode(m.payload, Event, encoding=m.encoding)
-                    except DecodeError:
+                    except DecodeError as exc:
+                        reject(m.key, f"decode_{exc.reason}")
                         continue
                     if ev.node == "plant" and ev.kind in ("end", "stopped", "error"):
                         log(f"plant {ev.kind} at step {ev.step}; answered {acted} control steps")
+                        counters.maybe_publish(int(ev.step), float(ev.time_ms), force=True)
                         return 1 if ev.kind == "error" else 0
                 else:
                     try:
                         pot = decode(m.payload, Potentials, encoding=m.encoding)
                     except DecodeError as exc:
-                        log(f"ignored undecodable potentials on {m.key}: {exc.reason}")
+                        reject(m.key, f"decode_{exc.reason}")
                         continue
-                    if pot.v.shape != (net.n,):
-                        log(f"ignored potentials of {pot.v.size} neurons at step {pot.step} (network has {net.n})")
+                    step = int(pot.step)
+                    why = (
+                        "wrong_size" if pot.v.shape != (net.n,) else
+                        "non_finite" if not np.isfinite(pot.v).all() else
+                        "duplicate_step" if step == last_step else
+                        "past_step" if step < last_step else
+                        # The observer bridges a gap step by step: a huge step would stall it.
+                        "future_step" if step > final else None
+                    )
+                    if why:
+                        reject(m.key, why, step)
                         continue
-                    u_hat = obs.observe(int(pot.step), pot.v)
-                    if 0 <= int(pot.step) - init_steps < n_steps:
-                        latest = (int(pot.step), pot.v, u_hat)
+                    last_step = step
+                    u_hat = obs.observe(step, pot.v)
+                    if 0 <= step - init_steps < n_steps:
+                        latest = (step, pot.v, u_hat)
             if latest is None:
                 continue
             step, v, u_hat = latest
@@ -124,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             out.put(Currents(step, ctrl, np.clip(i_ctrl, lo, hi), solve_ms))
             acted += 1
         log(f"stopped by signal after {acted} control steps")
+        counters.maybe_publish(max(last_step, 0), (max(last_step, 0) - init_steps) * cfg.neuron.dt, force=True)
         return 0
     finally:
         session.close()

@@ -31,8 +31,6 @@ from . import common
 
 NODE = "plant"
 SUMMARY_TAG = "SPIKELOOP_SUMMARY"
-# A flood of bad input must not flood the log: the counters keep counting.
-LOGGED_PER_REASON = 10
 
 
 class Failure(Exception):
@@ -67,7 +65,16 @@ class PlantNode:
         self.counters: dict[str, int] = dict.fromkeys(("late", "missing", "held", "zeroed", "overrun"), 0) if (
             cfg.clock.mode == "realtime") else {}
         self.dirty = False
+        self.rejections = common.RejectLog(log)
         self.alive: set[str] = set()
+        self.faults = cfg.faults
+        self.running = False  # from the first step on, a node that goes away is a fault
+        self.ctl_lost: str | None = None  # why, while the controller counts as lost
+        self.ctl_lost_at = 0.0
+        self.rec_lost = False
+        self.resend = False  # a controller came back while the plant waits: it needs this step's potentials again
+        self.current: Potentials | None = None
+        self.last_input_at: float | None = None  # realtime watchdog: monotonic time of the last accepted input
         self.accepted: set[int] = set()  # steps taken with currents of their own
         self.pending: dict[int, tuple[np.ndarray, float]] = {}  # step -> (currents, solve_ms)
         self.solve_ms: list[float] = []
@@ -120,11 +127,43 @@ class PlantNode:
         self.out_event.put(Event(self.step, self.time_ms, NODE, kind, detail))
 
     def reject(self, key: str, reason: str, msg_step: int | None) -> None:
-        n = self.count(f"rejected.{reason}")
-        if n <= LOGGED_PER_REASON:
-            at = "" if msg_step is None else f" (message for step {msg_step})"
-            more = "; further ones only counted" if n == LOGGED_PER_REASON else ""
-            self.log(f"rejected input on {key} at step {self.step}: {reason}{at}{more}")
+        self.count(f"rejected.{reason}")
+        self.rejections.note(key, reason, self.step, msg_step)
+
+    # -- faults --------------------------------------------------------------
+
+    def controller_lost(self, why: str) -> None:
+        """From now on zero current; then stop, or go on per faults.on_controller_lost."""
+        if self.ctl_lost is not None:
+            return
+        policy = self.faults.on_controller_lost
+        self.ctl_lost, self.ctl_lost_at = why, time.monotonic()
+        # Nothing the lost controller sent may be applied later, not even by the realtime hold.
+        self.pending.clear()
+        self.last = None
+        self.count("controller_lost")
+        self.log(f"controller lost at step {self.step}: {why}; applying zero current (faults.on_controller_lost={policy})")
+        self.event("controller_lost", json.dumps({"why": why, "policy": policy}))
+        if policy == "stop":
+            raise Failure(f"controller lost at step {self.step}: {why} (faults.on_controller_lost=stop)")
+
+    def controller_back(self, why: str, resend: bool = False) -> None:
+        if self.ctl_lost is None:
+            return
+        self.ctl_lost = None
+        self.resend = resend
+        self.count("controller_back")
+        self.log(f"controller back at step {self.step}: {why}")
+        self.event("controller_back", why)
+
+    def recorder_lost(self) -> None:
+        self.rec_lost = True
+        policy = self.faults.on_recorder_lost
+        self.count("recorder_lost")
+        self.log(f"recorder lost at step {self.step} (faults.on_recorder_lost={policy})")
+        self.event("recorder_lost", json.dumps({"policy": policy}))
+        if policy == "stop":
+            raise Failure(f"recorder lost at step {self.step} (faults.on_recorder_lost=stop)")
 
     # -- the inbox -----------------------------------------------------------
 
@@ -133,10 +172,21 @@ class PlantNode:
             node = m.key.rsplit("/", 1)[-1]
             if m.kind == zenoh.SampleKind.PUT:
                 self.alive.add(node)
+                if node == "controller":
+                    self.controller_back("its liveliness token is back", resend=True)
+                elif node == "recorder" and self.rec_lost:
+                    self.rec_lost = False
+                    self.log(f"recorder back at step {self.step}")
+                    self.event("recorder_back")
             elif node in self.alive:
                 self.alive.discard(node)
-                if node in self.expect and self.step < self.init_steps + self.cfg.n_steps:
-                    self.log(f"{node} went away at step {self.step}")
+                if node in self.expect and self.running:
+                    if node == "controller":
+                        self.controller_lost("its liveliness token went away")
+                    elif node == "recorder":
+                        self.recorder_lost()
+                    else:
+                        self.log(f"{node} went away at step {self.step}")
             return
         try:
             msg = decode(m.payload, Currents, encoding=m.encoding)
@@ -196,31 +246,66 @@ class PlantNode:
         if take_at is not None:
             self.pump(take_at)
             return self.realtime_input(s)
-        deadline = time.monotonic() + self.cfg.clock.step_timeout_s
+        timeout = self.cfg.clock.step_timeout_s
+        deadline = time.monotonic() + timeout
         while s not in self.pending:
-            if "controller" in self.expect and "controller" not in self.alive:
-                raise Failure(f"the controller vanished; no currents for step {s}")
-            if time.monotonic() >= deadline:
-                raise Failure(
+            now = time.monotonic()
+            if self.ctl_lost is not None:
+                if self.faults.on_controller_lost == "open_loop":
+                    self.pump(now)  # a controller that recovered may already have answered
+                    if s in self.pending:
+                        break
+                    self.count("open_loop", notify=False)
+                    return np.zeros(self.spec.ctrl.size), 0.0
+                give_up = self.ctl_lost_at + self.faults.wait_timeout_s
+                if now >= give_up:
+                    raise Failure(
+                        f"no controller came back within faults.wait_timeout_s={self.faults.wait_timeout_s:g} s "
+                        f"(lost at step {self.step}: {self.ctl_lost})"
+                    )
+                self.pump(min(give_up, now + 0.1), lambda: self.ctl_lost is None)
+                deadline = time.monotonic() + timeout
+                continue
+            if self.resend:
+                self.resend = False
+                self.out_pot.put(self.current)
+            if now >= deadline:
+                self.controller_lost(
                     f"no valid currents for step {s} (k={s - self.init_steps}) within "
-                    f"clock.step_timeout_s={self.cfg.clock.step_timeout_s:g} s"
+                    f"clock.step_timeout_s={timeout:g} s"
                 )
-            self.pump(deadline, lambda: s in self.pending or "controller" not in self.alive)
+                continue
+            self.pump(deadline, lambda: s in self.pending or self.ctl_lost is not None or self.resend)
         cur, ms = self.pending.pop(s)
+        self.controller_back("valid currents again")
         self.accepted.add(s)
         self.count("accepted", notify=False)
         self.solve_ms.append(ms)
         return cur, ms
 
     def realtime_input(self, s: int) -> tuple[np.ndarray, float]:
+        now = time.monotonic()
         if s in self.pending:
             cur, ms = self.pending.pop(s)
+            self.last_input_at = now
+            self.controller_back("valid currents again")
             self.accepted.add(s)
             self.count("accepted", notify=False)
             self.solve_ms.append(ms)
             self.last = (s, cur, ms)
             return cur, ms
         self.count("missing")
+        if self.ctl_lost is None and now - self.last_input_at > self.faults.controller_timeout_s:
+            self.controller_lost(f"no valid currents for {now - self.last_input_at:.1f} s "
+                                 f"(faults.controller_timeout_s={self.faults.controller_timeout_s:g})")
+        if self.ctl_lost is not None:
+            if self.faults.on_controller_lost == "wait" and now >= self.ctl_lost_at + self.faults.wait_timeout_s:
+                raise Failure(
+                    f"no controller came back within faults.wait_timeout_s={self.faults.wait_timeout_s:g} s "
+                    f"(lost: {self.ctl_lost})"
+                )
+            self.count("zeroed")
+            return np.zeros(self.spec.ctrl.size), 0.0
         last = self.last
         if self.cfg.clock.hold and last is not None and (s - last[0]) * self.dt <= self.cfg.clock.staleness_ms:
             self.count("held")
@@ -231,6 +316,7 @@ class PlantNode:
     def run(self) -> dict:
         cfg, n = self.cfg, self.net.n
         self.wait_for_peers()
+        self.running = True
         self.out_info.put(self.runinfo)
         self.event("start", json.dumps({"clock": cfg.clock.mode, "n_steps": cfg.n_steps, "init_steps": self.init_steps}))
         self.log(
@@ -253,13 +339,17 @@ class PlantNode:
                 if time.monotonic() > take_at:
                     self.count("overrun")  # the plant itself fell behind its clock
             v = self.sim.state.v.copy()
-            self.out_pot.put(Potentials(s, self.time_ms, v))
+            self.current = Potentials(s, self.time_ms, v)
+            self.out_pot.put(self.current)
+            self.resend = False
             if s < self.init_steps:
                 self.pump(take_at if take_at is not None else time.monotonic())
                 self.out_applied.put(Currents(s, all_n, init_cur[s], 0.0))
                 self.sim.advance(init_cur[s])
                 continue
             vs.append(v)
+            if s == self.init_steps:
+                self.last_input_at = time.monotonic()
             cur, ms = self.control_input(s, take_at)
             self.out_applied.put(Currents(s, ctrl, cur, ms))
             self.sim.apply_control(cur)
@@ -267,6 +357,7 @@ class PlantNode:
             if every and (k % every == 0 or k == cfg.n_steps):
                 self.log(f"progress {k}/{cfg.n_steps} steps (t = {k * self.dt:g} ms)")
         self.step = total
+        self.running = False
         v = self.sim.state.v.copy()
         vs.append(v)
         self.out_pot.put(Potentials(total, self.time_ms, v))

@@ -9,6 +9,15 @@ log_time is when the sample arrived, publish_time the sender's timestamp.
 The run itself (resolved config, network, fingerprint, seed) is asked from the
 plant and written as metadata "spikeloop.run" plus the attachments
 config.json and network.json, so the file alone suffices to re-simulate.
+
+A sample that is not a valid message of the schema its encoding names (or
+names none) is still recorded, and counted per reason: the counters go out as
+Diagnostics on ``<prefix>/recorder/diagnostics``, and so into the file.  The
+open chunk is closed at least every CHUNK_SECONDS, so a recorder killed
+outright leaves a file that ``spikeloop recover`` restores up to about that
+long before the kill.  Exit status: 0 when the plant ends or stops the run,
+1 on an error, including a plant that goes away (liveliness) before its end
+event; the file is finished either way.
 """
 
 from __future__ import annotations
@@ -23,7 +32,7 @@ from pathlib import Path
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from messages import BY_SCHEMA_NAME, DecodeError, Event, Keys, Potentials, decode, encode, schema_from_encoding
+from messages import BY_SCHEMA_NAME, DecodeError, Diagnostics, Event, Keys, Potentials, decode, encode, schema_from_encoding
 from messages import schema_record, zenoh_encoding
 
 from . import common
@@ -96,18 +105,23 @@ class Recording:
             self.sequence[cid] = 0
         return cid
 
-    def add(self, topic: str, encoding: str, data: bytes, log_ns: int, pub_ns: int | None) -> None:
+    def add(self, topic: str, encoding: str, data: bytes, log_ns: int, pub_ns: int | None) -> tuple[object, str | None]:
+        """Record one sample as it came; returns (the decoded message or None, why it is invalid or None)."""
         cid = self.channel(topic, encoding)
         self.sequence[cid] += 1
         self.writer.add_message(cid, log_ns, data, pub_ns if pub_ns is not None else log_ns, self.sequence[cid])
         self.messages += 1
         self.unflushed += 1
-        if schema_from_encoding(encoding) == Potentials.SCHEMA_NAME:
-            try:
-                step = decode(data, Potentials).step
-            except DecodeError:
-                return
-            self.tracks.setdefault(topic, StepTrack()).see(int(step))
+        cls = BY_SCHEMA_NAME.get(schema_from_encoding(encoding) or "")
+        if cls is None:
+            return None, "encoding"
+        try:
+            msg = decode(data, cls)
+        except DecodeError as exc:
+            return None, f"decode_{exc.reason}"
+        if cls is Potentials:
+            self.tracks.setdefault(topic, StepTrack()).see(int(msg.step))
+        return msg, None
 
     def maybe_flush(self) -> None:
         if self.unflushed and time.monotonic() - self.flushed_at >= CHUNK_SECONDS:
@@ -164,8 +178,23 @@ def main(argv: list[str] | None = None) -> int:
     try:
         inbox = common.Inbox()
         subs = [inbox.subscribe(session, k.all, "data"), inbox.watch(session, k.alive("plant"), "plant")]
+        diag_key = f"{args.prefix}/{NODE}/diagnostics"
+        counters = common.Counters(NODE, common.Out(session, diag_key, Diagnostics))
+        rejections = common.RejectLog(log)
+        last = (0, 0.0)  # (step, time_ms) of the latest plant message seen, to stamp the recorder's own
+
+        def reject(key: str, reason: str, msg_step: int | None = None) -> None:
+            counters.count(f"rejected.{reason}")
+            rejections.note(key, reason, last[0], msg_step)
+
+        def record(m: common.Received):
+            msg, bad = rec.add(m.key, m.encoding, m.payload, m.recv_ns, m.sent_ns)
+            if bad:
+                reject(m.key, bad)
+            return msg
+
         log(f"recording {k.all} to {args.out}; asking the plant on {k.runinfo} (up to {args.wait_timeout:g} s)")
-        info = common.fetch_runinfo(session, k, args.wait_timeout, stop)
+        info = common.fetch_runinfo(session, k, args.wait_timeout, stop, reject)
         if info is None:
             if stop.is_set():
                 log("stopped by signal before the plant answered; the recording holds no run")
@@ -179,35 +208,37 @@ def main(argv: list[str] | None = None) -> int:
         rec.run_info(info, args.prefix)
         # Only now: the plant waits for this token before its first step.
         token = session.liveliness().declare_token(k.alive(NODE))  # noqa: F841  (alive while held)
-        finish_at, why, last = None, "signal", (0, 0.0)
+        finish_at, why, status = None, "signal", 0
         while not (stop.is_set() or (finish_at is not None and time.monotonic() >= finish_at)):
             m = inbox.get(0.1)
             rec.maybe_flush()
+            counters.maybe_publish(*last)
             if m is None:
                 continue
             if m.tag == "plant":
                 if m.kind == zenoh.SampleKind.DELETE and finish_at is None:
-                    finish_at, why = time.monotonic() + args.grace, "the plant went away"
+                    finish_at, why, status = time.monotonic() + args.grace, "the plant went away before its end event", 1
+                    log(f"error: {why} (after step {last[0]}); finishing the recording")
                 continue
-            rec.add(m.key, m.encoding, m.payload, m.recv_ns, m.sent_ns)
-            if m.key == k.events and finish_at is None:
-                try:
-                    ev = decode(m.payload, Event, encoding=m.encoding)
-                except DecodeError:
-                    continue
-                last = (ev.step, ev.time_ms)
-                if ev.node == "plant" and ev.kind in ("end", "stopped", "error"):
-                    finish_at, why = time.monotonic() + args.grace, f"plant {ev.kind}"
+            msg = record(m)
+            if isinstance(msg, (Potentials, Event)) and m.key in (k.potentials, k.events):
+                last = (int(msg.step), float(msg.time_ms))
+            if isinstance(msg, Event) and m.key == k.events and finish_at is None:
+                if msg.node == "plant" and msg.kind in ("end", "stopped", "error"):
+                    finish_at, why = time.monotonic() + args.grace, f"plant {msg.kind}"
         for m in inbox.drain():
             if m.tag == "data":
-                rec.add(m.key, m.encoding, m.payload, m.recv_ns, m.sent_ns)
+                record(m)
         report = {topic: t.as_dict() for topic, t in rec.tracks.items()}
         lost = sum(t.lost for t in rec.tracks.values())
-        ev = Event(last[0], last[1], NODE, "continuity", json.dumps(report, sort_keys=True))
         now = time.time_ns()
+        # Published samples would no longer come back through the subscription: written directly.
+        rec.add(diag_key, str(zenoh_encoding(Diagnostics)), encode(counters.message(*last)), now, now)
+        ev = Event(last[0], last[1], NODE, "continuity", json.dumps(report, sort_keys=True))
         rec.add(k.events, str(zenoh_encoding(Event)), encode(ev), now, now)
-        log(f"finished ({why}): {rec.messages} messages, {lost} potentials steps lost; {json.dumps(report)}")
-        return 0
+        log(f"finished ({why}): {rec.messages} messages, {lost} potentials steps lost, "
+            f"counters {json.dumps(counters.counts)}; {json.dumps(report)}")
+        return status
     finally:
         rec.finish()
         session.close()

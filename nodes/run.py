@@ -2,16 +2,22 @@
 
 The launcher picks a free loopback port (the run is private to it, so the
 default prefix `spikeloop` matches the shipped Foxglove layout), starts the
-recorder listening on that port, then the controller and the plant connecting
+plant listening on that port, then the recorder and the controller connecting
 to it, prints their log lines tagged with the node's name, and at the end the
 Table I layout of the run from the plant's summary.  Ctrl-C / SIGTERM stops
 every node cleanly and leaves a finished MCAP file.
 
+A node that dies is reported at once, by name and exit status or signal.
+Before the plant's first step that ends the run; after it, the plant applies
+its [faults] policy (spikeloop.config.FaultConfig) and the launcher waits for
+it to finish or stop.  Either way the launcher exits 1 and names the node
+that failed first.
+
 The same system started by hand, in three terminals:
 
-    spikeloop recorder --listen tcp/127.0.0.1:7447 --prefix demo --out recordings/demo.mcap
+    spikeloop plant --listen tcp/127.0.0.1:7447 --prefix demo --config paper-n15 --seed 0
+    spikeloop recorder --connect tcp/127.0.0.1:7447 --prefix demo --out recordings/demo.mcap
     spikeloop controller --connect tcp/127.0.0.1:7447 --prefix demo
-    spikeloop plant --connect tcp/127.0.0.1:7447 --prefix demo --config paper-n15 --seed 0
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ from spikeloop import config as cfgmod
 from . import common
 from .plant import SUMMARY_TAG
 
-ORDER = ("recorder", "controller", "plant")
+ORDER = ("plant", "recorder", "controller")
 # How long the others may take to wind down once the plant has finished.
 WIND_DOWN_S = 15.0
 
@@ -48,14 +54,14 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--t-end", type=float, default=None, metavar="MS", help="run length (task.t_e) in ms")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})")
-    p.add_argument("--port", type=int, default=None, help="loopback port of the recorder (default: a free one)")
+    p.add_argument("--port", type=int, default=None, help="loopback port of the plant (default: a free one)")
     p.add_argument("--wait-timeout", type=float, default=60.0, metavar="S")
     p.add_argument("--progress", type=int, default=None, metavar="N", help="plant progress every N control steps")
     return p.parse_args(argv)
 
 
 def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> bool:
-    """Until the recorder accepts connections, so the others connect at once rather than on retry."""
+    """Until the plant accepts connections, so the others connect at once rather than on retry."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and proc.poll() is None:
         try:
@@ -70,6 +76,7 @@ class Node:
     def __init__(self, name: str, argv: list[str], summary: dict):
         self.name = name
         self.signalled = False
+        self.stepping = False  # the plant has logged its first step
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", f"nodes.{name}", *argv],
@@ -89,6 +96,8 @@ class Node:
             if line.startswith(SUMMARY_TAG + " "):
                 summary.update(json.loads(line[len(SUMMARY_TAG) + 1:]))
                 continue
+            if line.startswith(f"{tag}stepping:"):
+                self.stepping = True
             print(f"{self.name:<10} | {line.removeprefix(tag)}", file=sink, flush=True)
 
     def signal(self, sig: int = signal.SIGINT) -> None:
@@ -102,6 +111,16 @@ class Node:
         # SIGINT that lands before the node has set up its handler (while it
         # still imports) ends it by the signal itself: a stop, not a failure.
         return rc not in (None, 0) and not (self.signalled and rc in (-signal.SIGINT, 128 + signal.SIGINT))
+
+    @property
+    def how(self) -> str:
+        rc = self.proc.returncode
+        if rc is not None and rc < 0:
+            try:
+                return f"killed by {signal.Signals(-rc).name}"
+            except ValueError:
+                return f"killed by signal {-rc}"
+        return f"exit {rc}"
 
 
 def wait_for(nodes: list[Node], timeout_s: float) -> None:
@@ -150,9 +169,10 @@ def main(argv: list[str] | None = None) -> int:
     here = ["--connect", f"tcp/127.0.0.1:{port}"]
     cfg_args = ["--config", args.spec, "--seed", str(args.seed)] + [a for s in sets for a in ("--set", s)]
     argvs = {
-        "recorder": ["--listen", f"tcp/127.0.0.1:{port}", "--out", str(out), *bus],
+        "plant": ["--listen", f"tcp/127.0.0.1:{port}", *bus, *cfg_args]
+        + (["--progress", str(args.progress)] if args.progress is not None else []),
+        "recorder": [*here, "--out", str(out), *bus],
         "controller": [*here, *bus] + (["--controller", args.controller] if args.controller else []),
-        "plant": [*here, *bus, *cfg_args] + (["--progress", str(args.progress)] if args.progress is not None else []),
     }
     stop = common.stop_on_signals()
     print(f"run {name} seed {args.seed}, clock {cfg.clock.mode}, prefix {prefix}, port {port}, recording {out}")
@@ -160,20 +180,25 @@ def main(argv: list[str] | None = None) -> int:
     nodes: dict[str, Node] = {}
     failed: list[str] = []
     plant_done_at = None
-    nodes["recorder"] = Node("recorder", argvs["recorder"], summary)
-    if not wait_listening(port, nodes["recorder"].proc, 15.0):
-        print(f"spikeloop run: the recorder is not listening on port {port}", file=sys.stderr)
-        failed.append("recorder")
+    nodes["plant"] = Node("plant", argvs["plant"], summary)
+    if not wait_listening(port, nodes["plant"].proc, 30.0):
+        print(f"spikeloop run: the plant is not listening on port {port}", file=sys.stderr)
+        failed.append("plant")
     for n in ORDER[1:]:
         if not failed:
             nodes[n] = Node(n, argvs[n], summary)
+    plant = nodes["plant"]
     while any(nd.proc.poll() is None for nd in nodes.values()):
-        if stop.is_set() or failed:
+        if stop.is_set():
             break
         for n, nd in nodes.items():
             if nd.proc.poll() is not None and nd.failed and n not in failed:
                 failed.append(n)
-        if nodes["plant"].proc.poll() == 0 and plant_done_at is None:
+                after = " (the plant applies its [faults] policy)" if plant.stepping and n != "plant" else ""
+                print(f"spikeloop run: {n} died ({nd.how}){after}", file=sys.stderr, flush=True)
+        if failed and not plant.stepping:
+            break
+        if plant.proc.poll() is not None and plant_done_at is None:
             plant_done_at = time.monotonic()
         if plant_done_at is not None and time.monotonic() - plant_done_at > WIND_DOWN_S:
             break
@@ -184,8 +209,9 @@ def main(argv: list[str] | None = None) -> int:
         if n in nodes:
             nodes[n].signal()
     wait_for([nd for n, nd in nodes.items() if n != "recorder"], 10.0)
-    wait_for([nodes["recorder"]], 3.0)
-    nodes["recorder"].signal()
+    if "recorder" in nodes:
+        wait_for([nodes["recorder"]], 3.0)
+        nodes["recorder"].signal()
     wait_for(list(nodes.values()), 7.0)
     for nd in nodes.values():
         if nd.proc.poll() is None:
@@ -201,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         print(table(summary, name))
     print(f"recording: {out}")
     if failed:
-        codes = ", ".join(f"{n} (exit {nodes[n].proc.returncode})" for n in failed)
+        codes = ", ".join(f"{n} ({nodes[n].how})" for n in failed)
         print(f"spikeloop run: failed: {codes}; first to fail: {failed[0]}", file=sys.stderr)
         return 1
     if stop.is_set():

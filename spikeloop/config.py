@@ -185,6 +185,46 @@ class ClockConfig:
     step_timeout_s: float = 30.0
 
 
+CONTROLLER_LOST_POLICIES = ("stop", "open_loop", "wait")
+RECORDER_LOST_POLICIES = ("continue", "stop")
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """What the plant does when another node dies (``[faults]``).
+
+    The controller counts as lost when its liveliness token goes (a killed
+    process's link closes at once; a hung one's after Zenoh's lease), or when
+    no valid currents came for clock.step_timeout_s (lockstep) or
+    controller_timeout_s of wall time (realtime).  From the next step on the
+    plant applies zero current, records an Event "controller_lost", and then,
+    per on_controller_lost:
+
+    * "stop": ends the run at once with an error (exit status 1);
+    * "open_loop": keeps stepping with zero current; a controller that comes
+      back (token, or valid currents again) takes over ("controller_back");
+    * "wait": lockstep pauses, applying nothing, and realtime keeps stepping
+      with zero current, until a controller is back or wait_timeout_s has
+      passed (then as "stop").
+
+    A lost recorder is an Event "recorder_lost" and, per on_recorder_lost,
+    "continue" (the run goes on unrecorded) or "stop" (error, exit status 1).
+    """
+
+    on_controller_lost: str = "stop"
+    controller_timeout_s: float = 5.0
+    wait_timeout_s: float = 30.0
+    on_recorder_lost: str = "continue"
+
+    def __post_init__(self) -> None:
+        if self.on_controller_lost not in CONTROLLER_LOST_POLICIES:
+            raise ConfigError(f"faults.on_controller_lost must be one of {', '.join(CONTROLLER_LOST_POLICIES)}")
+        if self.on_recorder_lost not in RECORDER_LOST_POLICIES:
+            raise ConfigError(f"faults.on_recorder_lost must be one of {', '.join(RECORDER_LOST_POLICIES)}")
+        if not (self.controller_timeout_s > 0 and self.wait_timeout_s > 0):
+            raise ConfigError("faults.controller_timeout_s and faults.wait_timeout_s must be > 0")
+
+
 @dataclass(frozen=True)
 class Config:
     name: str = "custom"
@@ -195,6 +235,7 @@ class Config:
     task: TaskConfig = field(default_factory=TaskConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     clock: ClockConfig = field(default_factory=ClockConfig)
+    faults: FaultConfig = field(default_factory=FaultConfig)
 
     @property
     def n_steps(self) -> int:
@@ -223,6 +264,7 @@ _SECTIONS = {
     "task": TaskConfig,
     "controller": ControllerConfig,
     "clock": ClockConfig,
+    "faults": FaultConfig,
 }
 
 

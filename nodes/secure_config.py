@@ -1,0 +1,195 @@
+"""`spikeloop secure-config OUTDIR`: the secure profile, one Zenoh config per node.
+
+Three layers, each enough to stop a stranger on its own:
+
+* TLS (``tls/127.0.0.1:PORT``) with a private CA generated here: every node
+  has its own certificate, valid for ``localhost`` and ``127.0.0.1``, and with
+  mutual TLS a peer without a certificate of this CA cannot open a link.
+* user/password authentication (``transport/auth/usrpwd``): a node opening a
+  link must log in with its own password from ``users.txt``.
+* access control, in every node's session, default deny.  A subject is the
+  common name of the peer's certificate (``plant``, ``controller``,
+  ``recorder``): with mutual TLS both ends of a link know it, whereas a
+  usrpwd login is only seen by the listening end.  Anyone of this CA may
+  subscribe, query and declare liveliness under the prefix, but puts are only
+  accepted from their owner: ``<prefix>/controller/**`` from the controller,
+  ``<prefix>/plant/**`` from the plant, ``<prefix>/recorder/**`` from the
+  recorder, ``<prefix>/events`` from any of them.  Zenoh judges a put on the
+  receiving session (peer to peer, no router needed), so the plant's own
+  config is what keeps currents from anyone but the controller out.
+
+The plant listens on ``tls/127.0.0.1:PORT``; the controller and the recorder
+connect to it and listen on an ephemeral loopback port of their own, which
+gossip passes on so that every pair of peers links directly.  Run::
+
+    spikeloop secure-config secure/ --prefix demo
+    spikeloop plant --zenoh-config secure/plant.json5 --prefix demo --config paper-n15
+    spikeloop controller --zenoh-config secure/controller.json5 --prefix demo
+    spikeloop recorder --zenoh-config secure/recorder.json5 --prefix demo --out recordings/demo.mcap
+
+The files hold secrets (private keys, passwords): OUTDIR is created mode 0700
+and every file in it 0600.  The plant enforces amplitude bounds and V_ctrl
+membership (spikeloop.safety) whatever the bus lets through.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import ipaddress
+import json
+import os
+import secrets
+import sys
+from pathlib import Path
+
+from messages import DEFAULT_PREFIX, Keys
+
+NODES = ("plant", "controller", "recorder")
+DEFAULT_PORT = 7447
+# Everything a session does besides putting data: these are allowed to every
+# authenticated node under the prefix, in both directions.
+_NON_PUT = [
+    "declare_subscriber", "declare_queryable", "query", "reply",
+    "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
+]
+
+
+def _certificates(out: Path, valid_days: int) -> None:
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    now = _dt.datetime.now(_dt.timezone.utc)
+    start, end = now - _dt.timedelta(minutes=5), now + _dt.timedelta(days=valid_days)
+
+    def name(cn: str) -> x509.Name:
+        return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "spikeloop"), x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+    def write_key(path: Path, key) -> None:
+        path.write_bytes(key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+        ))
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = name("spikeloop CA")
+    ca = (
+        x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    (out / "ca.pem").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    for node in NODES:
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (
+            x509.CertificateBuilder().subject_name(name(node)).issuer_name(ca_name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            # rustls checks the name it dialled against the SANs, the CN is not looked at.
+            .add_extension(x509.SubjectAlternativeName([
+                x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
+            ]), critical=False)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+            .sign(ca_key, hashes.SHA256())
+        )
+        (out / f"{node}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        write_key(out / f"{node}.key", key)
+
+
+def access_control(prefix: str) -> dict:
+    k = Keys(prefix)
+    everyone = "authenticated"
+    rules = [
+        {"id": "declare", "permission": "allow", "flows": ["ingress", "egress"], "messages": _NON_PUT,
+         "key_exprs": [k.all]},
+        # A session's own puts leave it freely: the receiver judges them.
+        {"id": "send", "permission": "allow", "flows": ["egress"], "messages": ["put", "delete"], "key_exprs": [k.all]},
+        {"id": "events", "permission": "allow", "flows": ["ingress"], "messages": ["put"], "key_exprs": [k.events]},
+    ] + [
+        {"id": f"{node}-puts", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+         "key_exprs": [f"{prefix}/{node}/**"]}
+        for node in NODES
+    ]
+    subjects = [{"id": everyone, "cert_common_names": list(NODES)}] + [
+        {"id": node, "cert_common_names": [node]} for node in NODES
+    ]
+    policies = [{"rules": ["declare", "send", "events"], "subjects": [everyone]}] + [
+        {"rules": [f"{node}-puts"], "subjects": [node]} for node in NODES
+    ]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def node_config(node: str, out: Path, prefix: str, port: int, password: str) -> dict:
+    listen = [f"tls/127.0.0.1:{port}"] if node == "plant" else ["tls/127.0.0.1:0"]
+    connect = [] if node == "plant" else [f"tls/127.0.0.1:{port}"]
+    return {
+        "mode": "peer",
+        "listen": {"endpoints": listen},
+        "connect": {"endpoints": connect},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
+        "transport": {
+            "link": {
+                # Only TLS links: a plain tcp/ endpoint in --listen / --connect is refused.
+                "protocols": ["tls"],
+                "tls": {
+                    "root_ca_certificate": str(out / "ca.pem"),
+                    "listen_certificate": str(out / f"{node}.pem"),
+                    "listen_private_key": str(out / f"{node}.key"),
+                    "connect_certificate": str(out / f"{node}.pem"),
+                    "connect_private_key": str(out / f"{node}.key"),
+                    "enable_mtls": True,
+                    "verify_name_on_connect": True,
+                },
+            },
+            "auth": {"usrpwd": {"user": node, "password": password, "dictionary_file": str(out / "users.txt")}},
+        },
+        "access_control": access_control(prefix),
+    }
+
+
+def generate(out: Path, prefix: str = DEFAULT_PREFIX, port: int = DEFAULT_PORT, valid_days: int = 365) -> dict[str, Path]:
+    """Write the CA, certificates, users and one config per node into `out`; returns node -> config path."""
+    Keys(prefix)  # a bad prefix fails here, not in three nodes later
+    out = out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    os.chmod(out, 0o700)
+    old = os.umask(0o077)
+    try:
+        _certificates(out, valid_days)
+        passwords = {node: secrets.token_urlsafe(24) for node in NODES}
+        (out / "users.txt").write_text("".join(f"{n}:{p}\n" for n, p in passwords.items()))
+        paths = {}
+        for node in NODES:
+            path = out / f"{node}.json5"
+            path.write_text(json.dumps(node_config(node, out, prefix, port, passwords[node]), indent=2) + "\n")
+            paths[node] = path
+    finally:
+        os.umask(old)
+    return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="spikeloop secure-config", description=__doc__.split("\n\n")[0])
+    p.add_argument("outdir", type=Path, help="folder for the CA, certificates, users and node configs")
+    p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key prefix the access rules cover (default {DEFAULT_PREFIX})")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"the plant's TLS port on 127.0.0.1 (default {DEFAULT_PORT})")
+    p.add_argument("--days", type=int, default=365, help="certificate validity (default 365)")
+    args = p.parse_args(argv)
+    try:
+        paths = generate(args.outdir, args.prefix, args.port, args.days)
+    except (OSError, ValueError) as exc:
+        print(f"spikeloop secure-config: {exc}", file=sys.stderr)
+        return 1
+    for node, path in paths.items():
+        print(f"{node}: {path}")
+    print(f"prefix {args.prefix}; plant listens on tls/127.0.0.1:{args.port}; start each node with --zenoh-config FILE")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
