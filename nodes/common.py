@@ -270,10 +270,10 @@ def runinfo_problem(info: RunInfo) -> str | None:
     config and a network whose fingerprint is the one claimed.
     """
     from spikeloop import config as cfgmod
-    from spikeloop.network import Network
+    from spikeloop.network import Network, generate
 
     try:
-        cfgmod.from_json(info.config_json)
+        cfg = cfgmod.from_json(info.config_json)
     except (cfgmod.ConfigError, ValueError, TypeError, AttributeError):
         return "runinfo_config"
     try:
@@ -283,6 +283,12 @@ def runinfo_problem(info: RunInfo) -> str | None:
         return "runinfo_network"
     if net.fingerprint() != info.fingerprint:
         return "runinfo_fingerprint"
+    nc = cfg.network
+    # Sizes first: generating the network of a config claiming millions of neurons is what must not happen.
+    if net.n != (len(nc.ctrl) + len(nc.v1) + len(nc.v2) or sum(nc.module_sizes)):
+        return "runinfo_mismatch"
+    if generate(cfg, int(info.seed)).fingerprint() != info.fingerprint:
+        return "runinfo_mismatch"
     return None
 
 

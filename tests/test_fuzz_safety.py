@@ -1,0 +1,171 @@
+"""Generated input on every decoder path the nodes use, and on the plant's input validation.
+
+Whatever arrives, a decoder raises only DecodeError, and what spikeloop.safety
+lets through is a finite current within [u_min, u_max], for V_ctrl only.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from messages import ALL_TYPES, Currents, DecodeError, Potentials, RunInfo, decode, decode_any, encode, zenoh_encoding
+from nodes import common
+from spikeloop import config, safety
+from spikeloop.network import generate
+
+CFG = config.load("paper-n15")
+NET = generate(CFG, 0)
+SPEC = safety.InputSpec.of(CFG, NET)
+FAST = settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+any_float = st.floats(allow_nan=True, allow_infinity=True, width=64)
+edgy_float = st.sampled_from([np.nan, np.inf, -np.inf, 0.0, -0.0, SPEC.u_min, SPEC.u_max, SPEC.u_max + 1e-12,
+                              SPEC.u_min - 1e-12, 1e308, -1e308, 5e-324]) | any_float
+neuron_id = st.integers(0, SPEC.n + 3) | st.integers(0, 2**32 - 1)
+encodings = st.sampled_from([None, *(str(zenoh_encoding(t)) for t in ALL_TYPES), "application/cdr", "text/plain",
+                             "application/cdr;spikeloop_msgs/msg/Nope", "", "application/cdr;"])
+
+
+def check_applied(out, msg) -> None:
+    """What validate() accepted: the only thing the plant ever applies."""
+    assert isinstance(out, np.ndarray) and out.shape == (SPEC.ctrl.size,) and out.dtype == np.float64
+    assert np.isfinite(out).all()
+    assert ((out >= SPEC.u_min) & (out <= SPEC.u_max)).all()
+    # Each listed neuron is in V_ctrl and gets exactly its amplitude; the other V_ctrl neurons get zero.
+    listed = dict(zip(np.asarray(msg.neurons).tolist(), np.asarray(msg.amplitude, dtype=np.float64).tolist()))
+    assert set(listed) <= set(SPEC.ctrl.tolist())
+    for slot, nid in enumerate(SPEC.ctrl.tolist()):
+        assert out[slot] == listed.get(nid, 0.0)
+
+
+def plant_judges(data: bytes, encoding, awaited: int, accepted: set[int]) -> None:
+    """The plant's path for one sample on the currents key: decode, then validate."""
+    try:
+        msg = decode(data, Currents, encoding=encoding)
+    except DecodeError as exc:
+        assert exc.reason in {"empty", "truncated", "header", "length", "utf8", "oversized", "mismatch", "encoding"}
+        return
+    out = safety.validate(msg, SPEC, awaited, accepted)
+    if isinstance(out, str):
+        assert out in safety.REASONS
+    else:
+        assert int(msg.step) == awaited and awaited not in accepted
+        check_applied(out, msg)
+
+
+@FAST
+@given(st.binary(max_size=200), encodings, st.integers(0, 100))
+def test_garbage_bytes_on_the_currents_key(data, encoding, awaited):
+    plant_judges(data, encoding, awaited, set())
+
+
+@FAST
+@given(
+    st.integers(0, 2**64 - 1) | st.integers(0, 40),
+    st.lists(neuron_id, max_size=8),
+    st.lists(edgy_float, max_size=8),
+    st.integers(0, 40),
+    st.sets(st.integers(0, 40), max_size=5),
+    st.data(),
+)
+def test_structured_currents_never_apply_an_invalid_value(step, neurons, amps, awaited, accepted, data):
+    n = min(len(neurons), len(amps))
+    if data.draw(st.booleans()):
+        neurons, amps = neurons[:n], amps[:n]  # mostly well-formed, so the value checks get exercised
+    if data.draw(st.booleans()):
+        step = awaited
+    msg = Currents(step, np.asarray(neurons, dtype=np.uint32), np.asarray(amps, dtype=np.float64), 0.0)
+    try:
+        wire = encode(msg)
+    except ValueError:
+        # Unequal lengths cannot be encoded; the validator must still refuse them if handed over directly.
+        verdict = safety.validate(msg, SPEC, awaited, accepted)
+        assert verdict in safety.REASONS
+        if step == awaited and awaited not in accepted:
+            assert verdict == "length_mismatch"
+        return
+    # Mutate the encoded bytes too: flipped, cut and appended bytes.
+    choice = data.draw(st.integers(0, 3))
+    if choice == 1 and wire:
+        i = data.draw(st.integers(0, len(wire) - 1))
+        wire = wire[:i] + bytes([wire[i] ^ data.draw(st.integers(1, 255))]) + wire[i + 1:]
+    elif choice == 2:
+        wire = wire[: data.draw(st.integers(0, len(wire)))]
+    elif choice == 3:
+        wire = wire + data.draw(st.binary(min_size=1, max_size=16))
+    plant_judges(wire, str(zenoh_encoding(Currents)), awaited, accepted)
+
+
+@FAST
+@given(st.lists(st.integers(-(2**40), 2**40), max_size=6), st.lists(edgy_float, max_size=6), st.integers(0, 40))
+def test_validate_on_values_no_decoder_could_produce(neurons, amps, step):
+    """Negative and 64-bit ids, as an in-process caller might hand them over."""
+    msg = Currents(step, np.asarray(neurons, dtype=np.int64), np.asarray(amps, dtype=np.float64))
+    out = safety.validate(msg, SPEC, step)
+    if not isinstance(out, str):
+        check_applied(out, msg)
+
+
+@FAST
+@given(st.binary(max_size=300), encodings, st.sampled_from(ALL_TYPES))
+def test_every_decoder_raises_only_decode_error(data, encoding, cls):
+    for enc in (None, encoding):
+        try:
+            decode(data, cls, encoding=enc)
+        except DecodeError:
+            pass
+    try:
+        decode_any(cls.SCHEMA_NAME, data)
+    except DecodeError:
+        pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2**64 - 1), any_float, st.lists(edgy_float, max_size=20), st.data())
+def test_potentials_round_trip_or_reject(step, t, v, data):
+    wire = encode(Potentials(step, t, np.asarray(v, dtype=np.float64)))
+    cut = data.draw(st.integers(0, len(wire)))
+    try:
+        p = decode(wire[:cut], Potentials)
+    except DecodeError:
+        assert cut < len(wire)
+        return
+    assert int(p.step) == step and p.v.shape == (len(v),)
+
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4),
+    max_leaves=12,
+)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(json_values, json_values, st.text(max_size=20), st.data())
+def test_a_runinfo_reply_is_checked_beyond_its_bytes(cfg_json, net_json, fp, data):
+    """A stranger answering the runinfo query cannot hand a node a run that does not hold together."""
+    real = json.loads(CFG.to_json()), NET.to_dict()
+    # Half the time one half is the real thing, so each check is reached.
+    c = real[0] if data.draw(st.booleans()) else cfg_json
+    n = real[1] if data.draw(st.booleans()) else net_json
+    fp = NET.fingerprint() if data.draw(st.booleans()) else fp
+    info = RunInfo(json.dumps(c), json.dumps(n), fp, 0, "x")
+    problem = common.runinfo_problem(info)
+    genuine = c == real[0] and n == real[1] and fp == NET.fingerprint()
+    if genuine:
+        assert problem is None
+    else:
+        assert problem in {"runinfo_config", "runinfo_network", "runinfo_fingerprint", "runinfo_mismatch"}
+
+
+def test_a_runinfo_whose_config_does_not_give_its_network_is_refused():
+    other = config.load("paper-n30")
+    info = RunInfo(other.to_json(), json.dumps(NET.to_dict()), NET.fingerprint(), 0, "x")
+    assert common.runinfo_problem(info) == "runinfo_mismatch"
+    info = RunInfo(CFG.to_json(), json.dumps(NET.to_dict()), NET.fingerprint(), 1, "x")  # another seed
+    assert common.runinfo_problem(info) == "runinfo_mismatch"
+    assert common.runinfo_problem(RunInfo(CFG.to_json(), json.dumps(NET.to_dict()), NET.fingerprint(), 0, "x")) is None
