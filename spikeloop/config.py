@@ -155,9 +155,10 @@ class ControllerConfig:
     # Validation (N = 15 seeds 100:140, N = 30 seeds 100:130), steady_rounds
     # 0 against 8: success 82.5 / 66.7 % against 82.5 / 70 %, median
     # objective 22.5 / 28.5 against 24.5 / 38.5, median solve 0.03 ms
-    # against 22 / 52 ms per step.
+    # against 22 / 52 ms per step.  Quality comes first, so the default keeps
+    # improving the plan (8); steady_rounds = 0 is the fast variant.
     event_tolerance: float = 1e-6
-    steady_rounds: int = 0
+    steady_rounds: int = 8
     dtype: str = "float64"
     device: str = "cpu"
     seed_offset: int = 1_000_003
