@@ -159,10 +159,8 @@ class Model:
         return out, vs, us
 
 
-class PaperTDUMPC:
-    """The paper's TDU-MPC (see module docstring)."""
-
-    name = "paper"
+class _MPC:
+    """What both controllers hold: the model on the known network and the input bounds."""
 
     def __init__(self, cfg: Config, net: Network, seed: int):
         self.cfg, self.net = cfg, net
@@ -170,7 +168,17 @@ class PaperTDUMPC:
         self.model = Model(cfg, net, dtype, dev)
         c = cfg.controller
         self.lo, self.hi = c.u_min, c.u_max
+        self.seed = [int(seed), int(c.seed_offset)]
         self.reset()
+
+    def reset(self) -> None:
+        raise NotImplementedError
+
+
+class PaperTDUMPC(_MPC):
+    """The paper's TDU-MPC (see module docstring)."""
+
+    name = "paper"
 
     def reset(self) -> None:
         self.plan: torch.Tensor | None = None
@@ -212,19 +220,10 @@ class PaperTDUMPC:
         return self.plan[0].cpu().numpy().astype(np.float64)
 
 
-class DefaultMPC:
+class DefaultMPC(_MPC):
     """Exact-model search + surrogate-gradient TDU refinement (see module docstring)."""
 
     name = "default"
-
-    def __init__(self, cfg: Config, net: Network, seed: int):
-        self.cfg, self.net = cfg, net
-        dtype, dev = _torch_setup(cfg)
-        self.model = Model(cfg, net, dtype, dev)
-        c = cfg.controller
-        self.lo, self.hi = c.u_min, c.u_max
-        self.seed = [int(seed), int(c.seed_offset)]
-        self.reset()
 
     def reset(self) -> None:
         self.rng = np.random.default_rng(self.seed)
