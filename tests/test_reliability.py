@@ -1,0 +1,346 @@
+"""Whatever arrives on the bus and whatever dies: real node processes on loopback, bounded runs.
+
+Kill times are drawn from a seeded generator, so a failure names a
+reproducible moment (printed in the assertion message).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from messages import Currents, Diagnostics, Event, Keys, Potentials, encode, zenoh_encoding
+from nodes import common
+from nodes import recover as recover_cmd
+from spikeloop import config
+
+from .conftest import REPO
+from .test_closed_loop import by_suffix, decoded, read
+
+CFG = config.load("paper-n15")
+INIT, CTRL = CFG.init.steps, list(CFG.network.ctrl)
+RNG = random.Random(20240611)
+
+
+def test_default_session_listens_on_loopback_only_without_multicast():
+    conf = common.zenoh_config()
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    # --connect adds a peer but never widens what a node listens on
+    conf = common.zenoh_config(connect=["tcp/127.0.0.1:1"])
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+
+
+# -- helpers ---------------------------------------------------------------------
+
+
+class Launch:
+    """`spikeloop run` in its own process group, with the node pids it started."""
+
+    def __init__(self, tmp: Path, *args: str):
+        self.err_path, self.out_path = tmp / "run.err", tmp / "run.out"
+        self._o, self._e = open(self.out_path, "w"), open(self.err_path, "w")
+        self.p = subprocess.Popen(
+            [sys.executable, "-m", "nodes.run", *args], stdout=self._o, stderr=self._e, cwd=REPO, start_new_session=True
+        )
+
+    @property
+    def err(self) -> str:
+        return self.err_path.read_text()
+
+    @property
+    def out(self) -> str:
+        return self.out_path.read_text()
+
+    def wait_for(self, text: str, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while text not in self.err:
+            assert self.p.poll() is None and time.monotonic() < deadline, f"{text!r} not seen\n{self.err[-3000:]}"
+            time.sleep(0.05)
+
+    def pid(self, node: str) -> int:
+        kids = Path(f"/proc/{self.p.pid}/task/{self.p.pid}/children").read_text().split()
+        for k in kids:
+            if f"nodes.{node}" in Path(f"/proc/{k}/cmdline").read_bytes().replace(b"\0", b" ").decode():
+                return int(k)
+        raise AssertionError(f"no {node} process under the launcher")
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"launcher still running after {timeout} s\n{self.err[-3000:]}") from None
+
+    def close(self) -> None:
+        if self.p.poll() is None:
+            os.killpg(self.p.pid, signal.SIGKILL)
+            self.p.wait()
+        self._o.close()
+        self._e.close()
+
+
+@pytest.fixture
+def run(tmp_path, prefix):
+    made = []
+
+    def start(*args: str) -> Launch:
+        la = Launch(tmp_path, *args, "--prefix", prefix, "--progress", "0")
+        made.append(la)
+        return la
+
+    yield start
+    for la in made:
+        la.close()
+
+
+def counters(topics, suffix):
+    diag = decoded(topics, suffix, Diagnostics)
+    assert diag, f"no diagnostics on {suffix}"
+    return dict(zip(diag[-1].names, diag[-1].counts.tolist()))
+
+
+def events(topics):
+    return decoded(topics, "events", Event)
+
+
+# -- bad input during a run --------------------------------------------------------
+
+
+def garbage(k: Keys) -> list[tuple[str, bytes, str]]:
+    """(key, payload, encoding): one of each kind of bad input, on every key the nodes read."""
+    cur_enc, pot_enc, ev_enc = (str(zenoh_encoding(t)) for t in (Currents, Potentials, Event))
+    good = encode(Currents(INIT, np.array(CTRL, dtype=np.uint32), np.full(5, 1.0)))
+    hdr = b"\x00\x01\x00\x00"
+    items = [
+        (good[:9], cur_enc),  # truncated
+        (good + b"\x01" * 9, cur_enc),  # oversized
+        (b"\x00\x00\x00\x00" + good[4:], cur_enc),  # big-endian header
+        (hdr + b"\x07" + b"\x00" * 7 + b"\x02\x00\x00\x00" + b"\x00" * 8 + b"\x01\x00\x00\x00" + b"\x00" * 16, cur_enc),
+        (good, "text/plain"),  # wrong encoding
+        (good, pot_enc),  # claims another type
+        (b"\xde\xad\xbe\xef" * 5, cur_enc),
+        (b"", cur_enc),
+    ]
+    ctrl = np.array(CTRL, dtype=np.uint32)
+    # Built at send time for the step the plant awaits, so the value checks (not the step check) refuse them.
+    bad_values = [
+        lambda s: Currents(s, ctrl, np.array([1, 2, np.nan, 4, 5.0])),
+        lambda s: Currents(s, ctrl, np.array([1, 2, np.inf, 4, 5.0])),
+        lambda s: Currents(s, np.array([0, 1, 2, 3, 99], dtype=np.uint32), np.ones(5)),
+        lambda s: Currents(s, np.array([0, 1, 2, 3, 7], dtype=np.uint32), np.ones(5)),
+        lambda s: Currents(s, ctrl, np.full(5, CFG.controller.u_max * 10)),
+        lambda s: Currents(s, ctrl, np.full(5, -1.0)),
+        lambda s: Currents(s, np.array([0, 1], dtype=np.uint32), np.ones(2) * np.nan),
+        lambda s: Currents(2**62, ctrl, np.ones(5)),  # far future
+        lambda s: Currents(INIT, ctrl, np.ones(5)),  # past, or once taken, duplicate
+    ]
+    out = [(k.currents, d, e) for d, e in items] + [(k.currents, m, cur_enc) for m in bad_values]
+    out += [
+        (k.potentials, b"\x00\x01\x00\x00garbage", pot_enc),
+        (k.potentials, encode(Potentials(0, 0.0, np.zeros(3))), pot_enc),  # wrong size
+        (k.potentials, encode(Potentials(0, 0.0, np.full(15, np.nan))), pot_enc),
+        (k.potentials, b"\x01\x02", "application/octet-stream"),
+        (k.events, b"\x00\x01\x00\x00\xff\xff\xff\xff", ev_enc),
+        (k.events, b"not cdr at all", ev_enc),
+    ]
+    return out
+
+
+def step_of(sample) -> int:
+    data = sample.payload.to_bytes()
+    return int.from_bytes(data[4:12], "little") if len(data) >= 12 else 0
+
+
+def test_garbage_from_an_independent_session_is_counted_recorded_and_never_applied(run, tmp_path, prefix, port):
+    k = Keys(prefix)
+    path = tmp_path / "g.mcap"
+    items = garbage(k)
+    sent: dict[str, list[bytes]] = {}
+    stop, sent_n = threading.Event(), [0]
+    ses = junk_q = None
+
+    awaited = [0]
+
+    def inject():
+        i = 0
+        while not stop.is_set() and sent_n[0] < 3000:
+            key, data, enc = items[i % len(items)]
+            if callable(data):
+                data = encode(data(awaited[0]))
+            ses.put(key, data, encoding=enc)
+            sent.setdefault(key, []).append(data)
+            sent_n[0] += 1
+            i += 1
+            time.sleep(0.002)
+
+    la = run("paper-n15", "--controller", "constant", "--t-end", "1500", "--clock", "realtime",
+             "--port", str(port), "--out", str(path))
+    t = threading.Thread(target=inject, daemon=True)
+    try:
+        la.wait_for("waiting for", 60)  # the plant listens: connect to it
+        ses = zenoh.open(common.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
+        # A stranger also answers the runinfo query, with junk: the nodes must take the plant's answer.
+        junk_q = ses.declare_queryable(k.runinfo, lambda q: q.reply(k.runinfo, b"\x00\x01\x00\x00junk"))
+        # The plant awaits the currents for the step whose potentials it has just published.
+        watch = ses.declare_subscriber(k.potentials, lambda smp: awaited.__setitem__(0, step_of(smp)))
+        t.start()
+        rc = la.wait(120)
+    finally:
+        stop.set()
+        if t.is_alive() or sent_n[0]:
+            t.join(5)
+        if ses is not None:
+            junk_q.undeclare()
+            watch.undeclare()
+            ses.close()
+    assert rc == 0, la.err[-3000:]
+    assert sent_n[0] > 2 * len(items)
+    summary, _, topics = read(path)
+    assert summary is not None
+    plant = counters(topics, "plant/diagnostics")
+    for reason in ("decode_truncated", "decode_oversized", "decode_header", "decode_mismatch", "decode_encoding",
+                   "decode_empty", "non_finite", "neuron_out_of_range", "neuron_not_ctrl", "out_of_bounds",
+                   "future_step"):
+        assert plant.get(f"rejected.{reason}", 0) > 0, (reason, plant)
+    assert plant["accepted"] > 0
+    ctl = counters(topics, "controller/diagnostics")
+    for reason in ("decode_header", "wrong_size", "non_finite", "decode_encoding", "decode_length", "runinfo_config"):
+        assert ctl.get(f"rejected.{reason}", 0) > 0 or reason in ("decode_length", "runinfo_config"), (reason, ctl)
+    rec = counters(topics, "recorder/diagnostics")
+    assert rec.get("rejected.encoding", 0) > 0 and rec.get("rejected.decode_header", 0) > 0, rec
+    # Every value applied is the constant controller's (or zero when its input missed the clock).
+    applied = decoded(topics, "plant/applied", Currents)[INIT:]
+    assert applied and all(set(a.amplitude.tolist()) <= {0.0, CFG.controller.constant} for a in applied)
+    assert all(a.neurons.tolist() == CTRL for a in applied)
+    # The raw garbage is in the file, byte for byte.
+    recorded = {t: {m.data for _, m in by_suffix(topics, t)} for t in ("controller/currents", "plant/potentials")}
+    assert b"\xde\xad\xbe\xef" * 5 in recorded["controller/currents"]
+    assert b"\x00\x01\x00\x00garbage" in recorded["plant/potentials"]
+    # One line per reason and key, not one per message.
+    lines = [ln for ln in la.err.splitlines() if "rejected input on" in ln]
+    assert 0 < len(lines) < sent_n[0] / 4, len(lines)
+
+
+# -- nodes that die ------------------------------------------------------------------
+
+
+def test_controller_killed_stops_the_plant_with_a_clear_error(run, tmp_path):
+    path = tmp_path / "c.mcap"
+    la = run("paper-n15", "--controller", "constant", "--clock", "realtime", "--t-end", "8000", "--out", str(path),
+             "--set", "faults.on_controller_lost=stop")
+    la.wait_for("stepping:", 60)
+    delay = RNG.uniform(0.3, 1.5)
+    time.sleep(delay)
+    os.kill(la.pid("controller"), signal.SIGKILL)
+    killed_at = time.time_ns()
+    rc = la.wait(60)
+    err = la.err
+    assert rc == 1, err[-3000:]
+    assert "controller died (killed by SIGKILL)" in err and "first to fail: controller" in err, err[-3000:]
+    assert "controller lost at step" in err and "faults.on_controller_lost=stop" in err
+    summary, _, topics = read(path)
+    assert summary is not None
+    ev = events(topics)
+    (lost,) = [e for e in ev if e.kind == "controller_lost"]
+    assert any(e.kind == "error" and e.node == "plant" for e in ev)
+    (m,) = [m for (_, m), e in zip(by_suffix(topics, "events"), ev) if e.kind == "controller_lost"]
+    # noticed within a second of the kill (loopback link closes at once)
+    assert m.log_time - killed_at < 1e9, (delay, (m.log_time - killed_at) / 1e9)
+    applied = decoded(topics, "plant/applied", Currents)
+    assert all(not a.amplitude.any() for a in applied if a.step > lost.step), "non-zero current after the loss"
+
+
+def spawn_loop(spawn, port, prefix, path, *plant_args):
+    ep = f"tcp/127.0.0.1:{port}"
+    plant = spawn.node("plant", "--listen", ep, "--prefix", prefix, "--progress", "0", *plant_args)
+    rec = spawn.node("recorder", "--connect", ep, "--prefix", prefix, "--out", str(path))
+    ctl = spawn.node("controller", "--connect", ep, "--prefix", prefix, label="controller-1")
+    return plant, rec, ctl, ep
+
+
+@pytest.mark.parametrize("policy, clock", [("wait", "lockstep"), ("open_loop", "realtime")])
+def test_a_restarted_controller_resumes_control(spawn, port, prefix, tmp_path, policy, clock):
+    path = tmp_path / "r.mcap"
+    t_end = "8000" if clock == "lockstep" else "6000"
+    plant, rec, ctl, ep = spawn_loop(
+        spawn, port, prefix, path, "--clock", clock, "--t-end", t_end, "--set", "controller.name=constant",
+        "--set", f"faults.on_controller_lost={policy}",
+    )
+    plant.wait_for_text("stepping:", 60)
+    time.sleep(RNG.uniform(0.3, 1.0))
+    ctl.popen.kill()
+    plant.wait_for_text("controller lost at step", 10)
+    time.sleep(0.5)
+    ctl2 = spawn.node("controller", "--connect", ep, "--prefix", prefix, label="controller-2")
+    plant.wait_for_text("controller back at step", 60)
+    assert plant.wait(150) == 0, plant.err[-3000:]
+    assert ctl2.wait(20) == 0 and rec.wait(20) == 0, rec.err[-2000:]
+    summary, _, topics = read(path)
+    assert summary is not None
+    ev = events(topics)
+    (lost,) = [e for e in ev if e.kind == "controller_lost"]
+    (back,) = [e for e in ev if e.kind == "controller_back"]
+    assert json.loads(lost.detail)["policy"] == policy and back.step >= lost.step
+    applied = {int(a.step): a for a in decoded(topics, "plant/applied", Currents)}
+    n = CFG.init.steps + int(float(t_end) / CFG.neuron.dt)
+    assert sorted(applied) == list(range(n)), "every step applied once"
+    between = [applied[s] for s in range(lost.step + 1, back.step)]
+    assert all(not a.amplitude.any() for a in between), "only zero current while the controller was lost"
+    after = [applied[s] for s in range(back.step + 1, n)]
+    assert any(a.amplitude.any() for a in after), "the new controller took over"
+    if clock == "lockstep":
+        # paused, not stepping open loop: the restarted controller answered every step from its return on
+        assert all(np.all(applied[s].amplitude == CFG.controller.constant) for s in range(back.step, n))
+    (cont,) = [e for e in ev if e.kind == "continuity"]
+    assert next(iter(json.loads(cont.detail).values()))["lost"] == 0
+
+
+def test_recorder_killed_leaves_a_file_recoverable_to_within_a_second(run, tmp_path):
+    path = tmp_path / "k.mcap"
+    la = run("paper-n15", "--controller", "constant", "--clock", "realtime", "--t-end", "5000", "--out", str(path))
+    la.wait_for("stepping:", 60)
+    time.sleep(RNG.uniform(1.2, 2.5))
+    killed_at = time.time_ns()
+    os.kill(la.pid("recorder"), signal.SIGKILL)
+    rc = la.wait(60)
+    err = la.err
+    assert rc == 1 and "recorder died (killed by SIGKILL)" in err and "first to fail: recorder" in err, err[-3000:]
+    assert "recorder lost at step" in err
+    assert "Table I" in la.out, "the run went on to its end (faults.on_recorder_lost=continue)"
+    fixed = tmp_path / "fixed.mcap"
+    assert recover_cmd.main([str(path), str(fixed)]) == 0
+    summary, meta, topics = read(fixed)
+    assert "spikeloop.run" in meta
+    last = max(m.log_time for msgs in topics.values() for _, m in msgs)
+    assert last >= killed_at - 1e9, f"recovered up to {(killed_at - last) / 1e9:.2f} s before the kill"
+    steps = [p.step for p in decoded(topics, "plant/potentials", Potentials)]
+    assert steps == list(range(len(steps))) and len(steps) > INIT
+
+
+def test_plant_killed_the_others_finish_and_the_launcher_names_it(run, tmp_path):
+    path = tmp_path / "p.mcap"
+    la = run("paper-n15", "--controller", "constant", "--clock", "realtime", "--t-end", "8000", "--out", str(path))
+    la.wait_for("stepping:", 60)
+    time.sleep(RNG.uniform(0.3, 1.5))
+    os.kill(la.pid("plant"), signal.SIGKILL)
+    t0 = time.monotonic()
+    rc = la.wait(40)
+    err = la.err
+    assert rc == 1 and "plant died (killed by SIGKILL)" in err and "first to fail: plant" in err, err[-3000:]
+    assert "the plant went away" in err  # both the controller's and the recorder's message
+    assert "did not stop, killing it" not in err, "a node hung"
+    assert time.monotonic() - t0 < 15
+    summary, _, topics = read(path)
+    assert summary is not None, "the recorder finished its file"
+    assert any(e.kind == "continuity" for e in events(topics))
