@@ -1,0 +1,97 @@
+"""The secure profile of `spikeloop secure-config`: TLS, user/password and access control, on loopback."""
+
+from __future__ import annotations
+
+import json
+import stat
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from messages import Currents, Keys, encode, zenoh_encoding
+from nodes import common, secure_config
+from spikeloop import config
+
+from .test_closed_loop import decoded, read
+
+CFG = config.load("paper-n15")
+INIT, CTRL = CFG.init.steps, np.array(CFG.network.ctrl, dtype=np.uint32)
+FORGED = 7.0  # within bounds and for V_ctrl: only the access control can keep it out
+
+
+def session(path, **replace) -> zenoh.Session:
+    conf = common.zenoh_config(file=str(path))
+    for key, value in replace.items():
+        conf.insert_json5(key, json.dumps(value))
+    return zenoh.open(conf)
+
+
+def test_generated_files_are_private_and_every_config_loads(tmp_path):
+    paths = secure_config.generate(tmp_path / "sec", "lab/x", 17447)
+    assert stat.S_IMODE((tmp_path / "sec").stat().st_mode) == 0o700
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in (tmp_path / "sec").iterdir())
+    for node, path in paths.items():
+        conf = common.zenoh_config(file=str(path))
+        listen = json.loads(conf.get_json("listen/endpoints"))
+        assert all(e.startswith("tls/127.0.0.1:") for e in listen)
+        assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+        acl = json.loads(conf.get_json("access_control"))
+        assert acl["enabled"] and acl["default_permission"] == "deny"
+        (rule,) = [r for r in acl["rules"] if r["id"] == "controller-puts"]
+        assert rule["key_exprs"] == ["lab/x/controller/**"]
+
+
+def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_path):
+    k = Keys(prefix)
+    paths = secure_config.generate(tmp_path / "sec", prefix, port)
+    path = tmp_path / "s.mcap"
+    plant = spawn.node("plant", "--zenoh-config", str(paths["plant"]), "--prefix", prefix, "--clock", "realtime",
+                       "--t-end", "2500", "--set", "controller.name=constant", "--progress", "0")
+    rec = spawn.node("recorder", "--zenoh-config", str(paths["recorder"]), "--prefix", prefix, "--out", str(path))
+    ctl = spawn.node("controller", "--zenoh-config", str(paths["controller"]), "--prefix", prefix)
+    plant.wait_for_text("waiting for", 60)
+    # A node of this CA, but not the controller: it links up, and its puts on currents are denied.
+    intruder = session(paths["recorder"])
+    # No certificate at all, and the wrong password: neither gets a link.
+    plain = zenoh.open(common.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
+    wrong = session(paths["recorder"], **{"transport/auth/usrpwd/password": "guess"})
+    awaited, stop, sent, peers = [INIT], threading.Event(), [0], {"intruder": 0, "plain": 0, "wrong": 0}
+    watch = intruder.declare_subscriber(
+        k.potentials, lambda s: awaited.__setitem__(0, int.from_bytes(s.payload.to_bytes()[4:12], "little"))
+    )
+
+    def forge():
+        while not stop.is_set() and sent[0] < 2000:
+            data = encode(Currents(awaited[0], CTRL, np.full(CTRL.size, FORGED), 0.0))
+            for name, s in (("intruder", intruder), ("plain", plain), ("wrong", wrong)):
+                s.put(k.currents, data, encoding=zenoh_encoding(Currents))
+                peers[name] = max(peers[name], len(s.info.peers_zid()))
+            sent[0] += 1
+            time.sleep(0.003)
+
+    t = threading.Thread(target=forge, daemon=True)
+    t.start()
+    try:
+        assert plant.wait(90) == 0, plant.err[-3000:]
+        assert ctl.wait(20) == 0 and rec.wait(20) == 0, rec.err[-2000:]
+    finally:
+        stop.set()
+        t.join(5)
+        watch.undeclare()
+        for s in (intruder, plain, wrong):
+            s.close()
+    assert sent[0] > 100
+    assert peers["intruder"] >= 1, "the intruder with a valid certificate linked up"
+    assert peers["plain"] == 0 and peers["wrong"] == 0, peers
+    summary, _, topics = read(path)
+    assert summary is not None
+    applied = decoded(topics, "plant/applied", Currents)[INIT:]
+    assert len(applied) == 2500
+    assert not any(np.any(a.amplitude == FORGED) for a in applied), "a forged current was applied"
+    # The real controller's input, or zero where it missed the real-time clock (TLS on a loaded machine).
+    assert all(set(a.amplitude.tolist()) <= {0.0, CFG.controller.constant} for a in applied)
+    assert sum(np.all(a.amplitude == CFG.controller.constant) for a in applied) > 0.5 * len(applied)
+    # Nor did the recorder, under the same rules, take the forged puts.
+    assert all(not np.any(c.amplitude == FORGED) for c in decoded(topics, "controller/currents", Currents))
