@@ -47,7 +47,7 @@ def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_pat
     k = Keys(prefix)
     paths = secure_config.generate(tmp_path / "sec", prefix, port)
     path = tmp_path / "s.mcap"
-    plant = spawn.node("plant", "--zenoh-config", str(paths["plant"]), "--prefix", prefix, "--clock", "realtime",
+    plant = spawn.node("plant", "--zenoh-config", str(paths["plant"]), "--prefix", prefix,
                        "--t-end", "2500", "--set", "controller.name=constant", "--progress", "0")
     rec = spawn.node("recorder", "--zenoh-config", str(paths["recorder"]), "--prefix", prefix, "--out", str(path))
     ctl = spawn.node("controller", "--zenoh-config", str(paths["controller"]), "--prefix", prefix)
@@ -90,8 +90,7 @@ def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_pat
     applied = decoded(topics, "plant/applied", Currents)[INIT:]
     assert len(applied) == 2500
     assert not any(np.any(a.amplitude == FORGED) for a in applied), "a forged current was applied"
-    # The real controller's input, or zero where it missed the real-time clock (TLS on a loaded machine).
-    assert all(set(a.amplitude.tolist()) <= {0.0, CFG.controller.constant} for a in applied)
-    assert sum(np.all(a.amplitude == CFG.controller.constant) for a in applied) > 0.5 * len(applied)
+    # Lock-step: the plant took every step with the real controller's input, however many forgeries raced it.
+    assert all(np.all(a.amplitude == CFG.controller.constant) for a in applied)
     # Nor did the recorder, under the same rules, take the forged puts.
     assert all(not np.any(c.amplitude == FORGED) for c in decoded(topics, "controller/currents", Currents))
