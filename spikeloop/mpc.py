@@ -37,6 +37,7 @@ from __future__ import annotations
 import sys
 
 import numpy as np
+import scipy.sparse as sp
 import torch
 
 from . import izhikevich as izh
@@ -80,21 +81,34 @@ class SurrogateDrive(torch.autograd.Function):
 class Model:
     """The plant's equations on a known network, for numpy or torch batches."""
 
-    def __init__(self, cfg: Config, net: Network, dtype=torch.float64, device=torch.device("cpu")):
+    def __init__(
+        self, cfg: Config, net: Network, dtype=torch.float64, device=torch.device("cpu"), sparse: bool | None = None
+    ):
         self.cfg, self.net = cfg, net
         self.p, self.syn = neuron_params(cfg), soft_synapse(cfg)
         c = cfg.controller
         self.wide = izh.SoftSynapse(sigma=c.surrogate_sigma, v_half=c.surrogate_v_half)
-        self.w_np = np.asarray(net.weights, dtype=np.float64)
-        self.w_t = torch.as_tensor(self.w_np.T.copy(), dtype=dtype, device=device)
         self.dtype, self.device = dtype, device
-        # (n_ctrl, n) 0/1 matrix: a plan row times it is the external current
-        scatter = np.zeros((net.ctrl.size, net.n))
-        scatter[np.arange(net.ctrl.size), net.ctrl] = 1.0
-        self.scatter = torch.as_tensor(scatter, dtype=dtype, device=device)
         self.ctrl, self.v1, self.v2 = net.ctrl, net.v1, net.v2
-        # [S(v), plan row] @ w_ext is the whole input current of one step
-        self.w_ext = np.vstack([self.w_np.T, scatter])
+        # Large networks keep the plant's CSR matrix: a dense copy at N = 10,000
+        # would be 800 MB, and the (n_ctrl, n) scatter matrix another 270 MB.
+        self.sparse = sp.issparse(net.weights) if sparse is None else sparse
+        if self.sparse:
+            self.w_csr = sp.csr_matrix(net.weights)
+            coo = self.w_csr.tocoo()
+            idx = torch.as_tensor(np.vstack([coo.row, coo.col]), dtype=torch.int64)
+            self.w_sp = torch.sparse_coo_tensor(
+                idx, coo.data, coo.shape, dtype=dtype, device=device, check_invariants=True
+            ).coalesce()
+        else:
+            w_np = np.asarray(net.weights, dtype=np.float64)
+            self.w_t = torch.as_tensor(w_np.T.copy(), dtype=dtype, device=device)
+            # (n_ctrl, n) 0/1 matrix: a plan row times it is the external current
+            scatter = np.zeros((net.ctrl.size, net.n))
+            scatter[np.arange(net.ctrl.size), net.ctrl] = 1.0
+            self.scatter = torch.as_tensor(scatter, dtype=dtype, device=device)
+            # [S(v), plan row] @ w_ext is the whole input current of one step
+            self.w_ext = np.vstack([w_np.T, scatter])
         # fired mask @ count = (V1 fires, V2 fires)
         self.count = np.zeros((net.n, 2))
         self.count[net.v1, 0] = 1.0
@@ -112,7 +126,12 @@ class Model:
         for h in range(plan.shape[1]):
             vv = vs[-1]
             drive = SurrogateDrive.apply(vv, self.syn, self.wide) if surrogate else izh.sigmoid_drive(vv, self.syn)
-            cur = drive @ self.w_t + plan[:, h] @ self.scatter
+            if self.sparse:
+                cur = torch.sparse.mm(self.w_sp, drive.T).T.index_add(
+                    1, torch.as_tensor(self.ctrl, device=self.device), plan[:, h]
+                )
+            else:
+                cur = drive @ self.w_t + plan[:, h] @ self.scatter
             vn, uu = izh.step(vv, uu, cur, self.p)
             vs.append(vn)
         return vs
@@ -143,16 +162,21 @@ class Model:
     def _rollout(self, v, u, plans, keep):
         b, hz, nc = plans.shape
         n = v.size
-        x = np.empty((b, n + nc))
+        x = None if self.sparse else np.empty((b, n + nc))
         vv = np.broadcast_to(v, (b, n))
         uu = np.broadcast_to(u, (b, n))
         out = np.empty((b, hz, 2))
         vs = np.empty((b, hz, n)) if keep else None
         us = np.empty((b, hz, n)) if keep else None
         for h in range(hz):
-            x[:, :n] = izh.sigmoid_drive(vv, self.syn)
-            x[:, n:] = plans[:, h]
-            vv, uu = izh.step(vv, uu, x @ self.w_ext, self.p)
+            if self.sparse:
+                cur = (self.w_csr @ izh.sigmoid_drive(vv, self.syn).T).T
+                cur[:, self.ctrl] += plans[:, h]
+            else:
+                x[:, :n] = izh.sigmoid_drive(vv, self.syn)
+                x[:, n:] = plans[:, h]
+                cur = x @ self.w_ext
+            vv, uu = izh.step(vv, uu, cur, self.p)
             np.matmul(vv >= self.p.v_peak, self.count, out=out[:, h])
             if keep:
                 vs[:, h], us[:, h] = vv, uu

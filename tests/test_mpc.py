@@ -117,13 +117,16 @@ def _plant_trajectory(cfg, pl, plan):
     return np.array(vs)
 
 
-def test_batched_exact_rollout_matches_the_plant():
+@pytest.mark.parametrize("sparse", [False, True])
+def test_batched_exact_rollout_matches_the_plant(sparse):
+    # sparse=True is the path large networks (scipy CSR weights) take
     cfg = config.load("paper-n30")
     rng = np.random.default_rng(0)
     plans = rng.choice([0.0, 40.0], size=(5, 12, 10)) * rng.random((5, 12, 10))
     for seed in (0, 1):
         pl0, v, u = state_after_init(cfg, seed)
-        m = mpc.Model(cfg, pl0.net)
+        m = mpc.Model(cfg, pl0.net, sparse=sparse)
+        assert m.sparse is sparse
         fires = m.fires_exact(v, u, plans)
         for b in range(plans.shape[0]):
             pl, _, _ = state_after_init(cfg, seed)
@@ -186,10 +189,11 @@ def test_negative_event_tolerance_searches_at_every_step():
     assert closed_loop(cfg, 4).searches == cfg.n_steps
 
 
-def test_torch_model_rollout_matches_the_plant():
+@pytest.mark.parametrize("sparse", [False, True])
+def test_torch_model_rollout_matches_the_plant(sparse):
     cfg = config.load("paper-n15")
     pl0, v, u = state_after_init(cfg, 2)
-    m = mpc.Model(cfg, pl0.net)
+    m = mpc.Model(cfg, pl0.net, sparse=sparse)
     plan = np.random.default_rng(1).uniform(0, 40, size=(8, 5))
     vs = m.rollout(m.tensor(v), m.tensor(u), m.tensor(plan)[None])
     got = torch.stack(vs, 1)[0].numpy()
