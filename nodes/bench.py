@@ -9,7 +9,12 @@ Parts (``--only`` picks some):
   (benchmarks/zenoh_loop.py), plus the real plant and ``none`` controller nodes.
 * plant: plant step time at N = 1,000 and 10,000 against Brian2 on the same
   network and against the plant's generic step (benchmarks/plant_vs_brian2.py).
-* recorder: not measured yet (see the skip reason).
+* recorder: messages per second the recorder writes with zero loss at N = 30
+  and 10,000, from a stand-in plant publishing with BLOCK at increasing rates
+  (benchmarks/recorder_throughput.py); goals 10 kHz and 1 kHz.
+* soak: a real-time paper-n30 run through ``spikeloop run`` with the
+  ``random`` controller (60 s, 10 s with --quick): lost messages, late and
+  missing inputs, each node's RSS at start and end (benchmarks/soak.py).
 * cuda: whether the controller could run with controller.device = cuda.
 """
 
@@ -26,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-PARTS = ("controller", "loop", "plant", "recorder", "cuda")
+PARTS = ("controller", "loop", "plant", "recorder", "soak", "cuda")
 # Aizawa et al., Sec. IV: mean computation time of one control input (1 ms of plant time).
 PAPER_SOLVE_S = {"paper-n15": 106.0, "paper-n30": 353.0}
 
@@ -103,8 +108,18 @@ def part_plant(quick: bool, log) -> dict:
 
 
 def part_recorder(quick: bool, log) -> dict:
-    return {"skipped": "not measured: the recorder only records after a plant answers its runinfo query, "
-                       "and the stand-in publisher for that is not written yet"}
+    _benchmarks()
+    import recorder_throughput as rt
+
+    plan = {30: [1000, 10000], 10000: [1000]} if quick else {30: [1000, 5000, 10000, 20000], 10000: [250, 500, 1000, 2000]}
+    return rt.bench(plan, 1.0 if quick else 3.0, log=log)
+
+
+def part_soak(quick: bool, log) -> dict:
+    _benchmarks()
+    import soak
+
+    return soak.soak(10.0 if quick else 60.0, log=log)
 
 
 def part_cuda(quick: bool, log) -> dict:
@@ -123,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     log = lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True)  # noqa: E731
     funcs = {"controller": part_controller, "loop": part_loop, "plant": part_plant,
-             "recorder": part_recorder, "cuda": part_cuda}
+             "recorder": part_recorder, "soak": part_soak, "cuda": part_cuda}
     result = {"machine": machine(), "quick": args.quick}
     t0 = time.monotonic()
     for name in args.only or PARTS:
@@ -185,10 +200,25 @@ def render(r: dict) -> str:
         else:
             lines.append("plant step time (baselines: Brian2 on the same network; the plant's generic step):")
             lines += ["  " + pvb.format_row(x) for x in pl["rows"]]
-    for name in ("recorder", "cuda"):
-        if name in r:
-            v = r[name]
-            lines.append(f"{name}: " + (f"skipped: {v['skipped']}" if "skipped" in v else json.dumps(v)))
+    if "recorder" in r:
+        _benchmarks()
+        import recorder_throughput as rt
+
+        rc = r["recorder"]
+        if "skipped" in rc:
+            lines.append(f"recorder: skipped: {rc['skipped']}")
+        else:
+            lines.append(f"recorder throughput ({rc['seconds']:g} s per rate, BLOCK publisher; goals {rc['goals']}):")
+            lines += ["  " + rt.format_row(x) for x in rc["rows"]]
+    if "soak" in r:
+        _benchmarks()
+        import soak
+
+        sk = r["soak"]
+        lines.append(f"soak: skipped: {sk['skipped']}" if "skipped" in sk else soak.format_result(sk))
+    if "cuda" in r:
+        v = r["cuda"]
+        lines.append("cuda: " + (f"skipped: {v['skipped']}" if "skipped" in v else json.dumps(v)))
     lines.append(f"(bench took {r['wall_s']:.0f} s)")
     return "\n".join(lines)
 
