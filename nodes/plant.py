@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from array import array
 import sys
 import time
 
@@ -24,7 +25,7 @@ from messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials
 from spikeloop import config as cfgmod
 from spikeloop import safety
 from spikeloop.network import generate
-from spikeloop.objective import fire_counts
+from spikeloop.objective import FireCounter
 from spikeloop.plant import Plant
 
 from . import common
@@ -41,8 +42,8 @@ class Stopped(Exception):
     """SIGINT / SIGTERM."""
 
 
-def solve_stats(ms: list[float]) -> dict[str, float | int]:
-    if not ms:
+def solve_stats(ms) -> dict[str, float | int]:
+    if not len(ms):
         return {"n": 0}
     a = np.asarray(ms)
     return {
@@ -75,9 +76,9 @@ class PlantNode:
         self.resend = False  # a controller came back while the plant waits: it needs this step's potentials again
         self.current: Potentials | None = None
         self.last_input_at: float | None = None  # realtime watchdog: monotonic time of the last accepted input
-        self.accepted: set[int] = set()  # steps taken with currents of their own
+        self.accepted = safety.RecentSteps()  # steps taken with currents of their own
         self.pending: dict[int, tuple[np.ndarray, float]] = {}  # step -> (currents, solve_ms)
-        self.solve_ms: list[float] = []
+        self.solve_ms = array("d")  # 8 bytes a step: the only per-step state kept
         self.last: tuple[int, np.ndarray, float] | None = None  # the latest accepted input (realtime hold)
         self.step = 0
         info = RunInfo(
@@ -328,7 +329,7 @@ class PlantNode:
         all_n = np.arange(n, dtype=np.uint32)
         ctrl = self.spec.ctrl.astype(np.uint32)
         every = self.args.progress if self.args.progress is not None else max(1, cfg.n_steps // 5)
-        vs = []
+        counter = FireCounter(cfg, self.net.v1, self.net.v2)
         total = self.init_steps + cfg.n_steps
         init_cur = self.sim.init_currents(self.args.seed)
         for s in range(total):
@@ -347,7 +348,7 @@ class PlantNode:
                 self.out_applied.put(Currents(s, all_n, init_cur[s], 0.0))
                 self.sim.advance(init_cur[s])
                 continue
-            vs.append(v)
+            counter.add(s - self.init_steps, v)
             if s == self.init_steps:
                 self.last_input_at = time.monotonic()
             cur, ms = self.control_input(s, take_at)
@@ -359,9 +360,9 @@ class PlantNode:
         self.step = total
         self.running = False
         v = self.sim.state.v.copy()
-        vs.append(v)
+        counter.add(cfg.n_steps, v)
         self.out_pot.put(Potentials(total, self.time_ms, v))
-        fires = fire_counts(np.array(vs), cfg, self.net.v1, self.net.v2)
+        fires = counter.fires
         summary = {
             "fires": fires.as_dict(),
             "objective": fires.objective,

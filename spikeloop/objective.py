@@ -74,3 +74,26 @@ def stage_cost(v, v_next, target_v1, v1, v2, v_peak: float, c: float):
     if target_v1:
         return drive[..., v1].sum(-1) + quiet[..., v2].sum(-1)
     return quiet[..., v1].sum(-1) + drive[..., v2].sum(-1)
+
+
+class FireCounter:
+    """fire_counts, one potential at a time: constant memory for runs of any length."""
+
+    def __init__(self, cfg: Config, v1, v2):
+        self.vp, self.ks, self.ke = cfg.neuron.v_peak, cfg.switch_step, cfg.n_steps
+        self.v1, self.v2 = np.asarray(v1), np.asarray(v2)
+        self.counts = np.zeros(4, dtype=np.int64)  # v1_i1, v2_i1, v1_i2, v2_i2
+
+    def add(self, k: int, v: np.ndarray) -> None:
+        """v[k], for k = 0 .. n_steps in order; later potentials are ignored as fire_counts ignores them."""
+        if k > self.ke:
+            return
+        f = np.asarray(v) >= self.vp
+        off = 0 if targets_v1(k, self.ks, self.ke) else 2
+        self.counts[off] += int(f[self.v1].sum())
+        self.counts[off + 1] += int(f[self.v2].sum())
+
+    @property
+    def fires(self) -> Fires:
+        return Fires(*(int(c) for c in self.counts))
+

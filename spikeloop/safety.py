@@ -9,6 +9,7 @@ reason string that the plant uses directly as a counter name.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Container
 from dataclasses import dataclass
 
@@ -74,3 +75,32 @@ def validate(msg, spec: InputSpec, awaited: int, accepted: Container[int] = ()) 
     out = np.zeros(spec.ctrl.size)
     out[slot] = amp
     return out
+
+
+class RecentSteps:
+    """The last `maxlen` steps that had currents accepted, for duplicate detection.
+
+    A plant runs for hours; remembering every accepted step would grow without
+    bound.  A repeat of a step older than the window is still refused, as
+    "past_step" instead of "duplicate_step".
+    """
+
+    def __init__(self, maxlen: int = 4096):
+        self._order: deque[int] = deque()
+        self._set: set[int] = set()
+        self.maxlen = maxlen
+
+    def add(self, step: int) -> None:
+        if step in self._set:
+            return
+        self._order.append(step)
+        self._set.add(step)
+        if len(self._order) > self.maxlen:
+            self._set.discard(self._order.popleft())
+
+    def __contains__(self, step: object) -> bool:
+        return step in self._set
+
+    def __len__(self) -> int:
+        return len(self._order)
+

@@ -856,3 +856,18 @@ class TestEpisode:
         assert np.array_equal(a.i_ctrl, b.i_ctrl) and np.array_equal(a.v, b.v)
         assert a.i_ctrl.min() >= 0.0 and a.i_ctrl.max() <= 40.0
         assert not np.array_equal(a.i_ctrl, episode.run(n15, 3, "random").i_ctrl)
+
+
+@pytest.mark.parametrize("t_e", [20.0, 47.0])
+def test_fire_counter_equals_fire_counts(t_e):
+    cfg = config.load("paper-n15", [f"task.t_e={t_e}"])
+    rng = np.random.default_rng(3)
+    v = rng.choice([-65.0, 30.0, 120.0], p=[0.7, 0.2, 0.1], size=(cfg.n_steps + 1, 15))
+    v1, v2 = np.arange(5, 10), np.arange(10, 15)
+    counter = objective.FireCounter(cfg, v1, v2)
+    for k, row in enumerate(v):
+        counter.add(k, row)
+    counter.add(cfg.n_steps + 1, np.full(15, 50.0))  # past T_e: ignored, as fire_counts ignores it
+    assert counter.fires == objective.fire_counts(v, cfg, v1, v2)
+    assert counter.fires.v1_i1 + counter.fires.v1_i2 > 0
+

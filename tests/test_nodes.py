@@ -228,3 +228,17 @@ def test_router_serves_until_sigint(spawn, port):
         pass
     router.interrupt()
     assert router.wait(10) == 0
+
+
+def test_recent_steps_forgets_old_steps_but_never_lets_them_through():
+    recent = safety.RecentSteps(maxlen=3)
+    for s in range(10, 15):
+        recent.add(s)
+    assert len(recent) == 3 and 14 in recent and 12 in recent and 11 not in recent
+    msg = Currents(step=11, neurons=np.array([0], dtype=np.uint32), amplitude=np.array([1.0]))
+    spec = safety.InputSpec(n=15, ctrl=np.arange(5), u_min=0.0, u_max=40.0)
+    # a repeat older than the window is still refused, as a past step
+    assert safety.validate(msg, spec, awaited=15, accepted=recent) == "past_step"
+    msg.step = 14
+    assert safety.validate(msg, spec, awaited=15, accepted=recent) == "duplicate_step"
+
