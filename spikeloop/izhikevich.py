@@ -75,13 +75,20 @@ def step_u(v, u, p: IzhikevichParams):
     return _where(v >= p.v_peak, u + p.d, u + (p.a * (p.b * v - u)) * p.dt)
 
 
-def sigmoid_drive(v, syn: SoftSynapse):
-    z = -syn.sigma * (v - syn.v_half)
+def sigmoid_drive(v, syn: SoftSynapse, out: np.ndarray | None = None):
+    """S(v) of eq. (def:Svj); numpy callers may pass `out` to reuse a buffer (the plant's hot path)."""
     if torch is not None and isinstance(v, torch.Tensor):
-        return torch.sigmoid(-z)
+        return torch.sigmoid(syn.sigma * (v - syn.v_half))
+    if out is None:
+        out = np.empty(np.shape(v), dtype=np.result_type(v, 1.0))
+    d = np.subtract(v, syn.v_half, out=out)
+    np.multiply(d, -syn.sigma, out=d)
     # exp overflows harmlessly to inf -> 0 drive; silence the warning
     with np.errstate(over="ignore"):
-        return 1.0 / (1.0 + np.exp(z))
+        np.exp(d, out=d)
+    np.add(d, 1.0, out=d)
+    np.divide(1.0, d, out=d)
+    return d if d.ndim else d[()]
 
 
 def params_for(type_name: str, v_peak: float = 30.0, dt: float = 1.0, **override) -> IzhikevichParams:

@@ -101,14 +101,7 @@ class Plant:
             edges = np.repeat(ends - np.cumsum(lens), lens) + np.arange(lens.sum())
             out[:] = np.bincount(self._out_dst[edges], weights=self._out_w[edges], minlength=self.net.n)
             return out
-        d = self._drive
-        # the same operations, in the same order, as izh.sigmoid_drive
-        np.subtract(s.v, self.syn.v_half, out=d)
-        np.multiply(d, -self.syn.sigma, out=d)
-        with np.errstate(over="ignore"):
-            np.exp(d, out=d)
-        np.add(d, 1.0, out=d)
-        np.divide(1.0, d, out=d)
+        d = izh.sigmoid_drive(s.v, self.syn, out=self._drive)
         out.fill(0.0)
         w = self.w
         _sparsetools.csr_matvec(self.net.n, self.net.n, w.indptr, w.indices, w.data, d, out)
