@@ -93,9 +93,10 @@ class ControllerConfig:
     # Prediction horizon T in steps (the paper's T = 10).  Both MPCs cut it at
     # the end of the episode: the task is only defined on [0, T_e].
     horizon: int = 10
-    # "default" plans over everything left of the episode instead of `horizon`:
-    # a fire of V1 late in I1 keeps V1 busy well into I2, which a 10-step
-    # window seen from step 0 cannot see.
+    # "default" plans one schedule period (2 T_s, the whole paper run) ahead,
+    # cut at the end of the episode, instead of `horizon`: a fire of V1 late in
+    # I1 keeps V1 busy well into I2, which a 10-step window seen from step 0
+    # cannot see.
     full_horizon: bool = True
     # Input bounds, enforced by projection.  Negative currents are not useful
     # here: with the Euler map a strongly hyperpolarised neuron overshoots

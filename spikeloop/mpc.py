@@ -333,7 +333,9 @@ class DefaultMPC(_MPC):
         u = np.asarray(u, dtype=np.float64)
         self._observe(k, v)
         left = m.k_end - k
-        hz = max(1, left if c.full_horizon else min(c.horizon, left))
+        # full_horizon looks one schedule period (2 T_s) ahead, which is the
+        # whole paper run; a long run (--t-end) must not plan its every step.
+        hz = max(1, min(left, 2 * m.k_switch) if c.full_horizon else min(c.horizon, left))
         nc = self.net.ctrl.size
         if self.plan is not None and c.warm_start:
             start = np.concatenate([self.plan[1:], self.plan[-1:]])[:hz]
