@@ -17,6 +17,7 @@ goes away (liveliness) before its end event.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -41,6 +42,7 @@ def parse(argv) -> argparse.Namespace:
     common.add_common_args(p, explicit=True)
     common.add_wait_timeout(p)
     p.add_argument("--controller", default=None, metavar="NAME", help="policy (default: the config's controller.name)")
+    p.add_argument("--device", default=None, metavar="DEV", help="cpu or cuda (falls back to cpu); a local choice, not part of the run")
     return p.parse_args(argv)
 
 
@@ -69,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             problem = common.check_runinfo(args, info)
             cfg = cfgmod.from_json(info.config_json)
+            if args.device:
+                cfg = cfg.replace(controller=dataclasses.replace(cfg.controller, device=args.device))
             net = Network.from_dict(json.loads(info.network_json))
             ctl = controllers.make(cfg, net, int(info.seed), args.controller)
         except (cfgmod.ConfigError, KeyError) as exc:

@@ -143,12 +143,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="0:20", help="seed range A:B (B exclusive), default 0:20")
     ap.add_argument("--controller", default=None, help="controller name (default: controller.name)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
+    ap.add_argument("--device", default=None, help="controller device: cpu or cuda (falls back to cpu)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     try:
-        cfg = config.load(args.config, args.overrides)
+        cfg = config.load(args.config, args.overrides + ([f"controller.device={args.device}"] if args.device else []))
         seeds = parse_seeds(args.seeds)
         from spikeloop import controllers
 

@@ -51,6 +51,7 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="overrides clock.mode")
     p.add_argument("--controller", default=None, metavar="NAME", help="policy (default: the config's)")
+    p.add_argument("--device", default=None, metavar="DEV", help="controller device: cpu or cuda (falls back to cpu)")
     p.add_argument("--t-end", type=float, default=None, metavar="MS", help="run length (task.t_e) in ms")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})")
@@ -156,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     try:
         sets = common.overrides(args) + ([f"clock.mode={args.clock}"] if args.clock else [])
+        # the plant's resolved config names the policy, so the recording does too
+        sets += [f"controller.name={args.controller}"] if args.controller else []
         cfg = cfgmod.load(args.spec, sets)
     except cfgmod.ConfigError as exc:
         print(f"spikeloop run: {exc}", file=sys.stderr)
@@ -172,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
         "plant": ["--listen", f"tcp/127.0.0.1:{port}", *bus, *cfg_args]
         + (["--progress", str(args.progress)] if args.progress is not None else []),
         "recorder": [*here, "--out", str(out), *bus],
-        "controller": [*here, *bus] + (["--controller", args.controller] if args.controller else []),
+        "controller": [*here, *bus] + (["--device", args.device] if args.device else []),
     }
     stop = common.stop_on_signals()
     print(f"run {name} seed {args.seed}, clock {cfg.clock.mode}, prefix {prefix}, port {port}, recording {out}")

@@ -34,7 +34,7 @@ T decided inputs reach, k = l .. l+T-1, and stop at the end of the episode.
 
 from __future__ import annotations
 
-import sys
+import warnings
 
 import numpy as np
 import scipy.sparse as sp
@@ -55,7 +55,7 @@ def _torch_setup(cfg: Config) -> tuple[torch.dtype, torch.device]:
         raise ConfigError(f"controller.dtype must be one of {sorted(names)}")
     dev = cfg.controller.device
     if dev.startswith("cuda") and not torch.cuda.is_available():
-        print("spikeloop: controller.device=cuda but CUDA is not available; using cpu", file=sys.stderr)
+        warnings.warn("controller.device=cuda but CUDA is not available; using cpu", RuntimeWarning, stacklevel=3)
         dev = "cpu"
     elif not (dev == "cpu" or dev.startswith("cuda")):
         raise ConfigError("controller.device must be 'cpu' or 'cuda'")

@@ -258,14 +258,14 @@ def test_paper_horizon_is_cut_at_the_end_of_the_episode():
     assert ctl.last_stages == [1, 2]
 
 
-def test_cuda_request_falls_back_to_cpu_with_a_warning(capsys):
+def test_cuda_request_falls_back_to_cpu_with_a_warning():
     if torch.cuda.is_available():
         pytest.skip("CUDA present: nothing to fall back from")
     cfg = cfg15(["controller.device=cuda"])
     net = network.generate(cfg, 0)
-    ctl = controllers.make(cfg, net, 0, "default")
+    with pytest.warns(RuntimeWarning, match="cuda"):
+        ctl = controllers.make(cfg, net, 0, "default")
     assert ctl.model.device.type == "cpu"
-    assert "cuda" in capsys.readouterr().err.lower()
 
 
 def test_both_controllers_are_registered():
