@@ -367,3 +367,26 @@ def check_runinfo(args: argparse.Namespace, info: RunInfo) -> str | None:
             f"the plant runs {info.fingerprint} (seed {info.seed}); refusing to join a different network"
         )
     return None
+
+
+def plant_runinfo(session: zenoh.Session, k: Keys, args: argparse.Namespace, stop, reject, log) -> RunInfo | int:
+    """The plant's RunInfo, checked against --config/--seed; or the exit status when there is none."""
+    log(f"asking the plant on {k.runinfo} (up to {args.wait_timeout:g} s)")
+    info = fetch_runinfo(session, k, args.wait_timeout, stop, reject)
+    if info is None:
+        if stop.is_set():
+            log("stopped by signal before the plant answered")
+            return 0
+        log(f"error: no plant answered on {k.runinfo} within {args.wait_timeout:g} s")
+        return 1
+    from spikeloop.config import ConfigError
+
+    try:
+        problem = check_runinfo(args, info)
+    except ConfigError as exc:
+        problem = str(exc)
+    if problem:
+        log(f"error: {problem}")
+        return 1
+    return info
+

@@ -60,16 +60,10 @@ def main(argv: list[str] | None = None) -> int:
             counters.count(f"rejected.{reason}")
             rejections.note(key, reason, None if last_step < 0 else last_step, msg_step)
 
-        log(f"asking the plant on {k.runinfo} (up to {args.wait_timeout:g} s)")
-        info = common.fetch_runinfo(session, k, args.wait_timeout, stop, reject)
-        if info is None:
-            if stop.is_set():
-                log("stopped by signal before the plant answered")
-                return 0
-            log(f"error: no plant answered on {k.runinfo} within {args.wait_timeout:g} s")
-            return 1
+        info = common.plant_runinfo(session, k, args, stop, reject, log)
+        if isinstance(info, int):
+            return info
         try:
-            problem = common.check_runinfo(args, info)
             cfg = cfgmod.from_json(info.config_json)
             if args.device:
                 cfg = cfg.replace(controller=dataclasses.replace(cfg.controller, device=args.device))
@@ -77,9 +71,6 @@ def main(argv: list[str] | None = None) -> int:
             ctl = controllers.make(cfg, net, int(info.seed), args.controller)
         except (cfgmod.ConfigError, KeyError) as exc:
             log(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}")  # KeyError's str() adds quotes
-            return 1
-        if problem:
-            log(f"error: {problem}")
             return 1
         ctl.reset()
         obs = UObserver(net.n, neuron_params(cfg))

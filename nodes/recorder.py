@@ -193,18 +193,10 @@ def main(argv: list[str] | None = None) -> int:
                 reject(m.key, bad)
             return msg
 
-        log(f"recording {k.all} to {args.out}; asking the plant on {k.runinfo} (up to {args.wait_timeout:g} s)")
-        info = common.fetch_runinfo(session, k, args.wait_timeout, stop, reject)
-        if info is None:
-            if stop.is_set():
-                log("stopped by signal before the plant answered; the recording holds no run")
-                return 0
-            log(f"error: no plant answered on {k.runinfo} within {args.wait_timeout:g} s")
-            return 1
-        problem = common.check_runinfo(args, info)
-        if problem:
-            log(f"error: {problem}")
-            return 1
+        log(f"recording {k.all} to {args.out}")
+        info = common.plant_runinfo(session, k, args, stop, reject, log)
+        if isinstance(info, int):
+            return info
         rec.run_info(info, args.prefix)
         # Only now: the plant waits for this token before its first step.
         token = session.liveliness().declare_token(k.alive(NODE))  # noqa: F841  (alive while held)
