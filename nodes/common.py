@@ -206,7 +206,7 @@ class Inbox:
     """
 
     def __init__(self) -> None:
-        self.queue: queue.Queue[Received] = queue.Queue()
+        self.queue: queue.SimpleQueue[Received] = queue.SimpleQueue()
 
     def callback(self, tag: str):
         def put(sample: zenoh.Sample) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Container
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -35,6 +36,13 @@ class InputSpec:
     ctrl: np.ndarray  # V_ctrl neuron ids, in the order of the returned vector
     u_min: float
     u_max: float
+
+    @cached_property
+    def slot_of(self) -> np.ndarray:
+        """Position of each neuron in the returned vector, -1 outside V_ctrl (built once, not per message)."""
+        pos = np.full(self.n, -1, dtype=np.int64)
+        pos[self.ctrl] = np.arange(self.ctrl.size)
+        return pos
 
     @classmethod
     def of(cls, cfg, net) -> "InputSpec":
@@ -61,9 +69,7 @@ def validate(msg, spec: InputSpec, awaited: int, accepted: Container[int] = ()) 
     ids = neurons.astype(np.int64)
     if ids.size and (ids.min() < 0 or ids.max() >= spec.n):
         return "neuron_out_of_range"
-    pos = np.full(spec.n, -1, dtype=np.int64)
-    pos[spec.ctrl] = np.arange(spec.ctrl.size)
-    slot = pos[ids]
+    slot = spec.slot_of[ids]
     if (slot < 0).any():
         return "neuron_not_ctrl"
     if np.unique(ids).size != ids.size:
