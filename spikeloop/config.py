@@ -140,7 +140,11 @@ class ControllerConfig:
     # Rounds for the first solve of an episode (0: search_rounds).  With the
     # full horizon that solve plans the whole run and every later solve starts
     # from it, so search spent there pays off most (validation seeds 100:120,
-    # N = 30: 25 % -> 60 % success); it sets the p99 solve time.
+    # N = 30: 25 % -> 60 % success); it sets the p99 solve time.  Splitting
+    # these rounds into 2 / 4 / 8 independent restarts (initial u_max
+    # probabilities spread over [0.2, 0.8]) did worse on validation seeds
+    # (N = 30 100:130, N = 15 100:140): success 70 % -> 60 / 53 / 50 % and
+    # 82.5 % -> 75 / 80 / 77.5 %, so one long search is kept.
     first_search_rounds: int = 80
     # Plans are scored by the episode's fire counts (observed so far plus
     # predicted): objective - violation_weight * (shortfall from Table I's
