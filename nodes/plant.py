@@ -52,6 +52,10 @@ def solve_stats(ms) -> dict[str, float | int]:
     }
 
 
+# How long a lost peer waits for this node's own stop signal before it counts as a fault.
+STOP_GRACE_S = 0.3
+
+
 class PlantNode:
     def __init__(self, cfg, net, args, session: zenoh.Session, log: common.Log, stop):
         self.cfg, self.net, self.args, self.session, self.log, self.stop = cfg, net, args, session, log, stop
@@ -138,6 +142,11 @@ class PlantNode:
         if self.ctl_lost is not None:
             return
         policy = self.faults.on_controller_lost
+        # Ctrl-C reaches every node of a terminal's process group at once: a
+        # controller that went away because of it, a moment before this node's
+        # own signal arrived, is no fault.
+        if policy == "stop" and self.stop.wait(STOP_GRACE_S):
+            raise Stopped
         self.ctl_lost, self.ctl_lost_at = why, time.monotonic()
         # Nothing the lost controller sent may be applied later, not even by the realtime hold.
         self.pending.clear()
@@ -158,8 +167,10 @@ class PlantNode:
         self.event("controller_back", why)
 
     def recorder_lost(self) -> None:
-        self.rec_lost = True
         policy = self.faults.on_recorder_lost
+        if policy == "stop" and self.stop.wait(STOP_GRACE_S):
+            raise Stopped  # as for the controller: the whole group was interrupted
+        self.rec_lost = True
         self.count("recorder_lost")
         self.log(f"recorder lost at step {self.step} (faults.on_recorder_lost={policy})")
         self.event("recorder_lost", json.dumps({"policy": policy}))

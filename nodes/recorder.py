@@ -153,6 +153,10 @@ class Recording:
         self.stream.close()
 
 
+# On a signal, how long to wait for the plant's last samples and its "stopped" event.
+SIGNAL_WAIT_S = 3.0
+
+
 def parse(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="spikeloop recorder", description=__doc__.split("\n\n")[0])
     common.add_common_args(p, explicit=True)
@@ -201,23 +205,33 @@ def main(argv: list[str] | None = None) -> int:
         # Only now: the plant waits for this token before its first step.
         token = session.liveliness().declare_token(k.alive(NODE))  # noqa: F841  (alive while held)
         finish_at, why, status = None, "signal", 0
-        while not (stop.is_set() or (finish_at is not None and time.monotonic() >= finish_at)):
+        plant_gone = False
+        while finish_at is None or time.monotonic() < finish_at:
+            if stop.is_set() and finish_at is None:
+                # A terminal's Ctrl-C stops every node at once: keep recording
+                # briefly so the plant's last samples and "stopped" event land.
+                finish_at = time.monotonic() + (0.0 if plant_gone else SIGNAL_WAIT_S)
             m = inbox.get(0.1)
             rec.maybe_flush()
             counters.maybe_publish(*last)
             if m is None:
                 continue
             if m.tag == "plant":
-                if m.kind == zenoh.SampleKind.DELETE and finish_at is None:
-                    finish_at, why, status = time.monotonic() + args.grace, "the plant went away before its end event", 1
-                    log(f"error: {why} (after step {last[0]}); finishing the recording")
+                if m.kind == zenoh.SampleKind.DELETE:
+                    plant_gone = True
+                    if stop.is_set():
+                        finish_at = min(finish_at or time.monotonic(), time.monotonic() + 0.2)
+                    elif finish_at is None:
+                        finish_at, why, status = time.monotonic() + args.grace, "the plant went away before its end event", 1
+                        log(f"error: {why} (after step {last[0]}); finishing the recording")
                 continue
             msg = record(m)
             if isinstance(msg, (Potentials, Event)) and m.key in (k.potentials, k.events):
                 last = (int(msg.step), float(msg.time_ms))
-            if isinstance(msg, Event) and m.key == k.events and finish_at is None:
-                if msg.node == "plant" and msg.kind in ("end", "stopped", "error"):
-                    finish_at, why = time.monotonic() + args.grace, f"plant {msg.kind}"
+            if isinstance(msg, Event) and m.key == k.events and msg.node == "plant":
+                if msg.kind in ("end", "stopped", "error"):
+                    finish_at = min(finish_at or float("inf"), time.monotonic() + args.grace)
+                    why = f"plant {msg.kind}" if not stop.is_set() else why
         for m in inbox.drain():
             if m.tag == "data":
                 record(m)

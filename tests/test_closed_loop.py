@@ -133,7 +133,9 @@ def test_controller_started_late_loses_nothing(spawn, port, prefix, tmp_path):
     assert all(np.all(c.amplitude == CFG.controller.constant) for c in cur)
 
 
-def test_sigint_mid_run_leaves_a_finished_recording(tmp_path, prefix):
+@pytest.mark.parametrize("group", [False, True], ids=["launcher", "process-group"])
+def test_sigint_mid_run_leaves_a_finished_recording(tmp_path, prefix, group):
+    # group=True is a terminal's Ctrl-C: every node gets SIGINT at the same moment
     path = tmp_path / "int.mcap"
     log = tmp_path / "run.err"
     with open(tmp_path / "run.out", "w") as fo, open(log, "w") as fe:
@@ -148,7 +150,10 @@ def test_sigint_mid_run_leaves_a_finished_recording(tmp_path, prefix):
                 assert p.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
                 time.sleep(0.1)
             time.sleep(1.5)
-            p.send_signal(signal.SIGINT)
+            if group:
+                os.killpg(p.pid, signal.SIGINT)
+            else:
+                p.send_signal(signal.SIGINT)
             rc = p.wait(timeout=40)
         finally:
             if p.poll() is None:
