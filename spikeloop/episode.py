@@ -37,15 +37,21 @@ class Episode:
         return self.fires.success
 
 
-def run(cfg: Config, seed: int, controller: str | None = None, net: Network | None = None) -> Episode:
-    net = net if net is not None else generate(cfg, seed)
+def initialise(cfg: Config, net: Network, seed: int) -> tuple[Plant, UObserver]:
+    """The plant after its random-current initialisation, and an observer that watched it."""
     plant = Plant(cfg, net)
-    ctl = controllers.make(cfg, net, seed, controller)
-    ctl.reset()
     obs = UObserver(net.n, plant.p)
     for s, cur in enumerate(plant.init_currents(seed)):
         obs.observe(s, plant.state.v)
         plant.advance(cur)
+    return plant, obs
+
+
+def run(cfg: Config, seed: int, controller: str | None = None, net: Network | None = None) -> Episode:
+    net = net if net is not None else generate(cfg, seed)
+    ctl = controllers.make(cfg, net, seed, controller)
+    ctl.reset()
+    plant, obs = initialise(cfg, net, seed)
     k0 = cfg.init.steps
     vs, cur_log, times = [], [], []
     for k in range(cfg.n_steps):

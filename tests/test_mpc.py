@@ -8,8 +8,6 @@ import torch
 
 from spikeloop import config, controllers, episode, izhikevich as izh, mpc, network
 from spikeloop.objective import targets_v1
-from spikeloop.observer import UObserver
-from spikeloop.plant import Plant
 
 torch.set_num_threads(1)
 
@@ -30,12 +28,7 @@ def cfg15(extra=()):
 
 def state_after_init(cfg, seed):
     """(plant, v, u_hat) at control step 0, as episode.run sees them."""
-    net = network.generate(cfg, seed)
-    pl = Plant(cfg, net)
-    obs = UObserver(net.n, pl.p)
-    for s, cur in enumerate(pl.init_currents(seed)):
-        obs.observe(s, pl.state.v)
-        pl.advance(cur)
+    pl, obs = episode.initialise(cfg, network.generate(cfg, seed), seed)
     v = pl.state.v.copy()
     return pl, v, obs.observe(cfg.init.steps, v)
 
@@ -160,11 +153,7 @@ def test_predicted_trajectory_matches_the_plant():
 def closed_loop(cfg, seed):
     """The controller after a whole in-process episode on the plant cfg describes."""
     net = network.generate(cfg, seed)
-    pl = Plant(cfg, net)
-    obs = UObserver(net.n, pl.p)
-    for s, cur in enumerate(pl.init_currents(seed)):
-        obs.observe(s, pl.state.v)
-        pl.advance(cur)
+    pl, obs = episode.initialise(cfg, net, seed)
     ctl = controllers.make(cfg, net, seed, "default")
     ctl.reset()
     for k in range(cfg.n_steps):
