@@ -52,7 +52,7 @@ def trial(n: int, rate: float, seconds: float, workdir: Path) -> dict:
     with open(err_path, "w") as err:
         rec = subprocess.Popen(
             [sys.executable, "-m", "nodes.recorder", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", k.prefix,
-             "--out", str(out), "--grace", "1.0"],
+             "--wait-for", "none", "--out", str(out), "--grace", "1.0"],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
     ses = zenoh.open(common.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))

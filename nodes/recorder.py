@@ -163,6 +163,11 @@ def parse(argv) -> argparse.Namespace:
     common.add_wait_timeout(p)
     p.add_argument("--out", required=True, type=Path, metavar="FILE.mcap", help="recording to write")
     p.add_argument(
+        "--wait-for", action="append", default=None, metavar="NODE",
+        help="nodes whose liveliness this recorder must see before it declares its own (repeatable; "
+        "default: controller; 'none' for a run without one)",
+    )
+    p.add_argument(
         "--grace", type=float, default=0.5, metavar="S",
         help="keep recording this long after the plant's end, for samples still in flight (default 0.5)",
     )
@@ -202,7 +207,19 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(info, int):
             return info
         rec.run_info(info, args.prefix)
-        # Only now: the plant waits for this token before its first step.
+        # Peers link pairwise: seeing the controller's token means its currents
+        # reach this session directly, not only the plant's.  The plant starts
+        # on this node's token, so nothing the controller sends is missed.
+        need = [n for n in (args.wait_for or ["controller"]) if n != "none"]
+        if need:
+            log(f"waiting for {', '.join(need)} (up to {args.wait_timeout:g} s)")
+            missing = common.wait_for_tokens(session, k, need, args.wait_timeout, stop)
+            if stop.is_set():
+                log("stopped by signal before the run started; the recording holds no steps")
+                return 0
+            if missing:
+                log(f"error: no liveliness token of {', '.join(missing)} within {args.wait_timeout:g} s")
+                return 1
         token = session.liveliness().declare_token(k.alive(NODE))  # noqa: F841  (alive while held)
         finish_at, why, status = None, "signal", 0
         plant_gone = False

@@ -164,7 +164,8 @@ def test_recorder_keeps_every_sample_unchanged(spawn, port, prefix, tmp_path):
     try:
         qa = serve_runinfo(ses, k, info)
         plant_token = ses.liveliness().declare_token(k.alive("plant"))
-        rec = spawn.node("recorder", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--out", str(path))
+        rec = spawn.node("recorder", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--out", str(path),
+                         "--wait-for", "none")
         assert not common.wait_for_tokens(ses, k, ["recorder"], 60)
         pot = common.Out(ses, k.potentials, Potentials)
         stamp = ses.new_timestamp()
