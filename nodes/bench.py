@@ -127,7 +127,7 @@ def part_cuda(quick: bool, log) -> dict:
 
     if not torch.cuda.is_available():
         return {"skipped": f"cuda unavailable (torch {torch.__version__}, built without CUDA or no GPU present)"}
-    return {"available": True, "device": torch.cuda.get_device_name(0), "note": "run with --set controller.device=cuda"}
+    return {"available": True, "device": torch.cuda.get_device_name(0), "note": "run with --device cuda (spikeloop run / evaluate / controller)"}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -15,7 +15,6 @@ import sys
 from typing import Any, Iterable
 
 import numpy as np
-import torch
 
 from spikeloop import config, episode
 from spikeloop.config import ConfigError
@@ -147,7 +146,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     args = ap.parse_args(argv)
-    torch.set_num_threads(1)
     try:
         cfg = config.load(args.config, args.overrides + ([f"controller.device={args.device}"] if args.device else []))
         seeds = parse_seeds(args.seeds)
