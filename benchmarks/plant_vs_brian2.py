@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-VENV = HERE / ".brian2-venv"
+# outside the package: an installed spikeloop may live in a read-only site-packages
+VENV = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "spikeloop" / "brian2-venv"
 PRESETS = {1000: "scale-1k", 10000: "scale-10k"}
 # The V_ctrl neurons get a constant current so the network keeps firing.
 I_CTRL = 10.0
@@ -107,7 +108,7 @@ def run_brian2(py: Path, cfg, net, state, ext, steps: int, target: str) -> dict:
             f, src=net.src, dst=net.dst, w=net.presyn_weight[net.src], v0=state.v, u0=state.u, ext=ext,
             prm=np.array([prm.a, prm.b, prm.c, prm.d, prm.v_peak, p.dt, cfg.synapse.sigma, cfg.synapse.v_half]),
         )
-        env = dict(os.environ, BRIAN2_CACHE=str(HERE / ".brian2-venv" / "cache"))
+        env = dict(os.environ, BRIAN2_CACHE=str(VENV / "cache"))
         out = subprocess.run(
             [str(py), str(HERE / "_brian2_side.py"), str(f), str(steps), target],
             capture_output=True, text=True, timeout=1800, env=env,

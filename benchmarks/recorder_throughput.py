@@ -25,14 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
-from messages import Event, Keys, Potentials, RunInfo, encode, zenoh_encoding  # noqa: E402
-from nodes import common  # noqa: E402
-from spikeloop import config  # noqa: E402
-from spikeloop.network import generate  # noqa: E402
+from spikeloop.messages import Event, Keys, Potentials, RunInfo, encode, zenoh_encoding
+from spikeloop.nodes import common
+from spikeloop import config
+from spikeloop.network import generate
 
 PRESET = {30: "paper-n30", 1000: "scale-1k", 10000: "scale-10k"}
 FINISHED = re.compile(r"finished \(.*?\): (\d+) messages, (\d+) potentials steps lost")
@@ -51,9 +48,9 @@ def trial(n: int, rate: float, seconds: float, workdir: Path) -> dict:
     steps = max(1, int(rate * seconds))
     with open(err_path, "w") as err:
         rec = subprocess.Popen(
-            [sys.executable, "-m", "nodes.recorder", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", k.prefix,
+            [sys.executable, "-m", "spikeloop.nodes.recorder", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", k.prefix,
              "--wait-for", "none", "--out", str(out), "--grace", "1.0"],
-            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+            stdout=subprocess.DEVNULL, stderr=err, env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
     ses = zenoh.open(common.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
     try:

@@ -21,9 +21,6 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 NODES = ("plant", "controller", "recorder")
 
@@ -50,23 +47,23 @@ def node_pids(launcher: int) -> dict[str, int]:
         except OSError:
             continue
         for n in NODES:
-            if f"nodes.{n} " in cmd + " ":
+            if f"spikeloop.nodes.{n} " in cmd + " ":
                 out[n] = int(k)
     return out
 
 
 def soak(seconds: float, preset: str = "paper-n30", controller: str = "random", log=print) -> dict:
-    from nodes.recording import open_recording
+    from spikeloop.nodes.recording import open_recording
 
     with tempfile.TemporaryDirectory(prefix="spikeloop-soak-") as d:
         path = Path(d) / "soak.mcap"
         err_path = Path(d) / "run.err"
-        cmd = [sys.executable, "-m", "nodes.run", preset, "--clock", "realtime", "--t-end", f"{seconds * 1000:g}",
+        cmd = [sys.executable, "-m", "spikeloop.nodes.run", preset, "--clock", "realtime", "--t-end", f"{seconds * 1000:g}",
                "--controller", controller, "--progress", "0", "--prefix", f"soak/{secrets.token_hex(4)}",
                "--out", str(path)]
         log("soak: " + " ".join(["spikeloop run", *cmd[3:]]))
         with open(err_path, "w") as err:
-            p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True, start_new_session=True)
+            p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, start_new_session=True)
         start: dict[str, int] = {}
         end: dict[str, int] = {}
         pids: dict[str, int] = {}

@@ -31,12 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
 N_CURRENTS = 5
 
 
 def _session(listen=None, connect=None):
-    from nodes.common import zenoh_config
+    from spikeloop.nodes.common import zenoh_config
     import zenoh
 
     return zenoh.open(zenoh_config(listen=listen, connect=connect))
@@ -50,7 +49,7 @@ def _pub(session, key):
 
 def pong(port: int, n: int, prefix: str) -> None:
     """Controller-side process: answers raw and thin pings until stdin closes."""
-    from messages import Currents, Potentials, decode, encode
+    from spikeloop.messages import Currents, Potentials, decode, encode
     from spikeloop import izhikevich as izh
     from spikeloop.controllers import NoControl
     from spikeloop.observer import UObserver
@@ -79,13 +78,13 @@ def pong(port: int, n: int, prefix: str) -> None:
 
 
 def ping_pong(n: int = 30, trips: int = 2000, block: int = 100) -> dict:
-    from messages import Currents, Potentials, decode, encode
-    from nodes.common import free_port
+    from spikeloop.messages import Currents, Potentials, decode, encode
+    from spikeloop.nodes.common import free_port
 
     port, prefix = free_port(), f"bench/{os.getpid()}"
     proc = subprocess.Popen(
         [sys.executable, __file__, "--pong", str(port), "--n", str(n), "--prefix", prefix],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT,
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
     )
     try:
         assert proc.stdout.readline().strip() == "ready"
@@ -145,20 +144,20 @@ def _wait(sub, timeout_s: float) -> bool:
 
 def real_nodes(config: str = "paper-n30", t_end_ms: float = 2000.0) -> dict:
     """Plant + `none` controller nodes in lock step: the plant's wall time per step."""
-    from nodes.common import free_port
+    from spikeloop.nodes.common import free_port
 
     port, prefix = free_port(), f"bench/real-{os.getpid()}"
-    cli = [sys.executable, "-m", "nodes.cli"]
+    cli = [sys.executable, "-m", "spikeloop.nodes.cli"]
     bus = ["--prefix", prefix]
     ctl = subprocess.Popen(
         cli + ["controller", "--connect", f"tcp/127.0.0.1:{port}", *bus, "--controller", "none"],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
     try:
         pl = subprocess.run(
             cli + ["plant", "--listen", f"tcp/127.0.0.1:{port}", *bus, "--no-recorder", "--config", config,
                    "--t-end", str(t_end_ms), "--progress", "0"],
-            cwd=ROOT, capture_output=True, text=True, timeout=600,
+            capture_output=True, text=True, timeout=600,
         )
     finally:
         ctl.terminate()

@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
 PARTS = ("controller", "loop", "plant", "recorder", "soak", "cuda")
 # Aizawa et al., Sec. IV: mean computation time of one control input (1 ms of plant time).
 PAPER_SOLVE_S = {"paper-n15": 106.0, "paper-n30": 353.0}
@@ -55,14 +54,9 @@ def machine() -> dict:
     }
 
 
-def _benchmarks():
-    if str(ROOT / "benchmarks") not in sys.path:
-        sys.path.insert(0, str(ROOT / "benchmarks"))
-
-
 def part_controller(quick: bool, log) -> dict:
     from spikeloop import config, episode
-    from nodes import evaluate
+    from spikeloop.nodes import evaluate
 
     seeds = range(1) if quick else range(3)
     out = {"seeds": list(seeds), "baseline": "paper's published mean solve time per step (constant, not re-measured)"}
@@ -83,8 +77,7 @@ def part_controller(quick: bool, log) -> dict:
 
 
 def part_loop(quick: bool, log) -> dict:
-    _benchmarks()
-    import zenoh_loop
+    from spikeloop.benchmarks import zenoh_loop
 
     log("loop: raw ping-pong, thin loop and real nodes over loopback zenoh")
     r = zenoh_loop.bench(30, 500 if quick else 3000, real=True, t_end_ms=300.0 if quick else 2000.0)
@@ -97,8 +90,7 @@ def part_loop(quick: bool, log) -> dict:
 
 
 def part_plant(quick: bool, log) -> dict:
-    _benchmarks()
-    import plant_vs_brian2 as pvb
+    from spikeloop.benchmarks import plant_vs_brian2 as pvb
 
     have = pvb.venv_python().exists()
     if quick and not have:
@@ -108,16 +100,14 @@ def part_plant(quick: bool, log) -> dict:
 
 
 def part_recorder(quick: bool, log) -> dict:
-    _benchmarks()
-    import recorder_throughput as rt
+    from spikeloop.benchmarks import recorder_throughput as rt
 
     plan = {30: [1000, 10000], 10000: [1000]} if quick else {30: [1000, 5000, 10000, 20000], 10000: [250, 500, 1000, 2000]}
     return rt.bench(plan, 1.0 if quick else 3.0, log=log)
 
 
 def part_soak(quick: bool, log) -> dict:
-    _benchmarks()
-    import soak
+    from spikeloop.benchmarks import soak
 
     return soak.soak(10.0 if quick else 60.0, log=log)
 
@@ -191,8 +181,7 @@ def render(r: dict) -> str:
             else:
                 lines.append(f"  real nodes: {rl.get('skipped', 'not run')}")
     if "plant" in r:
-        _benchmarks()
-        import plant_vs_brian2 as pvb
+        from spikeloop.benchmarks import plant_vs_brian2 as pvb
 
         pl = r["plant"]
         if "skipped" in pl:
@@ -201,8 +190,7 @@ def render(r: dict) -> str:
             lines.append("plant step time (baselines: Brian2 on the same network; the plant's generic step):")
             lines += ["  " + pvb.format_row(x) for x in pl["rows"]]
     if "recorder" in r:
-        _benchmarks()
-        import recorder_throughput as rt
+        from spikeloop.benchmarks import recorder_throughput as rt
 
         rc = r["recorder"]
         if "skipped" in rc:
@@ -211,8 +199,7 @@ def render(r: dict) -> str:
             lines.append(f"recorder throughput ({rc['seconds']:g} s per rate, BLOCK publisher; goals {rc['goals']}):")
             lines += ["  " + rt.format_row(x) for x in rc["rows"]]
     if "soak" in r:
-        _benchmarks()
-        import soak
+        from spikeloop.benchmarks import soak
 
         sk = r["soak"]
         lines.append(f"soak: skipped: {sk['skipped']}" if "skipped" in sk else soak.format_result(sk))

@@ -6,18 +6,18 @@ import importlib
 import sys
 
 COMMANDS = {
-    "run": ("nodes.run", "launch plant, controller and recorder as separate processes"),
-    "plant": ("nodes.plant", "the simulated network (publishes potentials)"),
-    "controller": ("nodes.controller", "TDU-MPC controller node (publishes currents)"),
-    "recorder": ("nodes.recorder", "record every sample under the prefix to MCAP"),
-    "router": ("nodes.router", "a Zenoh router for multi-host setups"),
-    "evaluate": ("nodes.evaluate", "Table I over many seeded networks, in-process"),
-    "info": ("nodes.info", "summarise a recording"),
-    "replay": ("nodes.replay", "republish a recording on Zenoh"),
-    "report": ("nodes.report", "Table I, statistics and figures from a recording"),
-    "recover": ("nodes.recover", "rewrite a truncated recording into a valid MCAP"),
-    "secure-config": ("nodes.secure_config", "generate the TLS + ACL secure profile"),
-    "bench": ("nodes.bench", "speed benchmarks with same-run baselines"),
+    "run": ("spikeloop.nodes.run", "launch plant, controller and recorder as separate processes"),
+    "plant": ("spikeloop.nodes.plant", "the simulated network (publishes potentials)"),
+    "controller": ("spikeloop.nodes.controller", "TDU-MPC controller node (publishes currents)"),
+    "recorder": ("spikeloop.nodes.recorder", "record every sample under the prefix to MCAP"),
+    "router": ("spikeloop.nodes.router", "a Zenoh router for multi-host setups"),
+    "evaluate": ("spikeloop.nodes.evaluate", "Table I over many seeded networks, in-process"),
+    "info": ("spikeloop.nodes.info", "summarise a recording"),
+    "replay": ("spikeloop.nodes.replay", "republish a recording on Zenoh"),
+    "report": ("spikeloop.nodes.report", "Table I, statistics and figures from a recording"),
+    "recover": ("spikeloop.nodes.recover", "rewrite a truncated recording into a valid MCAP"),
+    "secure-config": ("spikeloop.nodes.secure_config", "generate the TLS + ACL secure profile"),
+    "bench": ("spikeloop.nodes.bench", "speed benchmarks with same-run baselines"),
 }
 
 

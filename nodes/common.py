@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from messages import DEFAULT_PREFIX, DecodeError, Diagnostics, Keys, RunInfo, decode, encode, zenoh_encoding
+from spikeloop.messages import DEFAULT_PREFIX, DecodeError, Diagnostics, Keys, RunInfo, decode, encode, zenoh_encoding
 
 try:
     VERSION = importlib.metadata.version("spikeloop")

@@ -25,7 +25,7 @@ import time
 import numpy as np
 import zenoh
 
-from messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials, decode
+from spikeloop.messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials, decode
 from spikeloop import config as cfgmod
 from spikeloop import controllers
 from spikeloop.network import Network

@@ -12,7 +12,7 @@ import json
 import sys
 from typing import Any
 
-from messages import Keys, Potentials
+from spikeloop.messages import Keys, Potentials
 
 from .recording import RecordingError, open_recording
 

@@ -21,7 +21,7 @@ import time
 import numpy as np
 import zenoh
 
-from messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials, RunInfo, decode, encode, zenoh_encoding
+from spikeloop.messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials, RunInfo, decode, encode, zenoh_encoding
 from spikeloop import config as cfgmod
 from spikeloop import safety
 from spikeloop.network import generate

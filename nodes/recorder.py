@@ -32,8 +32,8 @@ from pathlib import Path
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from messages import BY_SCHEMA_NAME, DecodeError, Diagnostics, Event, Keys, Potentials, decode, encode, schema_from_encoding
-from messages import schema_record, zenoh_encoding
+from spikeloop.messages import BY_SCHEMA_NAME, DecodeError, Diagnostics, Event, Keys, Potentials, decode, encode, schema_from_encoding
+from spikeloop.messages import schema_record, zenoh_encoding
 
 from . import common
 

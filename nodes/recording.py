@@ -29,8 +29,8 @@ from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-import messages
-from messages import BY_SCHEMA_NAME, Currents, Diagnostics, Event, Keys, Potentials, RunInfo
+from spikeloop import messages
+from spikeloop.messages import BY_SCHEMA_NAME, Currents, Diagnostics, Event, Keys, Potentials, RunInfo
 from spikeloop import config as sl_config
 from spikeloop.config import Config
 from spikeloop.network import Network

@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 import zenoh
 
-import messages
-from messages import BY_SCHEMA_NAME, Currents, DecodeError, Event, Keys, Potentials, RunInfo, decode, encode
+from spikeloop import messages
+from spikeloop.messages import BY_SCHEMA_NAME, Currents, DecodeError, Event, Keys, Potentials, RunInfo, decode, encode
 from spikeloop import config as sl_config
 
 from . import common
@@ -61,7 +61,7 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="--replace plant: override a field of the served config (repeatable)")
     p.add_argument("--spawn-controller", action="store_true",
-                   help="--replace plant: start `python -m nodes.controller` connected to this replay")
+                   help="--replace plant: start `python -m spikeloop.nodes.controller` connected to this replay")
     p.add_argument("--step-timeout", type=float, default=120.0, metavar="S",
                    help="--replace plant: how long to wait for the currents of one step (default 120)")
     p.add_argument("--strict", action="store_true", help="--replace plant: exit 1 when any currents differ")
@@ -308,7 +308,7 @@ def replace_plant(rec: Recording, args: argparse.Namespace, log, stop: threading
             pubs.get(rewrite_prefix(r.topic, old, new))
         tokens = [session.liveliness().declare_token(k.alive(n)) for n in ("plant", NODE)]  # noqa: F841
         if args.spawn_controller:
-            cmd = [sys.executable, "-m", "nodes.controller", "--prefix", new]
+            cmd = [sys.executable, "-m", "spikeloop.nodes.controller", "--prefix", new]
             for ep in listen:
                 cmd += ["--connect", ep]
             if args.zenoh_config:

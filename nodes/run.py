@@ -33,7 +33,7 @@ import threading
 import time
 from pathlib import Path
 
-from messages import DEFAULT_PREFIX
+from spikeloop.messages import DEFAULT_PREFIX
 from spikeloop import config as cfgmod
 
 from . import common
@@ -80,7 +80,7 @@ class Node:
         self.stepping = False  # the plant has logged its first step
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", f"nodes.{name}", *argv],
+            [sys.executable, "-m", f"spikeloop.nodes.{name}", *argv],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
         )
         self.readers = [

@@ -43,7 +43,7 @@ import secrets
 import sys
 from pathlib import Path
 
-from messages import DEFAULT_PREFIX, Keys
+from spikeloop.messages import DEFAULT_PREFIX, Keys
 
 NODES = ("plant", "controller", "recorder")
 DEFAULT_PORT = 7447

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from nodes import evaluate
+from spikeloop.nodes import evaluate
 from spikeloop import config, episode
 
 SETS = ["controller.candidates=24", "controller.search_rounds=2", "controller.refine_iterations=0"]

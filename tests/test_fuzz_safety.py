@@ -12,8 +12,8 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from messages import ALL_TYPES, Currents, DecodeError, Potentials, RunInfo, decode, decode_any, encode, zenoh_encoding
-from nodes import common
+from spikeloop.messages import ALL_TYPES, Currents, DecodeError, Potentials, RunInfo, decode, decode_any, encode, zenoh_encoding
+from spikeloop.nodes import common
 from spikeloop import config, safety
 from spikeloop.network import generate
 

@@ -18,8 +18,8 @@ from mcap.writer import Writer
 from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
-import messages as m
-from messages.codec import MAX_ELEMENTS
+from spikeloop import messages as m
+from spikeloop.messages.codec import MAX_ELEMENTS
 
 rng = np.random.default_rng(1234)
 
@@ -488,7 +488,7 @@ def test_zenoh_encoding_round_trip():
 
 def test_importing_messages_does_not_import_zenoh():
     code = (
-        "import sys, messages as m\n"
+        "import sys\nfrom spikeloop import messages as m\n"
         "m.decode(m.encode(m.Event(1, 0.0, 'p', 'k')), m.Event)\n"
         "assert 'zenoh' not in sys.modules"
     )

@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-import messages as m
-from messages.codec import MAX_ELEMENTS
+from spikeloop import messages as m
+from spikeloop.messages.codec import MAX_ELEMENTS
 
 U64 = st.integers(0, 2**64 - 1)
 F64 = st.floats(width=64)  # NaN and infinities included: the codec carries them

@@ -11,8 +11,8 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo, decode, encode, zenoh_encoding
-from nodes import common
+from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo, decode, encode, zenoh_encoding
+from spikeloop.nodes import common
 from spikeloop import config, safety
 from spikeloop.network import generate
 

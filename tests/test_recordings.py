@@ -25,12 +25,12 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_ros2.decoder import DecoderFactory
 
-import messages
-from messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo
-from nodes import info as info_cmd
-from nodes import recover as recover_cmd
-from nodes import report as report_cmd
-from nodes.recording import RUN_METADATA, open_recording, scan
+from spikeloop import messages
+from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo
+from spikeloop.nodes import info as info_cmd
+from spikeloop.nodes import recover as recover_cmd
+from spikeloop.nodes import report as report_cmd
+from spikeloop.nodes.recording import RUN_METADATA, open_recording, scan
 from spikeloop import config, controllers, episode
 from spikeloop.network import generate
 from spikeloop.observer import UObserver
@@ -142,7 +142,7 @@ def spikeloop_run(out: Path, seed: int = 3, controller: str = "default", timeout
     Returns the fires of the Table I the run printed and the recorder's message count.
     """
     proc = subprocess.run(
-        [sys.executable, "-m", "nodes.cli", "run", "paper-n15", "--seed", str(seed), "--controller", controller,
+        [sys.executable, "-m", "spikeloop.nodes.cli", "run", "paper-n15", "--seed", str(seed), "--controller", controller,
          "--out", str(out)],
         capture_output=True, text=True, timeout=timeout, cwd=Path(__file__).resolve().parent.parent,
     )
@@ -377,7 +377,7 @@ def test_not_an_mcap_file_is_an_error(tmp_path, capsys):
 
 def test_cli_dispatch_runs_info(rec):
     path, _ = rec
-    out = subprocess.run([sys.executable, "-m", "nodes.cli", "info", str(path)], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-m", "spikeloop.nodes.cli", "info", str(path)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert "paper-n15" in out.stdout
 

@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from messages import Currents, Diagnostics, Event, Keys, Potentials, encode, zenoh_encoding
-from nodes import common
-from nodes import recover as recover_cmd
+from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, encode, zenoh_encoding
+from spikeloop.nodes import common
+from spikeloop.nodes import recover as recover_cmd
 from spikeloop import config
 
 from .conftest import REPO
@@ -52,7 +52,7 @@ class Launch:
         self.err_path, self.out_path = tmp / "run.err", tmp / "run.out"
         self._o, self._e = open(self.out_path, "w"), open(self.err_path, "w")
         self.p = subprocess.Popen(
-            [sys.executable, "-m", "nodes.run", *args], stdout=self._o, stderr=self._e, cwd=REPO, start_new_session=True
+            [sys.executable, "-m", "spikeloop.nodes.run", *args], stdout=self._o, stderr=self._e, cwd=REPO, start_new_session=True
         )
 
     @property
@@ -72,7 +72,7 @@ class Launch:
     def pid(self, node: str) -> int:
         kids = Path(f"/proc/{self.p.pid}/task/{self.p.pid}/children").read_text().split()
         for k in kids:
-            if f"nodes.{node}" in Path(f"/proc/{k}/cmdline").read_bytes().replace(b"\0", b" ").decode():
+            if f"spikeloop.nodes.{node}" in Path(f"/proc/{k}/cmdline").read_bytes().replace(b"\0", b" ").decode():
                 return int(k)
         raise AssertionError(f"no {node} process under the launcher")
 

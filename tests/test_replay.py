@@ -25,8 +25,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from nodes.common import free_port, zenoh_config
-from nodes.recording import open_recording
+from spikeloop.nodes.common import free_port, zenoh_config
+from spikeloop.nodes.recording import open_recording
 from tests.test_recordings import spikeloop_run, write_recording
 
 MEDIAN_JITTER_MS = 5.0
@@ -68,7 +68,7 @@ def listener():
 
 def spikeloop(*argv: str, timeout: float = 90) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "nodes.cli", *argv], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "spikeloop.nodes.cli", *argv], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT, env=env)
 
 
@@ -157,7 +157,7 @@ def test_start_end_window(tmp_path, listener):
 def _replace_plant(path: Path, *extra: str, controller_args: tuple[str, ...] = ()) -> tuple[subprocess.CompletedProcess, int]:
     port = free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    ctl = subprocess.Popen([sys.executable, "-m", "nodes.controller", "--connect", f"tcp/127.0.0.1:{port}",
+    ctl = subprocess.Popen([sys.executable, "-m", "spikeloop.nodes.controller", "--connect", f"tcp/127.0.0.1:{port}",
                             "--wait-timeout", "60", *controller_args],
                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:

@@ -10,8 +10,8 @@ import time
 import numpy as np
 import zenoh
 
-from messages import Currents, Keys, encode, zenoh_encoding
-from nodes import common, secure_config
+from spikeloop.messages import Currents, Keys, encode, zenoh_encoding
+from spikeloop.nodes import common, secure_config
 from spikeloop import config
 
 from .test_closed_loop import decoded, read
