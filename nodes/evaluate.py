@@ -18,12 +18,16 @@ import numpy as np
 
 from spikeloop import config, episode
 from spikeloop.config import ConfigError
+from spikeloop.network import reachability
 
 # Aizawa et al., Table I and the per-step computation times in Sec. IV.
 PAPER = {
     "paper-n15": {"fires": {"v1_i1": 8, "v2_i1": 2, "v1_i2": 4, "v2_i2": 16}, "objective": 18, "solve_s": 106.0},
     "paper-n30": {"fires": {"v1_i1": 12, "v2_i1": 6, "v1_i2": 2, "v2_i2": 23}, "objective": 27, "solve_s": 353.0},
 }
+for _p in PAPER.values():
+    _f = _p["fires"]
+    _p["margins"] = {"i1": _f["v1_i1"] - _f["v2_i1"], "i2": _f["v2_i2"] - _f["v1_i2"]}
 
 
 def parse_seeds(text: str) -> range:
@@ -43,9 +47,14 @@ def parse_seeds(text: str) -> range:
 
 def seed_row(ep: episode.Episode) -> dict[str, Any]:
     ms = np.asarray(ep.solve_ms, dtype=np.float64)
+    reach = reachability(ep.net)
+    m1, m2 = ep.fires.margins
     return {
         "seed": int(ep.seed),
         "fires": ep.fires.as_dict(),
+        "margins": {"i1": int(m1), "i2": int(m2)},
+        "reach": reach,
+        "reachable": all(r == "direct" for r in reach.values()),
         "objective": int(ep.objective),
         "success": bool(ep.success),
         "solve_ms_median": float(np.median(ms)) if ms.size else 0.0,
@@ -57,9 +66,16 @@ def summarize(rows: list[dict[str, Any]], solve_ms: Iterable[np.ndarray]) -> dic
     """Success rate, median objective and pooled per-step solve-time statistics."""
     pooled = np.concatenate([np.asarray(m, dtype=np.float64).ravel() for m in solve_ms] or [np.zeros(0)])
     fires = {key: float(np.median([r["fires"][key] for r in rows])) for key in ("v1_i1", "v2_i1", "v1_i2", "v2_i2")}
+    reach = [r for r in rows if r["reachable"]]
     return {
         "seeds": len(rows),
         "success_rate": float(np.mean([r["success"] for r in rows])) if rows else 0.0,
+        "reachable_seeds": len(reach),
+        "success_rate_reachable": float(np.mean([r["success"] for r in reach])) if reach else 0.0,
+        "median_margins": {
+            "i1": float(np.median([r["fires"]["v1_i1"] - r["fires"]["v2_i1"] for r in rows])) if rows else 0.0,
+            "i2": float(np.median([r["fires"]["v2_i2"] - r["fires"]["v1_i2"] for r in rows])) if rows else 0.0,
+        },
         "median_objective": float(np.median([r["objective"] for r in rows])) if rows else 0.0,
         "median_fires": fires,
         "median_solve_ms": float(np.median(pooled)) if pooled.size else 0.0,
@@ -107,21 +123,27 @@ def render(res: dict[str, Any]) -> str:
     lines = [
         f"{res['config']}  controller={res['controller']}  seeds {res['seed_range'][0]}:{res['seed_range'][1]}",
         "",
-        "                 I1: V1    V2  I2: V1    V2   obj  success  solve ms/step (median)",
+        "                 I1: V1    V2  I2: V1    V2   obj  margins I1 I2  success  reachable           solve ms/step (median)",
     ]
     for r in res["per_seed"]:
+        m = r["margins"]
+        reach = "yes" if r["reachable"] else "no (" + ", ".join(f"{k} {v}" for k, v in r["reach"].items() if v != "direct") + ")"
         lines.append(
-            f"  seed {r['seed']:>6}    {_fmt_fires(r['fires'])}  {r['objective']:>4}  "
-            f"{'yes' if r['success'] else 'no':>7}  {r['solve_ms_median']:>10.2f}"
+            f"  seed {r['seed']:>6}    {_fmt_fires(r['fires'])}  {r['objective']:>4}  {m['i1']:>10} {m['i2']:>3}  "
+            f"{'yes' if r['success'] else 'no':>7}  {reach:<18}  {r['solve_ms_median']:>10.2f}"
         )
     lines += [
         "",
-        "                    success  median obj  median fires (V1 V2 | V1 V2)  solve ms/step median  p99",
+        "                    success  of reachable  median obj  median margins I1 I2"
+        "  median fires (V1 V2 | V1 V2)  solve ms/step median  p99",
     ]
 
     def summary_line(label: str, s: dict[str, Any]) -> str:
+        reach = f"{100 * s['success_rate_reachable']:>5.1f} % of {s['reachable_seeds']}"
+        m = s["median_margins"]
         return (
-            f"  {label:<16} {100 * s['success_rate']:>6.1f} %  {s['median_objective']:>10g}  "
+            f"  {label:<16} {100 * s['success_rate']:>6.1f} %  {reach:>12}  {s['median_objective']:>10g}  "
+            f"{m['i1']:>17g} {m['i2']:>3g}  "
             f"{_fmt_fires(s['median_fires']):>29}  {s['median_solve_ms']:>20.3f}  {s['p99_solve_ms']:.3f}"
         )
 
@@ -130,9 +152,15 @@ def render(res: dict[str, Any]) -> str:
     if "paper" in res:
         p = res["paper"]
         lines.append(
-            f"  {'paper (Table I)':<16} {'1 net':>8}  {p['objective']:>10g}  {_fmt_fires(p['fires']):>29}  "
+            f"  {'paper (Table I)':<16} {'1 net':>8}  {'':>12}  {p['objective']:>10g}  "
+            f"{p['margins']['i1']:>17g} {p['margins']['i2']:>3g}  {_fmt_fires(p['fires']):>29}  "
             f"{1e3 * p['solve_s']:>20.0f}"
         )
+    lines.append("")
+    lines.append(
+        "  reachable: V1 and V2 each have an excitatory edge from V_ctrl (spikeloop.network.reachability);"
+        " margins: V1 - V2 in I1, V2 - V1 in I2"
+    )
     return "\n".join(lines)
 
 

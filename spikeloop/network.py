@@ -150,3 +150,38 @@ def generate(cfg: Config, seed: int) -> Network:
         i_ex=net.i_ex,
         i_in=net.i_in,
     )
+
+
+def reachability(net: Network) -> dict[str, str]:
+    """How V_ctrl reaches each target module through excitatory edges.
+
+    ``"direct"``: some V_ctrl neuron has an excitatory edge into the module;
+    ``"indirect"``: only through neurons of other modules; ``"none"``: not at
+    all.  Only V_ctrl is stimulated and the networks are silent without input,
+    so a module reached only indirectly fires only after the module it is
+    reached through: making it fire twice as often as that module is what no
+    controller we know of achieves.
+    """
+    ctrl = np.zeros(net.n, dtype=bool)
+    ctrl[net.ctrl] = True
+    exc = net.presyn_weight[net.src] > 0
+    src, dst = net.src[exc], net.dst[exc]
+    seen = ctrl.copy()
+    frontier = ctrl.copy()
+    while frontier.any():
+        nxt = np.zeros(net.n, dtype=bool)
+        nxt[dst[frontier[src]]] = True
+        frontier = nxt & ~seen
+        seen |= nxt
+    direct = np.zeros(net.n, dtype=bool)
+    direct[dst[ctrl[src]]] = True
+    out = {}
+    for name, idx in (("v1", net.v1), ("v2", net.v2)):
+        out[name] = "direct" if direct[idx].any() else "indirect" if seen[idx].any() else "none"
+    return out
+
+
+def reachable(net: Network) -> bool:
+    """The structural test evaluate reports: both targets have an excitatory edge from V_ctrl."""
+    return all(r == "direct" for r in reachability(net).values())
+

@@ -34,6 +34,11 @@ class Fires:
         return (self.v1_i1 - self.v2_i1) + (self.v2_i2 - self.v1_i2)
 
     @property
+    def margins(self) -> tuple[int, int]:
+        """Each phase's share of the objective: V1 - V2 in I1, V2 - V1 in I2."""
+        return self.v1_i1 - self.v2_i1, self.v2_i2 - self.v1_i2
+
+    @property
     def success(self) -> bool:
         """Table I's criterion: the targeted module fires, at least twice as often as the other."""
         return bool(

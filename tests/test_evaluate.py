@@ -54,12 +54,15 @@ def test_custom_config_shows_no_paper_numbers(capsys, tmp_path):
 
 def test_summary_pools_solve_times_over_seeds():
     rows = [
-        {"objective": 3, "success": True, "fires": {"v1_i1": 1, "v2_i1": 0, "v1_i2": 0, "v2_i2": 2}},
-        {"objective": 5, "success": False, "fires": {"v1_i1": 0, "v2_i1": 0, "v1_i2": 1, "v2_i2": 6}},
+        {"objective": 3, "success": True, "reachable": True, "fires": {"v1_i1": 1, "v2_i1": 0, "v1_i2": 0, "v2_i2": 2}},
+        {"objective": 5, "success": False, "reachable": True, "fires": {"v1_i1": 0, "v2_i1": 0, "v1_i2": 1, "v2_i2": 6}},
+        {"objective": 9, "success": False, "reachable": False, "fires": {"v1_i1": 4, "v2_i1": 0, "v1_i2": 0, "v2_i2": 5}},
     ]
     s = evaluate.summarize(rows, [np.array([1.0, 2.0, 3.0]), np.array([100.0])])
-    assert s["success_rate"] == 0.5
-    assert s["median_objective"] == 4.0
+    assert s["success_rate"] == pytest.approx(1 / 3)
+    assert s["reachable_seeds"] == 2 and s["success_rate_reachable"] == 0.5
+    assert s["median_objective"] == 5.0
+    assert s["median_margins"] == {"i1": 1.0, "i2": 5.0}
     assert s["median_solve_ms"] == 2.5  # median of the 4 pooled steps, not of per-seed medians
     assert s["p99_solve_ms"] == pytest.approx(np.percentile([1, 2, 3, 100], 99))
 
@@ -68,6 +71,20 @@ def test_table_output(capsys):
     assert evaluate.main(["paper-n30", "--seeds", "0:1", "--controller", "none", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "paper (Table I)" in out and "none (baseline)" in out and "seed      0" in out
+    assert "of reachable" in out and "margins" in out
+
+
+def test_json_marks_reachability_and_margins(capsys):
+    # paper-n15 seed 7: no excitatory edge from V_ctrl into V2 (README, Results)
+    assert evaluate.main(["paper-n15", "--seeds", "6:8", "--controller", "none", "--no-progress", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    by_seed = {r["seed"]: r for r in res["per_seed"]}
+    assert by_seed[6]["reachable"] and not by_seed[7]["reachable"]
+    assert by_seed[7]["reach"] == {"v1": "direct", "v2": "indirect"}
+    assert res["reachable_seeds"] == 1
+    f = by_seed[6]["fires"]
+    assert by_seed[6]["margins"] == {"i1": f["v1_i1"] - f["v2_i1"], "i2": f["v2_i2"] - f["v1_i2"]}
+    assert res["paper"]["margins"] == {"i1": 6, "i2": 12}
 
 
 @pytest.mark.parametrize(
