@@ -20,7 +20,8 @@ loss from ``step`` continuity.
 
 Payloads are ROS 2 CDR (little endian, header ``00 01 00 00``), so MCAP files
 record them with message encoding ``cdr`` and ``ros2msg`` schemas that any ROS 2
-tool can read. Over zenoh a sample's encoding is
+tool can read, under the MCAP ``ros2`` profile (:data:`MCAP_PROFILE`, channel
+metadata :data:`MCAP_CHANNEL_METADATA`). Over zenoh a sample's encoding is
 ``application/cdr;<schema name>``, e.g.
 ``application/cdr;spikeloop_msgs/msg/Potentials``; receivers pass it to
 :func:`decode` to reject samples that claim another type.
@@ -37,6 +38,8 @@ Importing this package does not import zenoh; only :func:`zenoh_encoding` does.
 from .codec import (
     ENCODING,
     MAX_ELEMENTS,
+    MCAP_CHANNEL_METADATA,
+    MCAP_PROFILE,
     SCHEMA_ENCODING,
     DecodeError,
     decode,
@@ -56,6 +59,8 @@ __all__ = [
     "DEFAULT_PREFIX",
     "ENCODING",
     "MAX_ELEMENTS",
+    "MCAP_CHANNEL_METADATA",
+    "MCAP_PROFILE",
     "SCHEMA_ENCODING",
     "Currents",
     "DecodeError",

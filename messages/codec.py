@@ -36,6 +36,30 @@ SCHEMA_ENCODING = "ros2msg"
 ZENOH_ENCODING_PREFIX = "application/cdr"
 MAX_ELEMENTS = 10_000_000
 
+# The MCAP ROS 2 profile: readers such as rosbags refuse a file without it,
+# and take each channel's QoS from its "offered_qos_profiles" metadata.
+MCAP_PROFILE = "ros2"
+# What a spikeloop publisher offers, in rosbag2's integer form: reliable
+# (BLOCK, nothing dropped, hence keep-all), volatile, automatic liveliness,
+# no deadline or lifespan (0 = unspecified).
+OFFERED_QOS_PROFILES = """\
+- history: 2
+  depth: 0
+  reliability: 1
+  durability: 2
+  deadline:
+    sec: 0
+    nsec: 0
+  lifespan:
+    sec: 0
+    nsec: 0
+  liveliness: 1
+  liveliness_lease_duration:
+    sec: 0
+    nsec: 0
+  avoid_ros_namespace_conventions: false"""
+MCAP_CHANNEL_METADATA = {"offered_qos_profiles": OFFERED_QOS_PROFILES}
+
 _HEADER = b"\x00\x01\x00\x00"
 # Encoders may pad the payload up to an 8-byte boundary; anything beyond that,
 # or any non-zero trailing byte, means the payload is not what it claims.

@@ -190,10 +190,11 @@ def test_mcap_file_readable_by_reference_decoder():
     writer.start()
     channels = {}
     for cls in m.ALL_TYPES:
-        schema_id = writer.register_schema(*m.schema_record(cls))
-        channels[cls] = writer.register_channel(cls.__name__, m.ENCODING, schema_id)
+        name, encoding, data = m.schema_record(cls)
+        schema_id = writer.register_schema(name=name, encoding=encoding, data=data)
+        channels[cls] = writer.register_channel(topic=cls.__name__, message_encoding=m.ENCODING, schema_id=schema_id)
     for i, (cls, msg) in enumerate(ALL_SAMPLES):
-        writer.add_message(channels[cls], log_time=i, data=m.encode(msg), publish_time=i)
+        writer.add_message(channel_id=channels[cls], log_time=i, data=m.encode(msg), publish_time=i)
     writer.finish()
     buf.seek(0)
     decoded = list(make_reader(buf, decoder_factories=[DecoderFactory()]).iter_decoded_messages())

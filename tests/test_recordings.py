@@ -107,28 +107,29 @@ def write_recording(
 
     with open(path, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD, chunk_size=chunk_size)
-        w.start(profile="", library="spikeloop-test")
+        w.start(profile=messages.MCAP_PROFILE, library="spikeloop-test")
         run_md = {
             "config_json": cfg.to_json(), "network_json": json.dumps(net.to_dict()), "fingerprint": net.fingerprint(),
             "seed": str(seed), "prefix": prefix, "version": "test", "started_at": "2026-01-01T00:00:00Z",
         }
-        w.add_metadata(RUN_METADATA, run_md)
-        w.add_attachment(t0_ns, t0_ns, "config.json", "application/json", run_md["config_json"].encode())
-        w.add_attachment(t0_ns, t0_ns, "network.json", "application/json", run_md["network_json"].encode())
+        w.add_metadata(name=RUN_METADATA, data=run_md)
+        for name, key in (("config.json", "config_json"), ("network.json", "network_json")):
+            w.add_attachment(create_time=t0_ns, log_time=t0_ns, name=name, media_type="application/json",
+                             data=run_md[key].encode())
         schema_ids = {}
         for cls in messages.ALL_TYPES:
             name, enc, data = messages.schema_record(cls)
-            schema_ids[name] = w.register_schema(name, enc, data)
+            schema_ids[name] = w.register_schema(name=name, encoding=enc, data=data)
         channels, seq = {}, {}
         for topic, schema, data, t in written:
             if topic not in channels:
-                if schema is None:
-                    channels[topic] = w.register_channel(topic, UNKNOWN_ENCODING, 0)
-                else:
-                    channels[topic] = w.register_channel(topic, messages.ENCODING, schema_ids[schema])
+                enc, sid = (UNKNOWN_ENCODING, 0) if schema is None else (messages.ENCODING, schema_ids[schema])
+                channels[topic] = w.register_channel(topic=topic, message_encoding=enc, schema_id=sid,
+                                                     metadata=messages.MCAP_CHANNEL_METADATA)
                 seq[topic] = 0
             seq[topic] += 1
-            w.add_message(channels[topic], log_time=t, data=data, publish_time=t - 50_000, sequence=seq[topic])
+            w.add_message(channel_id=channels[topic], log_time=t, data=data, publish_time=t - 50_000,
+                          sequence=seq[topic])
         w.finish()
     counts: dict[str, int] = {}
     for topic, *_ in written:
