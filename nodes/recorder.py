@@ -12,12 +12,17 @@ config.json and network.json, so the file alone suffices to re-simulate.
 
 A sample that is not a valid message of the schema its encoding names (or
 names none) is still recorded, and counted per reason: the counters go out as
-Diagnostics on ``<prefix>/recorder/diagnostics``, and so into the file.  The
-open chunk is closed at least every CHUNK_SECONDS, so a recorder killed
-outright leaves a file that ``spikeloop recover`` restores up to about that
-long before the kill.  Exit status: 0 when the plant ends or stops the run,
-1 on an error, including a plant that goes away (liveliness) before its end
-event; the file is finished either way.
+Diagnostics on ``<prefix>/recorder/diagnostics``, and so into the file.
+
+The file is written as FILE.mcap.part and renamed to FILE.mcap when it is
+finished; an existing FILE.mcap (or FILE.mcap.part) is refused unless
+--overwrite is given, and a recording that holds no potentials (no plant
+ever stepped) is removed rather than named.  The open chunk is closed at least
+every CHUNK_SECONDS, so a recorder killed outright leaves FILE.mcap.part, which
+``spikeloop recover FILE.mcap FIXED.mcap`` restores up to about that long
+before the kill.  Exit status: 0 when the plant ends or stops the run, 1 on
+an error, including a plant that goes away (liveliness) before its end event
+(the file is finished either way), 2 when FILE.mcap cannot be written.
 """
 
 from __future__ import annotations
@@ -33,9 +38,10 @@ import zenoh
 from mcap.writer import CompressionType, Writer
 
 from spikeloop.messages import BY_SCHEMA_NAME, DecodeError, Diagnostics, Event, Keys, Potentials, decode, encode, schema_from_encoding
-from spikeloop.messages import schema_record, zenoh_encoding
+from spikeloop.messages import MCAP_CHANNEL_METADATA, MCAP_PROFILE, schema_record, zenoh_encoding
 
 from . import common
+from .outputs import OVERWRITE_HELP, Output, OutputError
 
 NODE = "recorder"
 METADATA_NAME = "spikeloop.run"
@@ -75,12 +81,14 @@ class StepTrack:
 
 
 class Recording:
-    def __init__(self, path: Path):
-        path.parent.mkdir(parents=True, exist_ok=True)
+    """The file being recorded: NAME.part until it is finished, then NAME if it holds a step."""
+
+    def __init__(self, path: Path, overwrite: bool = False):
         self.path = path
-        self.stream = open(path, "wb")
+        self.output = Output(path, overwrite, fixed_part=True)
+        self.stream = self.output.open()
         self.writer = Writer(self.stream, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
-        self.writer.start(profile="", library=f"spikeloop {common.VERSION}")
+        self.writer.start(profile=MCAP_PROFILE, library=f"spikeloop {common.VERSION}")
         self.schemas: dict[str, int] = {}
         self.channels: dict[tuple[str, str], int] = {}
         self.sequence: dict[int, int] = {}
@@ -97,10 +105,17 @@ class Recording:
             if cls is not None:
                 sid = self.schemas.get(cls.SCHEMA_NAME)
                 if sid is None:
-                    sid = self.schemas[cls.SCHEMA_NAME] = self.writer.register_schema(*schema_record(cls))
-                cid = self.writer.register_channel(topic, "cdr", sid)
+                    name, schema_encoding, data = schema_record(cls)
+                    sid = self.schemas[cls.SCHEMA_NAME] = self.writer.register_schema(
+                        name=name, encoding=schema_encoding, data=data
+                    )
+                cid = self.writer.register_channel(
+                    topic=topic, message_encoding="cdr", schema_id=sid, metadata=MCAP_CHANNEL_METADATA
+                )
             else:
-                cid = self.writer.register_channel(topic, encoding, 0)
+                cid = self.writer.register_channel(
+                    topic=topic, message_encoding=encoding, schema_id=0, metadata=MCAP_CHANNEL_METADATA
+                )
             self.channels[(topic, encoding)] = cid
             self.sequence[cid] = 0
         return cid
@@ -109,7 +124,10 @@ class Recording:
         """Record one sample as it came; returns (the decoded message or None, why it is invalid or None)."""
         cid = self.channel(topic, encoding)
         self.sequence[cid] += 1
-        self.writer.add_message(cid, log_ns, data, pub_ns if pub_ns is not None else log_ns, self.sequence[cid])
+        self.writer.add_message(
+            channel_id=cid, log_time=log_ns, data=data,
+            publish_time=pub_ns if pub_ns is not None else log_ns, sequence=self.sequence[cid],
+        )
         self.messages += 1
         self.unflushed += 1
         cls = BY_SCHEMA_NAME.get(schema_from_encoding(encoding) or "")
@@ -134,8 +152,8 @@ class Recording:
     def run_info(self, info, prefix: str) -> None:
         now = time.time_ns()
         self.writer.add_metadata(
-            METADATA_NAME,
-            {
+            name=METADATA_NAME,
+            data={
                 "config_json": info.config_json,
                 "network_json": info.network_json,
                 "fingerprint": info.fingerprint,
@@ -146,11 +164,25 @@ class Recording:
             },
         )
         for name, text in (("config.json", info.config_json), ("network.json", info.network_json)):
-            self.writer.add_attachment(now, now, name, "application/json", text.encode("utf-8"))
+            self.writer.add_attachment(
+                create_time=now, log_time=now, name=name, media_type="application/json", data=text.encode("utf-8")
+            )
 
-    def finish(self) -> None:
+    def finish(self, log) -> bool:
+        """Close the file; it takes its name only if it holds a step of the run.  Returns whether it did."""
         self.writer.finish()
-        self.stream.close()
+        if not self.tracks:
+            # no plant step: nothing a report or replay could use, so no file
+            self.output.discard()
+            log(f"no potentials recorded; {self.path} not written")
+            return False
+        try:
+            self.output.commit()
+        except OutputError as exc:
+            log(f"error: {exc}")
+            return False
+        log(f"wrote {self.path}")
+        return True
 
 
 # On a signal, how long to wait for the plant's last samples and its "stopped" event.
@@ -161,7 +193,11 @@ def parse(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="spikeloop recorder", description=__doc__.split("\n\n")[0])
     common.add_common_args(p, explicit=True)
     common.add_wait_timeout(p)
-    p.add_argument("--out", required=True, type=Path, metavar="FILE.mcap", help="recording to write")
+    p.add_argument(
+        "--out", required=True, type=Path, metavar="FILE.mcap",
+        help="recording to write; until it is finished the data is in FILE.mcap.part",
+    )
+    p.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     p.add_argument(
         "--wait-for", action="append", default=None, metavar="NODE",
         help="nodes whose liveliness this recorder must see before it declares its own (repeatable; "
@@ -177,12 +213,23 @@ def parse(argv) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     log, stop = common.Log(NODE), common.stop_on_signals()
-    k = Keys(args.prefix)
     try:
-        rec = Recording(args.out)
-    except OSError as exc:
-        log(f"error: cannot write {args.out}: {exc.strerror}")
-        return 1
+        rec = Recording(args.out, args.overwrite)
+    except OutputError as exc:
+        log(f"error: {exc}")
+        return 2
+    status = 1
+    try:
+        status = record_run(args, rec, log, stop)
+    finally:
+        if not rec.finish(log) and rec.tracks:
+            status = 1  # a recording that could not take its name
+    return status
+
+
+def record_run(args: argparse.Namespace, rec: Recording, log, stop) -> int:
+    """Record until the plant ends the run; returns the exit status."""
+    k = Keys(args.prefix)
     session = common.open_session(args)
     try:
         inbox = common.Inbox()
@@ -263,7 +310,6 @@ def main(argv: list[str] | None = None) -> int:
             f"counters {json.dumps(counters.counts)}; {json.dumps(report)}")
         return status
     finally:
-        rec.finish()
         session.close()
 
 

@@ -5,7 +5,8 @@ default prefix `spikeloop` matches the shipped Foxglove layout), starts the
 plant listening on that port, then the recorder and the controller connecting
 to it, prints their log lines tagged with the node's name, and at the end the
 Table I layout of the run from the plant's summary.  Ctrl-C / SIGTERM stops
-every node cleanly and leaves a finished MCAP file.
+every node cleanly and leaves a finished MCAP file.  An existing --out file
+is refused before any node starts, unless --overwrite is given.
 
 A node that dies is reported at once, by name and exit status or signal.
 Before the plant's first step that ends the run; after it, the plant applies
@@ -36,7 +37,7 @@ from pathlib import Path
 from spikeloop.messages import DEFAULT_PREFIX
 from spikeloop import config as cfgmod
 
-from . import common
+from . import common, outputs
 from .plant import SUMMARY_TAG
 
 ORDER = ("plant", "recorder", "controller")
@@ -48,6 +49,7 @@ def parse(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="spikeloop run", description=__doc__.split("\n\n")[0])
     p.add_argument("spec", metavar="PRESET_OR_TOML", help=f"preset ({', '.join(cfgmod.preset_names())}) or TOML file")
     p.add_argument("--out", type=Path, default=None, help="recording (default recordings/<preset>-s<seed>-<time>.mcap)")
+    p.add_argument("--overwrite", action="store_true", help=outputs.OVERWRITE_HELP)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="overrides clock.mode")
     p.add_argument("--controller", default=None, metavar="NAME", help="policy (default: the config's)")
@@ -165,7 +167,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     name = Path(args.spec).stem
     out = args.out or Path("recordings") / f"{name}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
-    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        # before any node starts: a refused output must not cost a run
+        outputs.check(out, args.overwrite, part=True)
+    except outputs.OutputError as exc:
+        print(f"spikeloop run: {exc}", file=sys.stderr)
+        return 2
+    before = outputs.identity(out)
     port = args.port or common.free_port()
     prefix = args.prefix
     bus = ["--prefix", prefix, "--wait-timeout", str(args.wait_timeout)]
@@ -174,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     argvs = {
         "plant": ["--listen", f"tcp/127.0.0.1:{port}", *bus, *cfg_args]
         + (["--progress", str(args.progress)] if args.progress is not None else []),
-        "recorder": [*here, "--out", str(out), *bus],
+        "recorder": [*here, "--out", str(out), *bus] + (["--overwrite"] if args.overwrite else []),
         "controller": [*here, *bus] + (["--device", args.device] if args.device else []),
     }
     stop = common.stop_on_signals()
@@ -228,7 +236,12 @@ def main(argv: list[str] | None = None) -> int:
             failed.append(n)
     if summary:
         print(table(summary, name))
-    print(f"recording: {out}")
+    if outputs.identity(out) not in (None, before):
+        print(f"recording: {out}")
+    elif outputs.part_path(out).exists():
+        print(f"recording: unfinished in {outputs.part_path(out)} (spikeloop recover {out} FIXED.mcap reads it)")
+    else:
+        print("recording: none (no step was recorded)" + (f"; {out} is unchanged" if before else ""))
     if failed:
         codes = ", ".join(f"{n} ({nodes[n].how})" for n in failed)
         print(f"spikeloop run: failed: {codes}; first to fail: {failed[0]}", file=sys.stderr)

@@ -176,5 +176,5 @@ def test_run_names_the_node_that_failed(tmp_path):
     assert rc == 1
     assert "unknown controller 'no-such-policy'" in err
     assert "first to fail: controller" in err
-    with open(tmp_path / "f.mcap", "rb") as f:
-        assert make_reader(f).get_summary() is not None
+    # the run failed before the plant's first step: no recording, not an empty one
+    assert not (tmp_path / "f.mcap").exists() and not (tmp_path / "f.mcap.part").exists()

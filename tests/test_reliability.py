@@ -318,6 +318,9 @@ def test_recorder_killed_leaves_a_file_recoverable_to_within_a_second(run, tmp_p
     assert rc == 1 and "recorder died (killed by SIGKILL)" in err and "first to fail: recorder" in err, err[-3000:]
     assert "recorder lost at step" in err
     assert "Table I" in la.out, "the run went on to its end (faults.on_recorder_lost=continue)"
+    # an unfinished recording never takes the final name; the launcher says where it is
+    assert not path.exists() and (tmp_path / "k.mcap.part").is_file()
+    assert f"unfinished in {path}.part" in la.out
     fixed = tmp_path / "fixed.mcap"
     assert recover_cmd.main([str(path), str(fixed)]) == 0
     summary, meta, topics = read(fixed)

@@ -1,0 +1,191 @@
+"""Files the user names as outputs: never replaced unless asked, never half-written under their name.
+
+Every command that writes a user-named file (recorder, run, recover, report's
+figures) goes through :class:`Output`: the bytes go to a temporary file beside
+the final name, which takes the final name by a rename only once it is
+complete, so a reader never sees a partial file under it, a failed command
+leaves the name as it was, and an existing file there is refused unless the
+user passed ``--overwrite``.
+
+The recorder's temporary file has a fixed name, ``NAME.part`` (see
+:func:`part_path`): a recorder killed outright leaves its data there, where
+``spikeloop recover NAME FIXED`` finds it.  Other writers use a unique hidden
+name, so two of them never share a temporary file.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import tempfile
+from pathlib import Path
+from typing import BinaryIO
+
+PART_SUFFIX = ".part"
+OVERWRITE_HELP = "replace an existing output file (default: refuse)"
+
+
+class OutputError(Exception):
+    """Why an output cannot be written: one line, naming the path."""
+
+
+def part_path(path: Path) -> Path:
+    """Where the recorder writes ``path`` until it is finished."""
+    path = Path(path)
+    return path.with_name(path.name + PART_SUFFIX)
+
+
+def _folder_problem(folder: Path) -> str | None:
+    # The folder may not exist yet (it is created on open): judge the nearest
+    # ancestor that does, since that is where the first new entry goes.
+    at = folder
+    while not at.exists():
+        if at.is_symlink():
+            return f"{at} is a broken link"
+        if at.parent == at:
+            break
+        at = at.parent
+    if not at.is_dir():
+        return f"{at} is not a folder"
+    if not os.access(at, os.W_OK | os.X_OK):
+        return f"cannot write into {at}: permission denied"
+    return None
+
+
+def check(path: Path, overwrite: bool = False, *, part: bool = False) -> None:
+    """Raise OutputError when ``path`` cannot be written as a new output.
+
+    ``part``: the output is written through ``part_path(path)``, which must
+    not hold a killed recorder's data either.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{path} is a directory")
+    if not overwrite and (path.exists() or path.is_symlink()):
+        raise OutputError(f"{path} exists; pass --overwrite to replace it")
+    if part and not overwrite:
+        p = part_path(path)
+        if p.exists() or p.is_symlink():
+            raise OutputError(
+                f"{p} exists: an unfinished recording (`spikeloop recover {path} FIXED.mcap` reads it); "
+                "move it away or pass --overwrite to discard it"
+            )
+    problem = _folder_problem(path.parent)
+    if problem:
+        raise OutputError(problem)
+
+
+def identity(path: Path) -> tuple[int, int, int] | None:
+    """What tells one version of a file from another (device, inode, mtime), or None if absent."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_mtime_ns
+
+
+def _why(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+class Output:
+    """One output file, written to a temporary name and renamed into place by :meth:`commit`.
+
+    As a context manager it yields the open temporary file, commits when the
+    block ends normally and discards the temporary file when it raises.
+    """
+
+    def __init__(self, path: Path, overwrite: bool = False, *, fixed_part: bool = False):
+        self.path = Path(path)
+        self.overwrite = overwrite
+        self.fixed_part = fixed_part
+        check(self.path, overwrite, part=fixed_part)
+        self.tmp: Path | None = None
+        self.file: BinaryIO | None = None
+
+    def open(self) -> BinaryIO:
+        folder = self.path.parent
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            if self.fixed_part:
+                self.tmp = part_path(self.path)
+                if self.overwrite:
+                    # unlinked, not truncated: a process still writing it keeps its own file
+                    self.tmp.unlink(missing_ok=True)
+                fd = os.open(self.tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            else:
+                fd, name = tempfile.mkstemp(dir=folder, prefix=f".{self.path.name}.", suffix=PART_SUFFIX)
+                self.tmp = Path(name)
+                os.fchmod(fd, 0o666 & ~_umask())
+        except FileExistsError:
+            raise OutputError(f"{part_path(self.path)} exists: another recorder is writing {self.path}") from None
+        except OSError as exc:
+            raise OutputError(f"cannot write {self.path}: {_why(exc)}") from None
+        self.file = os.fdopen(fd, "wb")
+        return self.file
+
+    def _close(self) -> None:
+        if self.file is not None and not self.file.closed:
+            self.file.close()
+
+    def commit(self) -> Path:
+        """Give the finished file its name; returns that name."""
+        assert self.tmp is not None, "commit before open"
+        if self.file is not None and not self.file.closed:
+            self.file.flush()
+            os.fsync(self.file.fileno())
+        self._close()
+        try:
+            if self.overwrite:
+                os.replace(self.tmp, self.path)
+            else:
+                self._link_into_place()
+        except OSError as exc:
+            raise OutputError(f"cannot write {self.path}: {_why(exc)}; the data is in {self.tmp}") from None
+        return self.path
+
+    def _link_into_place(self) -> None:
+        # A rename would replace a file that appeared since the check; a hard
+        # link fails instead, and is as atomic.
+        try:
+            os.link(self.tmp, self.path)
+        except FileExistsError:
+            raise OutputError(
+                f"{self.path} appeared while it was being written; not replaced, the data is in {self.tmp}"
+            ) from None
+        except OSError as exc:
+            if exc.errno not in (errno.EPERM, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EXDEV, errno.EMLINK):
+                raise
+            # a file system without hard links: the check just before is the best there is
+            if self.path.exists() or self.path.is_symlink():
+                raise OutputError(
+                    f"{self.path} appeared while it was being written; not replaced, the data is in {self.tmp}"
+                ) from None
+            os.rename(self.tmp, self.path)
+            return
+        os.unlink(self.tmp)
+
+    def discard(self) -> None:
+        """Remove the temporary file: the output's name is left as it was."""
+        self._close()
+        if self.tmp is not None:
+            try:
+                os.unlink(self.tmp)
+            except FileNotFoundError:
+                pass
+
+    def __enter__(self) -> BinaryIO:
+        return self.open()
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.commit()
+        else:
+            self.discard()
+
+
+def _umask() -> int:
+    # mkstemp creates files 0600; outputs get the mode an ordinary open() would give
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
