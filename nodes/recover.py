@@ -5,65 +5,98 @@ end inside a chunk. Every complete record is read front to back (see
 ``nodes.recording.scan``) and written again, with its schemas, channels,
 metadata and attachments, into an indexed file that any MCAP reader opens.
 What was after the last complete record is lost and reported.
+
+A killed recorder's data is in BROKEN.mcap.part (the recorder renames it to
+BROKEN.mcap only when it finishes); given BROKEN.mcap that does not exist,
+recover reads BROKEN.mcap.part.  FIXED is written beside its final name and
+renamed into place when complete; an existing FIXED is refused unless
+--overwrite is given.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
+from .outputs import OVERWRITE_HELP, Output, OutputError, part_path
 from .recording import RecordingError, Scan, scan
 
 
-def rewrite(s: Scan, out: Path) -> int:
+def rewrite(s: Scan, out: Output) -> int:
     """Write everything in ``s`` to ``out``; returns the number of messages written."""
-    tmp = out.with_name(out.name + ".part")
-    with open(tmp, "wb") as f:
+    with out as f:
         w = Writer(f, compression=CompressionType.ZSTD)
         header = s.header
         w.start(profile=header.profile if header else "", library=header.library if header else "spikeloop recover")
         for m in s.metadata:
-            w.add_metadata(m.name, dict(m.metadata))
+            w.add_metadata(name=m.name, data=dict(m.metadata))
         for a in s.attachments:
-            w.add_attachment(a.log_time, a.create_time, a.name, a.media_type, a.data)
+            w.add_attachment(
+                create_time=a.create_time, log_time=a.log_time, name=a.name, media_type=a.media_type, data=a.data
+            )
         schema_ids = {0: 0}
         for sid, sc in s.schemas.items():
-            schema_ids[sid] = w.register_schema(sc.name, sc.encoding, sc.data)
+            schema_ids[sid] = w.register_schema(name=sc.name, encoding=sc.encoding, data=sc.data)
         channel_ids = {}
         for cid, ch in s.channels.items():
             # a channel whose schema record was lost keeps its messages as raw bytes
             channel_ids[cid] = w.register_channel(
-                ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0), dict(ch.metadata)
+                topic=ch.topic, message_encoding=ch.message_encoding, schema_id=schema_ids.get(ch.schema_id, 0),
+                metadata=dict(ch.metadata),
             )
         for m in s.messages:
-            w.add_message(channel_ids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+            w.add_message(
+                channel_id=channel_ids[m.channel_id], log_time=m.log_time, data=m.data,
+                publish_time=m.publish_time, sequence=m.sequence,
+            )
         w.finish()
-    # only a complete file takes the output's name
-    os.replace(tmp, out)
     return len(s.messages)
+
+
+def source(path: Path) -> Path:
+    """The file to read for ``path``: itself, or the unfinished recording a killed recorder left for it."""
+    if path.exists() or not part_path(path).is_file():
+        return path
+    return part_path(path)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="spikeloop recover", description=__doc__.splitlines()[0])
     p.add_argument("broken", help="a truncated (or any) MCAP recording")
     p.add_argument("fixed", help="where to write the rewritten, indexed file")
+    p.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     args = p.parse_args(argv)
-    src, dst = Path(args.broken), Path(args.fixed)
+    given, dst = Path(args.broken), Path(args.fixed)
+    src = source(given)
     if src.resolve() == dst.resolve():
         print("spikeloop recover: FIXED must be a different file from BROKEN", file=sys.stderr)
         return 2
     try:
+        out = Output(dst, args.overwrite)
+        if src.is_dir():
+            raise RecordingError(f"{src}: is a directory")
         if not src.is_file():
             raise RecordingError(f"{src}: no such file")
         s = scan(src)
-    except RecordingError as exc:
+    except (OutputError, RecordingError) as exc:
         print(f"spikeloop recover: {exc}", file=sys.stderr)
         return 2
-    n = rewrite(s, dst)
+    except OSError as exc:
+        print(f"spikeloop recover: cannot read {src}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    if src != given:
+        print(f"{given} does not exist; reading {src}, the unfinished recording a recorder left for it")
+    try:
+        n = rewrite(s, out)
+    except OutputError as exc:
+        print(f"spikeloop recover: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"spikeloop recover: cannot write {dst}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     per_topic: dict[str, int] = {}
     for m in s.messages:
         topic = s.channels[m.channel_id].topic
