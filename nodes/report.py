@@ -6,7 +6,8 @@ event; the end event's own summary is only compared against them.
 
 ``--plots DIR`` writes PNG figures in the manner of the paper's Figs. 2/3:
 the network, the control inputs, the membrane potentials per module, a spike
-raster and the distribution of the controller's solve times.
+raster and the distribution of the controller's solve times.  If any of them
+already exists in DIR, nothing is written unless --overwrite is given.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from .outputs import Output, OutputError, check
 from .recording import Recording, RecordingError, RunMeta, Trajectory, compact_ranges, open_recording
 
 # File name -> (width, height) in pixels: figures are saved at a fixed size
@@ -134,8 +136,13 @@ def _save(fig, out: Path, name: str) -> str:
     import matplotlib.pyplot as plt
 
     path = out / name
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    try:
+        # plots() refused existing figures up front (or was told to replace
+        # them); the temporary file keeps a half-drawn one from taking the name
+        with Output(path, overwrite=True) as f:
+            fig.savefig(f, dpi=DPI, format="png")
+    finally:
+        plt.close(fig)
     return str(path)
 
 
@@ -270,11 +277,13 @@ def plot_solve_time(traj: Trajectory, out: Path) -> str:
     return _save(fig, out, "solve_time.png")
 
 
-def plots(r: Recording, out: Path) -> list[str]:
+def plots(r: Recording, out: Path, overwrite: bool = False) -> list[str]:
+    """Write every figure into ``out``; OutputError (before any is written) if one exists and not ``overwrite``."""
     import matplotlib
 
+    for name in FIGSIZE:
+        check(out / name, overwrite)
     matplotlib.use("Agg")
-    out.mkdir(parents=True, exist_ok=True)
     meta = r.run()
     traj = r.trajectory(meta)
     return [
@@ -290,14 +299,15 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="spikeloop report", description=__doc__.splitlines()[0])
     p.add_argument("recording", help="an MCAP file written by spikeloop recorder")
     p.add_argument("--plots", metavar="DIR", default=None, help="write PNG figures into DIR")
+    p.add_argument("--overwrite", action="store_true", help="replace figures already in DIR (default: refuse)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     args = p.parse_args(argv)
     try:
         r = open_recording(args.recording)
         a = analyse(r)
         if args.plots:
-            a["plots"] = plots(r, Path(args.plots))
-    except RecordingError as exc:
+            a["plots"] = plots(r, Path(args.plots), args.overwrite)
+    except (OutputError, RecordingError) as exc:
         print(f"spikeloop report: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(a, indent=2) if args.json else render(a))
