@@ -130,6 +130,20 @@ def zenoh_encoding_of(r: Record) -> zenoh.Encoding:
     return enc
 
 
+def invalid_keys(keys: list[str]) -> list[str]:
+    """The distinct keys Zenoh would refuse to publish on, in order (a ROS topic such as /foo is one)."""
+    bad: dict[str, None] = {}
+    for key in dict.fromkeys(keys):
+        try:
+            ke = zenoh.KeyExpr(key)
+        except zenoh.ZError:
+            bad[key] = None
+            continue
+        if str(ke) != key or "*" in key:
+            bad[key] = None
+    return list(bad)
+
+
 class Publishers:
     def __init__(self, session: zenoh.Session):
         self.session = session
@@ -171,6 +185,12 @@ def replay(rec: Recording, args: argparse.Namespace, log, stop: threading.Event)
     old = recorded_prefix(rec)
     new = args.prefix or old or messages.DEFAULT_PREFIX
     out_keys = [rewrite_prefix(r.topic, old, new) if old else r.topic for r in plan]
+    bad = invalid_keys(out_keys)
+    if bad:
+        log(f"error: {rec.path}: {', '.join(repr(key) for key in bad)} "
+            f"{'is not a Zenoh key' if len(bad) == 1 else 'are not Zenoh keys'} (no leading or trailing '/', "
+            "no empty chunk, no '*', '$', '?' or '#'); choose others with --topics")
+        return 2
     encodings = [zenoh_encoding_of(r) for r in plan]
     session = common.open_session(args)
     try:
