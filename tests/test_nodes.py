@@ -183,7 +183,7 @@ def test_recorder_keeps_every_sample_unchanged(spawn, port, prefix, tmp_path):
         r = make_reader(f)
         summary = r.get_summary()
         assert summary is not None  # finished, with its footer
-        assert r.get_header().library == f"spikeloop {common.VERSION}" and r.get_header().profile == ""
+        assert r.get_header().library == f"spikeloop {common.VERSION}" and r.get_header().profile == "ros2"
         meta = {m.name: m.metadata for m in r.iter_metadata()}
         assert meta["spikeloop.run"]["fingerprint"] == info.fingerprint
         assert meta["spikeloop.run"]["seed"] == "4" and meta["spikeloop.run"]["prefix"] == prefix
@@ -193,6 +193,7 @@ def test_recorder_keeps_every_sample_unchanged(spawn, port, prefix, tmp_path):
         assert json.loads(att["network.json"].data) == json.loads(info.network_json)
         rows = [(ch.topic, ch.message_encoding, ch.schema_id, sc.name if sc else None, m)
                 for sc, ch, m in r.iter_messages(log_time_order=False)]
+        assert all("offered_qos_profiles" in ch.metadata for ch in summary.channels.values())
     by_topic: dict[str, list] = {}
     for row in rows:
         by_topic.setdefault(row[0], []).append(row)
