@@ -298,3 +298,30 @@ def test_replay_of_a_foreign_recording_names_the_topic_zenoh_refuses(tmp_path):
     ok = spikeloop("replay", str(path), "--no-wait", "--linger", "0", "--topics", "bar", timeout=60)
     assert ok.returncode == 0, ok.stderr
     assert "replayed 3 samples on 1 keys" in ok.stderr
+
+
+# --- the shared helper --------------------------------------------------------------
+
+
+def test_a_file_that_appears_while_an_output_is_written_is_not_replaced(tmp_path):
+    from spikeloop.nodes.outputs import Output, OutputError
+
+    target = tmp_path / "o.mcap"
+    out = Output(target)
+    with pytest.raises(OutputError, match="appeared while it was being written"):
+        with out as f:
+            f.write(b"new data")
+            precious(target)  # another program, between the check and the rename
+    assert target.read_bytes() == PRECIOUS
+    assert out.tmp is not None and out.tmp.read_bytes() == b"new data", "the new data is kept, and named"
+
+
+def test_an_output_that_fails_while_written_leaves_nothing(tmp_path):
+    from spikeloop.nodes.outputs import Output
+
+    target = tmp_path / "o.mcap"
+    with pytest.raises(RuntimeError):
+        with Output(target) as f:
+            f.write(b"half")
+            raise RuntimeError("the writer failed")
+    assert list(tmp_path.iterdir()) == []
