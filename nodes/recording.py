@@ -36,6 +36,8 @@ from spikeloop.config import Config
 from spikeloop.network import Network
 from spikeloop.objective import Fires, fire_counts
 
+from .outputs import part_path
+
 RUN_METADATA = "spikeloop.run"
 MAGIC = b"\x89MCAP0\r\n"
 # opcode (1 byte) + record length (8 bytes)
@@ -436,6 +438,11 @@ def open_recording(path: str | Path) -> Recording:
     """Open a recording, finished (indexed) or truncated (scanned)."""
     path = Path(path)
     if not path.is_file():
+        part = part_path(path)
+        if not path.exists() and part.is_file():
+            raise RecordingError(
+                f"{path}: no such file; {part} is an unfinished recording (spikeloop recover {path} FIXED.mcap)"
+            )
         raise RecordingError(f"{path}: no such file")
     rec = _open_indexed(path)
     if rec is not None:

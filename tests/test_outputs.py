@@ -325,3 +325,11 @@ def test_an_output_that_fails_while_written_leaves_nothing(tmp_path):
             f.write(b"half")
             raise RuntimeError("the writer failed")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_info_on_a_killed_recorders_name_points_at_its_unfinished_file(recording, tmp_path):
+    name = tmp_path / "k.mcap"
+    broken_copy(recording, tmp_path / "k.mcap.part")
+    p = spikeloop("info", str(name), timeout=60)
+    assert p.returncode == 2
+    one_line_error(p.stderr, f"{name}.part", "spikeloop recover")
