@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -282,6 +283,13 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
+def _int(value: Any) -> int:
+    # bool is an int to Python, and int(4.5) is 4: neither may pass for an integer.
+    if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+        raise TypeError("expected an integer")
+    return int(value)
+
+
 def _coerce(cls: type, key: str, value: Any, where: str) -> Any:
     ftype = {f.name: f.type for f in dataclasses.fields(cls)}[key]
     text = str(ftype)
@@ -291,7 +299,7 @@ def _coerce(cls: type, key: str, value: Any, where: str) -> Any:
                 return None
             if not isinstance(value, (list, tuple)):
                 raise TypeError("expected a list")
-            return tuple(int(x) for x in value)
+            return tuple(_int(x) for x in value)
         if value is None:
             return None
         if text.startswith("bool"):
@@ -300,23 +308,28 @@ def _coerce(cls: type, key: str, value: Any, where: str) -> Any:
                     return True
                 if value.lower() in ("false", "0", "no"):
                     return False
-                raise TypeError("expected true/false")
-            return bool(value)
+            elif isinstance(value, bool) or value in (0, 1):
+                return bool(value)
+            raise TypeError("expected true/false")
         if text.startswith("int"):
-            if isinstance(value, float) and not value.is_integer():
-                raise TypeError("expected an integer")
-            return int(value)
+            return _int(value)
         if "float" in text:
+            if isinstance(value, bool):
+                raise TypeError("expected a number")
             return float(value)
         if text.startswith("str"):
-            return str(value)
-    except (TypeError, ValueError) as exc:
+            if not isinstance(value, str):
+                raise TypeError("expected a string")
+            return value
+    except (TypeError, ValueError, OverflowError) as exc:
         raise ConfigError(f"{where}.{key}: {exc} (got {value!r})") from None
     return value
 
 
 def from_dict(data: dict[str, Any], name: str | None = None) -> Config:
     """Build a validated Config from plain TOML/JSON data."""
+    if not isinstance(data, dict):
+        raise ConfigError("a config must be a table of sections")
     unknown = set(data) - set(_SECTIONS) - {"name"}
     if unknown:
         raise ConfigError(f"unknown config section(s): {sorted(unknown)}")
@@ -335,31 +348,75 @@ def from_dict(data: dict[str, Any], name: str | None = None) -> Config:
     return cfg
 
 
+# Field rules: (check, what it must be).  Every float must be finite (NaN
+# passes every `<` test and would only show up as silent nonsense in a run).
+def _finite(x: float) -> bool:
+    return math.isfinite(x)
+
+
+_POSITIVE = (lambda x: _finite(x) and x > 0, "a finite number > 0")
+_NONNEG = (lambda x: _finite(x) and x >= 0, "a finite number >= 0")
+_FINITE = (_finite, "a finite number")
+_FRACTION = (lambda x: _finite(x) and 0 <= x <= 1, "in [0, 1]")
+_COUNT = (lambda x: x >= 0, "an integer >= 0")
+_AT_LEAST_1 = (lambda x: x >= 1, "an integer >= 1")
+
+
+def _one_of(*options: str) -> tuple:
+    return (lambda x: x in options, "one of " + ", ".join(repr(o) for o in options))
+
+
+_RULES: dict[str, dict[str, tuple]] = {
+    "network": {
+        "inhibitory_fraction": _FRACTION, "p_in": _FRACTION, "p_out": _FRACTION, "out_fraction": _FRACTION,
+        "in_degree": _NONNEG, "i_ex": _FINITE, "i_in": _FINITE,
+    },
+    "neuron": {"a": _FINITE, "b": _FINITE, "c": _FINITE, "d": _FINITE, "v_peak": _FINITE, "dt": _POSITIVE},
+    "synapse": {"model": _one_of("soft", "hard"), "sigma": _POSITIVE, "v_half": _FINITE, "tau": _AT_LEAST_1},
+    "init": {"steps": _COUNT, "distribution": _one_of("uniform", "normal"), "amplitude": _NONNEG},
+    "task": {"t_s": _POSITIVE, "t_e": _POSITIVE},
+    "controller": {
+        "name": (lambda x: bool(x.strip()), "a non-empty name"),
+        "horizon": _AT_LEAST_1, "u_min": _FINITE, "u_max": _FINITE,
+        "iterations": _COUNT, "refine_iterations": _COUNT, "lr": _POSITIVE,
+        "adam_eps": _POSITIVE, "adam_eps_default": _POSITIVE, "init_fraction": _FRACTION,
+        "surrogate_sigma": _POSITIVE, "surrogate_v_half": _FINITE,
+        "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT,
+        "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),
+        "violation_weight": _NONNEG, "event_tolerance": _FINITE, "steady_rounds": _COUNT,
+        "dtype": _one_of("float32", "float64"), "device": (lambda x: bool(x.strip()), "a device name such as cpu or cuda"),
+        "seed_offset": _COUNT, "constant": _FINITE,
+    },
+    "clock": {
+        "mode": _one_of("lockstep", "realtime"), "speed": _POSITIVE, "staleness_ms": _NONNEG,
+        "step_timeout_s": _POSITIVE,
+    },
+    "faults": {"controller_timeout_s": _POSITIVE, "wait_timeout_s": _POSITIVE},
+}
+
+
+def _whole_steps(t: float, dt: float) -> bool:
+    n = t / dt
+    return abs(n - round(n)) <= 1e-9 * max(1.0, abs(n))
+
+
 def validate(cfg: Config) -> None:
+    """Every field, with a one-line ConfigError naming the first one that is wrong."""
+    for sec, rules in _RULES.items():
+        section = getattr(cfg, sec)
+        for key, (ok, what) in rules.items():
+            value = getattr(section, key)
+            if value is not None and not ok(value):
+                raise ConfigError(f"{sec}.{key} must be {what} (got {value!r})")
     net, task, neu = cfg.network, cfg.task, cfg.neuron
-    if neu.dt <= 0:
-        raise ConfigError("neuron.dt must be > 0")
-    if not 0 < task.t_s < task.t_e:
-        raise ConfigError("task needs 0 < t_s < t_e")
-    for p in ("p_in", "p_out", "inhibitory_fraction", "out_fraction"):
-        if not 0.0 <= getattr(net, p) <= 1.0:
-            raise ConfigError(f"network.{p} must be in [0, 1]")
-    if cfg.synapse.model not in ("soft", "hard"):
-        raise ConfigError("synapse.model must be 'soft' or 'hard'")
-    if cfg.synapse.tau < 1:
-        raise ConfigError("synapse.tau must be >= 1 step")
-    if cfg.init.distribution not in ("uniform", "normal"):
-        raise ConfigError("init.distribution must be 'uniform' or 'normal'")
-    if cfg.clock.mode not in ("lockstep", "realtime"):
-        raise ConfigError("clock.mode must be 'lockstep' or 'realtime'")
-    if not cfg.clock.speed > 0:
-        raise ConfigError("clock.speed must be > 0")
-    if cfg.clock.staleness_ms < 0 or not cfg.clock.step_timeout_s > 0:
-        raise ConfigError("clock.staleness_ms must be >= 0 and clock.step_timeout_s > 0")
+    for key in ("t_s", "t_e"):
+        t = getattr(task, key)
+        if t < neu.dt or not _whole_steps(t, neu.dt):
+            raise ConfigError(f"task.{key} must be a whole number (>= 1) of neuron.dt = {neu.dt:g} ms steps (got {t!r})")
+    if not task.t_s < task.t_e:
+        raise ConfigError(f"task needs t_s < t_e: task.t_s is {task.t_s!r}, task.t_e {task.t_e!r}")
     if cfg.controller.u_min > cfg.controller.u_max:
         raise ConfigError("controller.u_min must be <= controller.u_max")
-    if cfg.controller.horizon < 1:
-        raise ConfigError("controller.horizon must be >= 1")
     if net.ctrl or net.v1 or net.v2:
         if any(len(set(m)) != len(m) for m in (net.ctrl, net.v1, net.v2)):
             raise ConfigError("network.ctrl/v1/v2 must partition 0..N-1 (an index is repeated)")
@@ -369,7 +426,7 @@ def validate(cfg: Config) -> None:
         allidx = sorted(set().union(*mods))
         if sum(len(m) for m in mods) != len(allidx) or allidx != list(range(len(allidx))):
             raise ConfigError("network.ctrl/v1/v2 must partition 0..N-1")
-    elif any(s < 1 for s in net.module_sizes) or len(net.module_sizes) != 3:
+    elif len(net.module_sizes) != 3 or any(s < 1 for s in net.module_sizes):
         raise ConfigError("network.module_sizes needs three positive sizes")
     n = len(net.ctrl) + len(net.v1) + len(net.v2) or sum(net.module_sizes)
     if net.inhibitory is not None and any(not 0 <= i < n for i in net.inhibitory):
