@@ -10,12 +10,14 @@ import argparse
 import importlib.metadata
 import json
 import queue
+import re
 import signal
 import socket
 import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,6 +34,53 @@ except importlib.metadata.PackageNotFoundError:  # running from a plain checkout
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 
 
+# Zenoh accepts `tcp/127.0.0.1:notaport` as a connect endpoint and then only
+# retries it forever, so endpoints with a port are checked here.
+_PORTED = ("tcp", "udp", "tls", "quic", "ws")
+_ENDPOINT = re.compile(r"^(?P<proto>[A-Za-z0-9_-]+)/(?P<addr>[^?#]+)(?:[?#].*)?$")
+
+
+def endpoint(text: str) -> str:
+    """argparse type of --listen / --connect: `<protocol>/<address>`, a port 0..65535 where there is one."""
+    m = _ENDPOINT.match(text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"invalid endpoint {text!r}: expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+    if m["proto"] in _PORTED:
+        host, sep, port = m["addr"].rpartition(":")
+        if not sep or not host or not port.isdigit() or int(port) > 65535:
+            raise argparse.ArgumentTypeError(
+                f"invalid endpoint {text!r}: {m['proto']}/ needs HOST:PORT with a port in 0..65535"
+            )
+    return text
+
+
+def existing_file(text: str) -> str:
+    """argparse type of an input file that must be there (--zenoh-config)."""
+    if not Path(text).is_file():
+        raise argparse.ArgumentTypeError(f"no such file: {text}")
+    return text
+
+
+def seed_arg(text: str) -> int:
+    """argparse type of --seed: numpy seeds are integers >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def prefix_arg(text: str) -> str:
+    """argparse type of --prefix: a key expression spikeloop can put its keys under."""
+    try:
+        Keys(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True, explicit: bool = False) -> None:
     """Options every node takes; `config=False` for nodes that take no config at all.
 
@@ -45,7 +94,7 @@ def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True, exp
             help="preset name or TOML file" + (" (checked against the plant's)" if explicit else " (default paper-n15)"),
         )
         parser.add_argument(
-            "--seed", type=int, default=None if explicit else 0,
+            "--seed", type=seed_arg, default=None if explicit else 0,
             help="network and initial-current seed" + (" (checked against the plant's)" if explicit else " (default 0)"),
         )
         parser.add_argument(
@@ -53,13 +102,17 @@ def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True, exp
             help="override a TOML field, e.g. --set synapse.model=hard (repeatable)",
         )
         parser.add_argument("--t-end", type=float, default=None, metavar="MS", help="run length (task.t_e) in ms")
-    parser.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key-expression prefix (default {DEFAULT_PREFIX})")
+    parser.add_argument("--prefix", type=prefix_arg, default=DEFAULT_PREFIX, help=f"key-expression prefix (default {DEFAULT_PREFIX})")
     parser.add_argument(
-        "--listen", action="append", default=[], metavar="ENDPOINT",
+        "--listen", action="append", type=endpoint, default=[], metavar="ENDPOINT",
         help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_LISTEN})",
     )
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to connect to")
-    parser.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file (secure profile)")
+    parser.add_argument(
+        "--connect", action="append", type=endpoint, default=[], metavar="ENDPOINT", help="Zenoh endpoint to connect to"
+    )
+    parser.add_argument(
+        "--zenoh-config", type=existing_file, default=None, metavar="FILE", help="a Zenoh JSON5 config file (secure profile)"
+    )
 
 
 def overrides(args: argparse.Namespace) -> list[str]:
@@ -87,8 +140,23 @@ def zenoh_config(
     return conf
 
 
-def open_session(args: argparse.Namespace, mode: str = "peer") -> zenoh.Session:
-    return zenoh.open(zenoh_config(args.listen, args.connect, mode=mode, file=args.zenoh_config))
+def zenoh_reason(exc: Exception) -> str:
+    """A Zenoh error as one line, without the Rust source locations it carries."""
+    text = " ".join(str(exc).split())
+    if "Address already in use" in text:
+        return "address already in use"
+    return re.sub(r" at /\S+:\d+:?\d*\.?\]?", "", text).strip() or type(exc).__name__
+
+
+def open_session(args: argparse.Namespace, mode: str = "peer", node: str | None = None) -> zenoh.Session:
+    """The node's session; a config or endpoint Zenoh refuses ends the process with a one-line error."""
+    try:
+        return zenoh.open(zenoh_config(args.listen, args.connect, mode=mode, file=args.zenoh_config))
+    except zenoh.ZError as exc:
+        where = [f"--listen {' '.join(args.listen)}"] if args.listen else []
+        where += [f"--zenoh-config {args.zenoh_config}"] if args.zenoh_config else []
+        tag = f"[{node}] " if node else ""
+        raise SystemExit(f"{tag}error: cannot open the Zenoh session ({', '.join(where) or 'defaults'}): {zenoh_reason(exc)}") from None
 
 
 def keys(args: argparse.Namespace) -> Keys:
@@ -292,34 +360,62 @@ def runinfo_problem(info: RunInfo) -> str | None:
     return None
 
 
-def fetch_runinfo(
-    session: zenoh.Session, k: Keys, timeout_s: float, stop: threading.Event | None = None, reject=None
-) -> RunInfo | None:
-    """Ask the plant what it runs, retrying until it answers; None on timeout or stop.
+def runinfo_replies(session: zenoh.Session, k: Keys, timeout_s: float = 1.0) -> list[tuple[str, bytes, str]]:
+    """Every answer on the RunInfo key as (key, payload, encoding), one per queryable.
 
-    A reply that is not a valid RunInfo is skipped and passed to
-    `reject(key, reason)`, so a stranger answering the query can delay the
-    start but not choose the run.
+    Not consolidated: Zenoh's default keeps one reply per key, and two plants
+    on one prefix answer on the same key.
+    """
+    return [
+        (str(r.ok.key_expr), r.ok.payload.to_bytes(), str(r.ok.encoding))
+        for r in session.get(k.runinfo, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
+        if r.ok is not None
+    ]
+
+
+def other_plant(session: zenoh.Session, k: Keys) -> str | None:
+    """The key of a plant's liveliness token already on this prefix, or None."""
+    for r in session.liveliness().get(k.alive("plant"), timeout=1.0):
+        if r.ok is not None:
+            return str(r.ok.key_expr)
+    return None
+
+
+def valid_runinfos(session: zenoh.Session, k: Keys, reject=None) -> list[RunInfo]:
+    """One query on the RunInfo key: every answer that is a valid RunInfo (others go to `reject(key, reason)`)."""
+    infos = []
+    for key, payload, encoding in runinfo_replies(session, k):
+        try:
+            info = decode(payload, RunInfo, encoding=encoding)
+        except DecodeError as exc:
+            if reject:
+                reject(key, f"decode_{exc.reason}")
+            continue
+        problem = runinfo_problem(info)
+        if problem is None:
+            infos.append(info)
+        elif reject:
+            reject(key, problem)
+    return infos
+
+
+def fetch_runinfos(
+    session: zenoh.Session, k: Keys, timeout_s: float, stop: threading.Event | None = None, reject=None
+) -> list[RunInfo]:
+    """Ask the plant what it runs, retrying until one answers; [] on timeout or stop.
+
+    Every valid answer of the first query that has one is returned: more than
+    one means more than one plant on the prefix.  A reply that is not a valid
+    RunInfo is skipped and passed to `reject(key, reason)`, so a stranger
+    answering the query can delay the start but not choose the run.
     """
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not (stop and stop.is_set()):
-        for reply in session.get(k.runinfo, timeout=1.0):
-            if reply.ok is None:
-                continue
-            key = str(reply.ok.key_expr)
-            try:
-                info = decode(reply.ok.payload.to_bytes(), RunInfo, encoding=reply.ok.encoding)
-            except DecodeError as exc:
-                if reject:
-                    reject(key, f"decode_{exc.reason}")
-                continue
-            problem = runinfo_problem(info)
-            if problem is None:
-                return info
-            if reject:
-                reject(key, problem)
+        infos = valid_runinfos(session, k, reject)
+        if infos:
+            return infos
         time.sleep(0.1)
-    return None
+    return []
 
 
 class Counters:
@@ -346,18 +442,41 @@ class Counters:
             self.dirty, self.sent_at = False, now
 
 
-def check_runinfo(args: argparse.Namespace, info: RunInfo) -> str | None:
-    """Why the plant's run is not the one the user asked for with --config/--seed, or None.
+# Controller fields the plant enforces (spikeloop.safety): a controller may not widen them on its own.
+PLANT_ENFORCED = frozenset({"controller.u_min", "controller.u_max"})
 
-    Only the network is compared: it is what a controller or a recording must
-    never silently mix up; the rest of the config is taken from the plant.
+
+def _own(sec: str, key: str, own: tuple[str, ...]) -> bool:
+    return sec in own and f"{sec}.{key}" not in PLANT_ENFORCED
+
+
+def check_runinfo(args: argparse.Namespace, info: RunInfo, own: tuple[str, ...] = ()) -> str | None:
+    """Why the plant's run is not the one the user asked for, or None.
+
+    With --config/--seed the network is compared: it is what a controller or
+    a recording must never silently mix up.  Every --set (and --t-end) outside
+    the config sections in `own`, which this node applies itself, must
+    resolve to the value the plant runs: the rest of the config is taken from
+    the plant, and an override that would be dropped is refused instead.
     """
-    if getattr(args, "config", None) is None and getattr(args, "seed", None) is None:
-        return None
     from spikeloop import config as cfgmod
     from spikeloop.network import generate
 
     plant_cfg = cfgmod.from_json(info.config_json)
+    for text in overrides(args):
+        (sec, key), value = cfgmod.parse_override(text)
+        if _own(sec, key, own):
+            continue
+        data = plant_cfg.to_dict()
+        data.setdefault(sec, {})[key] = value
+        mine, theirs = (getattr(getattr(c, sec), key) for c in (cfgmod.from_dict(data), plant_cfg))
+        if mine != theirs:
+            return (
+                f"--set {text}: the plant runs {sec}.{key} = {theirs!r}, and only the plant sets it"
+                + (f" (this node sets {', '.join(s + '.*' for s in own)})" if own else "")
+            )
+    if getattr(args, "config", None) is None and getattr(args, "seed", None) is None:
+        return None
     cfg = cfgmod.load(args.config, overrides(args)) if args.config is not None else plant_cfg
     seed = args.seed if args.seed is not None else int(info.seed)
     mine = generate(cfg, seed).fingerprint()
@@ -369,24 +488,46 @@ def check_runinfo(args: argparse.Namespace, info: RunInfo) -> str | None:
     return None
 
 
-def plant_runinfo(session: zenoh.Session, k: Keys, args: argparse.Namespace, stop, reject, log) -> RunInfo | int:
-    """The plant's RunInfo, checked against --config/--seed; or the exit status when there is none."""
+def local_config(args: argparse.Namespace, info: RunInfo, own: tuple[str, ...]):
+    """The plant's config with this node's own --set overrides (sections in `own`) applied."""
+    from spikeloop import config as cfgmod
+
+    data = cfgmod.from_json(info.config_json).to_dict()
+    for text in overrides(args):
+        (sec, key), value = cfgmod.parse_override(text)
+        if _own(sec, key, own):
+            data.setdefault(sec, {})[key] = value
+    return cfgmod.from_dict(data)
+
+
+def plant_runinfo(
+    session: zenoh.Session, k: Keys, args: argparse.Namespace, stop, reject, log, own: tuple[str, ...] = ()
+) -> RunInfo | int:
+    """The plant's RunInfo, checked against --config/--seed/--set; or the exit status when there is none.
+
+    Two plants answering on one prefix is an error: their potentials would
+    interleave and this node's currents would reach both.
+    """
     log(f"asking the plant on {k.runinfo} (up to {args.wait_timeout:g} s)")
-    info = fetch_runinfo(session, k, args.wait_timeout, stop, reject)
-    if info is None:
+    infos = fetch_runinfos(session, k, args.wait_timeout, stop, reject)
+    if not infos:
         if stop.is_set():
             log("stopped by signal before the plant answered")
             return 0
         log(f"error: no plant answered on {k.runinfo} within {args.wait_timeout:g} s")
         return 1
+    if len(infos) > 1:
+        seeds = ", ".join(f"seed {i.seed} network {i.fingerprint}" for i in infos)
+        log(f"error: {len(infos)} plants answer on {k.runinfo} ({seeds}); refusing to proceed: one plant per --prefix")
+        return 1
+    info = infos[0]
     from spikeloop.config import ConfigError
 
     try:
-        problem = check_runinfo(args, info)
+        problem = check_runinfo(args, info, own)
     except ConfigError as exc:
         problem = str(exc)
     if problem:
         log(f"error: {problem}")
         return 1
     return info
-

@@ -35,6 +35,9 @@ from spikeloop.plant import neuron_params
 from . import common
 
 NODE = "controller"
+# Config sections this node applies itself (--set controller.name=random):
+# the policy is the controller's business, everything else the plant's.
+OWN = ("controller",)
 
 
 def parse(argv) -> argparse.Namespace:
@@ -50,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     log, stop = common.Log(NODE), common.stop_on_signals()
     k = Keys(args.prefix)
-    session = common.open_session(args)
+    session = common.open_session(args, node=NODE)
     try:
         counters = common.Counters(NODE, common.Out(session, f"{args.prefix}/{NODE}/diagnostics", Diagnostics))
         rejections = common.RejectLog(log)
@@ -60,11 +63,11 @@ def main(argv: list[str] | None = None) -> int:
             counters.count(f"rejected.{reason}")
             rejections.note(key, reason, None if last_step < 0 else last_step, msg_step)
 
-        info = common.plant_runinfo(session, k, args, stop, reject, log)
+        info = common.plant_runinfo(session, k, args, stop, reject, log, own=OWN)
         if isinstance(info, int):
             return info
         try:
-            cfg = cfgmod.from_json(info.config_json)
+            cfg = common.local_config(args, info, OWN)
             if args.device:
                 cfg = cfg.replace(controller=dataclasses.replace(cfg.controller, device=args.device))
             net = Network.from_dict(json.loads(info.network_json))

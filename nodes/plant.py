@@ -328,6 +328,11 @@ class PlantNode:
     def run(self) -> dict:
         cfg, n = self.cfg, self.net.n
         self.wait_for_peers()
+        # A plant started beside this one, or one that was not reachable when
+        # this one started, answers here too (this one answers itself).
+        plants = len(common.valid_runinfos(self.session, self.k))
+        if plants > 1:
+            raise Failure(f"{plants - 1} other plant(s) answer on {self.k.runinfo}; refusing to step: one plant per --prefix")
         self.running = True
         self.out_info.put(self.runinfo)
         self.event("start", json.dumps({"clock": cfg.clock.mode, "n_steps": cfg.n_steps, "init_steps": self.init_steps}))
@@ -422,8 +427,13 @@ def main(argv: list[str] | None = None) -> int:
     except cfgmod.ConfigError as exc:
         log(f"error: {exc}")
         return 1
-    session = common.open_session(args)
+    session = common.open_session(args, node=NODE)
     try:
+        other = common.other_plant(session, Keys(args.prefix))
+        if other:
+            log(f"error: a plant is already running on prefix {args.prefix} (its liveliness token {other} is there); "
+                "refusing to start a second one")
+            return 1
         node = PlantNode(cfg, generate(cfg, args.seed), args, session, log, stop)
         try:
             summary = node.run()

@@ -1,0 +1,71 @@
+"""One plant per prefix: a second one refuses to start, and nobody proceeds with two."""
+
+from __future__ import annotations
+
+import json
+
+import zenoh
+
+from spikeloop import config
+from spikeloop.messages import Keys, RunInfo, encode, zenoh_encoding
+from spikeloop.network import generate
+from spikeloop.nodes import common
+
+# Generous: other people's load on the machine slows start-up, never the verdict.
+START_S = 90
+
+
+def plant(spawn, prefix, seed, *endpoint, label=None, extra=()):
+    return spawn.node(
+        "plant", *endpoint, "--prefix", prefix, "--config", "paper-n15", "--seed", str(seed), "--no-recorder",
+        "--wait-timeout", "120", *extra, label=label,
+    )
+
+
+def test_a_second_plant_on_a_prefix_refuses_to_start(spawn, port, prefix):
+    first = plant(spawn, prefix, 0, "--listen", f"tcp/127.0.0.1:{port}", label="plant-a")
+    first.wait_for_text("waiting for controller", START_S)
+    second = plant(spawn, prefix, 1, "--connect", f"tcp/127.0.0.1:{port}", label="plant-b")
+    assert second.wait(START_S) == 1, second.err
+    line = [ln for ln in second.err.splitlines() if "error" in ln]
+    assert line and "already running" in line[0] and Keys(prefix).alive("plant") in line[0], second.err
+    assert "Traceback" not in second.err
+    assert first.popen.poll() is None, first.err  # the first one is left alone
+
+
+def test_a_plant_refuses_to_step_when_another_answers_beside_it(spawn, port, prefix):
+    """A second plant this one could not see at start-up (here: this process) answers the RunInfo query."""
+    k = Keys(prefix)
+    cfg = config.load("paper-n15")
+    net = generate(cfg, 1)
+    other = encode(RunInfo(cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), 1, common.VERSION))
+    p = plant(spawn, prefix, 0, "--listen", f"tcp/127.0.0.1:{port}")
+    p.wait_for_text("waiting for controller", START_S)
+    ses = zenoh.open(common.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        q = ses.declare_queryable(k.runinfo, lambda qq: qq.reply(k.runinfo, other, encoding=zenoh_encoding(RunInfo)))  # noqa: F841
+        sub = ses.declare_subscriber(k.potentials, lambda s: None)  # noqa: F841
+        token = ses.liveliness().declare_token(k.alive("controller"))  # noqa: F841
+        assert p.wait(START_S) == 1, p.err
+    finally:
+        ses.close()
+    assert "other plant" in p.err and "refusing to step" in p.err, p.err
+    assert "stepping:" not in p.err
+
+
+def test_controller_and_recorder_refuse_two_plants(spawn, tmp_path, prefix):
+    """Two plants that cannot see each other (own ports), both reached by the controller and the recorder."""
+    ports = [common.free_port(), common.free_port()]
+    plants = [plant(spawn, prefix, s, "--listen", f"tcp/127.0.0.1:{p}", label=f"plant-{s}") for s, p in enumerate(ports)]
+    for pl in plants:
+        pl.wait_for_text("waiting for controller", START_S)
+    both = [a for p in ports for a in ("--connect", f"tcp/127.0.0.1:{p}")]
+    ctl = spawn.node("controller", *both, "--prefix", prefix, "--wait-timeout", "60")
+    rec = spawn.node("recorder", *both, "--prefix", prefix, "--out", str(tmp_path / "two.mcap"), "--wait-timeout", "60")
+    for node in (ctl, rec):
+        assert node.wait(START_S) == 1, node.err
+        errors = [ln for ln in node.err.splitlines() if "error" in ln]
+        assert errors and "2 plants answer" in errors[0] and "seed 0" in errors[0] and "seed 1" in errors[0], node.err
+    assert "controlling network" not in ctl.err
+    for pl in plants:
+        assert "stepping:" not in pl.err, pl.err
