@@ -35,6 +35,7 @@ from pathlib import Path
 
 from spikeloop.messages import DEFAULT_PREFIX
 from spikeloop import config as cfgmod
+from spikeloop import controllers
 
 from . import common
 from .plant import SUMMARY_TAG
@@ -44,18 +45,38 @@ ORDER = ("plant", "recorder", "controller")
 WIND_DOWN_S = 15.0
 
 
+def port_arg(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is in 1..65535, got {port}")
+    return port
+
+
+def port_in_use(port: int) -> str | None:
+    """Why the plant could not listen on 127.0.0.1:port, or None."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            return exc.strerror or str(exc)
+    return None
+
+
 def parse(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="spikeloop run", description=__doc__.split("\n\n")[0])
     p.add_argument("spec", metavar="PRESET_OR_TOML", help=f"preset ({', '.join(cfgmod.preset_names())}) or TOML file")
     p.add_argument("--out", type=Path, default=None, help="recording (default recordings/<preset>-s<seed>-<time>.mcap)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=common.seed_arg, default=0)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="overrides clock.mode")
     p.add_argument("--controller", default=None, metavar="NAME", help="policy (default: the config's)")
     p.add_argument("--device", default=None, metavar="DEV", help="controller device: cpu or cuda (falls back to cpu)")
     p.add_argument("--t-end", type=float, default=None, metavar="MS", help="run length (task.t_e) in ms")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
-    p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})")
-    p.add_argument("--port", type=int, default=None, help="loopback port of the plant (default: a free one)")
+    p.add_argument("--prefix", type=common.prefix_arg, default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})")
+    p.add_argument("--port", type=port_arg, default=None, help="loopback port of the plant (default: a free one)")
     p.add_argument("--wait-timeout", type=float, default=60.0, metavar="S")
     p.add_argument("--progress", type=int, default=None, metavar="N", help="plant progress every N control steps")
     return p.parse_args(argv)
@@ -101,7 +122,9 @@ class Node:
                 self.stepping = True
             print(f"{self.name:<10} | {line.removeprefix(tag)}", file=sink, flush=True)
 
-    def signal(self, sig: int = signal.SIGINT) -> None:
+    # SIGTERM, not SIGINT: both stop a node that runs, but SIGINT to one still
+    # importing prints a KeyboardInterrupt traceback, SIGTERM ends it quietly.
+    def signal(self, sig: int = signal.SIGTERM) -> None:
         if self.proc.poll() is None:
             self.signalled = True
             self.proc.send_signal(sig)
@@ -109,9 +132,10 @@ class Node:
     @property
     def failed(self) -> bool:
         rc = self.proc.returncode
-        # SIGINT that lands before the node has set up its handler (while it
+        # A signal that lands before the node has set up its handler (while it
         # still imports) ends it by the signal itself: a stop, not a failure.
-        return rc not in (None, 0) and not (self.signalled and rc in (-signal.SIGINT, 128 + signal.SIGINT))
+        stops = (-signal.SIGINT, 128 + signal.SIGINT, -signal.SIGTERM, 128 + signal.SIGTERM)
+        return rc not in (None, 0) and not (self.signalled and rc in stops)
 
     @property
     def how(self) -> str:
@@ -160,8 +184,14 @@ def main(argv: list[str] | None = None) -> int:
         # the plant's resolved config names the policy, so the recording does too
         sets += [f"controller.name={args.controller}"] if args.controller else []
         cfg = cfgmod.load(args.spec, sets)
+        # Checked here, not by the controller node once everything else has started.
+        if cfg.controller.name not in controllers.REGISTRY and cfg.controller.name not in controllers.names():
+            raise cfgmod.ConfigError(f"unknown controller {cfg.controller.name!r}; known: {', '.join(controllers.names())}")
     except cfgmod.ConfigError as exc:
         print(f"spikeloop run: {exc}", file=sys.stderr)
+        return 2
+    if args.port and (why := port_in_use(args.port)):
+        print(f"spikeloop run: --port {args.port}: cannot listen on 127.0.0.1:{args.port}: {why}", file=sys.stderr)
         return 2
     name = Path(args.spec).stem
     out = args.out or Path("recordings") / f"{name}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
