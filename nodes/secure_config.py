@@ -28,7 +28,8 @@ gossip passes on so that every pair of peers links directly.  Run::
     spikeloop recorder --zenoh-config secure/recorder.json5 --prefix demo --out recordings/demo.mcap
 
 The files hold secrets (private keys, passwords): OUTDIR is created mode 0700
-and every file in it 0600.  The plant enforces amplitude bounds and V_ctrl
+and every file in it 0600.  Credentials already in OUTDIR are never replaced
+without ``--force``, and the options are checked before anything is created.  The plant enforces amplitude bounds and V_ctrl
 membership (spikeloop.safety) whatever the bus lets through.
 """
 
@@ -55,6 +56,42 @@ _NON_PUT = [
 ]
 
 
+def _write(path: Path, data: bytes) -> None:
+    """Write `data` to `path` with mode 0600, also when the file was there before with another mode."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o600)
+    try:
+        os.fchmod(fd, 0o600)  # O_CREAT's mode only applies to a new file
+        os.write(fd, data)
+    finally:
+        os.close(fd)
+
+
+def file_names() -> list[str]:
+    """Every file generate() writes into OUTDIR."""
+    return ["ca.pem", "users.txt"] + [f"{n}{ext}" for n in NODES for ext in (".pem", ".key", ".json5")]
+
+
+def check_options(out: Path, prefix: str, port: int, valid_days: int, force: bool) -> None:
+    """Everything generate() needs, checked before it creates anything (ValueError, one line)."""
+    Keys(prefix)  # a bad prefix fails here, not in three nodes later
+    if not 1 <= port <= 65535:
+        raise ValueError(f"--port must be in 1..65535, got {port}")
+    if valid_days < 1:
+        raise ValueError(f"--days must be >= 1, got {valid_days}")
+    try:
+        if (_dt.datetime.now(_dt.timezone.utc) + _dt.timedelta(days=valid_days)).year > 9999:
+            raise OverflowError
+    except OverflowError:
+        raise ValueError(f"--days {valid_days} reaches past the year 9999") from None
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out} exists and is not a folder")
+    there = [n for n in file_names() if (out / n).exists() or (out / n).is_symlink()]
+    if there and not force:
+        raise ValueError(
+            f"{out} already holds credentials ({', '.join(there)}); refusing to replace them without --force"
+        )
+
+
 def _certificates(out: Path, valid_days: int) -> None:
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
@@ -68,7 +105,7 @@ def _certificates(out: Path, valid_days: int) -> None:
         return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "spikeloop"), x509.NameAttribute(NameOID.COMMON_NAME, cn)])
 
     def write_key(path: Path, key) -> None:
-        path.write_bytes(key.private_bytes(
+        _write(path, key.private_bytes(
             serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
         ))
 
@@ -82,7 +119,7 @@ def _certificates(out: Path, valid_days: int) -> None:
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
         .sign(ca_key, hashes.SHA256())
     )
-    (out / "ca.pem").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    _write(out / "ca.pem", ca.public_bytes(serialization.Encoding.PEM))
     for node in NODES:
         key = ec.generate_private_key(ec.SECP256R1())
         cert = (
@@ -97,7 +134,7 @@ def _certificates(out: Path, valid_days: int) -> None:
             .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
             .sign(ca_key, hashes.SHA256())
         )
-        (out / f"{node}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        _write(out / f"{node}.pem", cert.public_bytes(serialization.Encoding.PEM))
         write_key(out / f"{node}.key", key)
 
 
@@ -152,21 +189,26 @@ def node_config(node: str, out: Path, prefix: str, port: int, password: str) -> 
     }
 
 
-def generate(out: Path, prefix: str = DEFAULT_PREFIX, port: int = DEFAULT_PORT, valid_days: int = 365) -> dict[str, Path]:
-    """Write the CA, certificates, users and one config per node into `out`; returns node -> config path."""
-    Keys(prefix)  # a bad prefix fails here, not in three nodes later
+def generate(
+    out: Path, prefix: str = DEFAULT_PREFIX, port: int = DEFAULT_PORT, valid_days: int = 365, force: bool = False
+) -> dict[str, Path]:
+    """Write the CA, certificates, users and one config per node into `out`; returns node -> config path.
+
+    Credentials already in `out` are only replaced with `force`.
+    """
     out = out.resolve()
+    check_options(out, prefix, port, valid_days, force)
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
     old = os.umask(0o077)
     try:
         _certificates(out, valid_days)
         passwords = {node: secrets.token_urlsafe(24) for node in NODES}
-        (out / "users.txt").write_text("".join(f"{n}:{p}\n" for n, p in passwords.items()))
+        _write(out / "users.txt", "".join(f"{n}:{p}\n" for n, p in passwords.items()).encode())
         paths = {}
         for node in NODES:
             path = out / f"{node}.json5"
-            path.write_text(json.dumps(node_config(node, out, prefix, port, passwords[node]), indent=2) + "\n")
+            _write(path, (json.dumps(node_config(node, out, prefix, port, passwords[node]), indent=2) + "\n").encode())
             paths[node] = path
     finally:
         os.umask(old)
@@ -179,9 +221,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key prefix the access rules cover (default {DEFAULT_PREFIX})")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"the plant's TLS port on 127.0.0.1 (default {DEFAULT_PORT})")
     p.add_argument("--days", type=int, default=365, help="certificate validity (default 365)")
+    p.add_argument("--force", action="store_true", help="replace credentials already in OUTDIR (new CA, keys, passwords)")
     args = p.parse_args(argv)
     try:
-        paths = generate(args.outdir, args.prefix, args.port, args.days)
+        paths = generate(args.outdir, args.prefix, args.port, args.days, args.force)
     except (OSError, ValueError) as exc:
         print(f"spikeloop secure-config: {exc}", file=sys.stderr)
         return 1
