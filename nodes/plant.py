@@ -52,6 +52,14 @@ def solve_stats(ms) -> dict[str, float | int]:
     }
 
 
+def decodes(payload: bytes, encoding: str) -> bool:
+    try:
+        decode(payload, RunInfo, encoding=encoding)
+    except DecodeError:
+        return False
+    return True
+
+
 # How long a lost peer waits for this node's own stop signal before it counts as a fault.
 STOP_GRACE_S = 0.3
 
@@ -329,8 +337,10 @@ class PlantNode:
         cfg, n = self.cfg, self.net.n
         self.wait_for_peers()
         # A plant started beside this one, or one that was not reachable when
-        # this one started, answers here too (this one answers itself).
-        plants = len(common.valid_runinfos(self.session, self.k))
+        # this one started, answers here too (this one answers itself).  Only
+        # decoded, not fully checked: that regenerates the network (seconds at
+        # N = 10,000), and junk from a stranger does not decode.
+        plants = sum(1 for _, payload, enc in common.runinfo_replies(self.session, self.k) if decodes(payload, enc))
         if plants > 1:
             raise Failure(f"{plants - 1} other plant(s) answer on {self.k.runinfo}; refusing to step: one plant per --prefix")
         self.running = True
