@@ -20,16 +20,16 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="spikeloop router", description=__doc__.split("\n\n")[0])
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help=f"(repeatable; default {DEFAULT_LISTEN})")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="another router to join")
-    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file (secure profile)")
+    p.add_argument("--listen", action="append", type=common.endpoint, default=[], metavar="ENDPOINT", help=f"(repeatable; default {DEFAULT_LISTEN})")
+    p.add_argument("--connect", action="append", type=common.endpoint, default=[], metavar="ENDPOINT", help="another router to join")
+    p.add_argument("--zenoh-config", type=common.existing_file, default=None, metavar="FILE", help="a Zenoh JSON5 config file (secure profile)")
     args = p.parse_args(argv)
     log, stop = common.Log(NODE), common.stop_on_signals()
     listen = args.listen or ([] if args.zenoh_config else [DEFAULT_LISTEN])
     try:
         session = zenoh.open(common.zenoh_config(listen, args.connect, mode="router", file=args.zenoh_config))
     except Exception as exc:  # zenoh raises its own ZError, e.g. for a port in use
-        log(f"error: cannot start the router on {', '.join(listen) or 'the configured endpoints'}: {exc}")
+        log(f"error: cannot start the router on {', '.join(listen) or 'the configured endpoints'}: {common.zenoh_reason(exc)}")
         return 1
     try:
         log(f"routing on {', '.join(listen) or 'the configured endpoints'} (zenoh id {session.info.zid()}); Ctrl-C to stop")

@@ -164,3 +164,22 @@ def test_controller_applies_its_own_overrides_and_refuses_the_plants(spawn, port
     summary = json.loads(line[len(SUMMARY_TAG) + 1:])
     ep = episode.run(config.load("paper-n15"), 0, "random")
     assert summary["fires"] == ep.fires.as_dict() and summary["objective"] == ep.fires.objective
+
+
+@pytest.mark.parametrize("argv", [["--listen", "foo"], ["--connect", "tcp/127.0.0.1:notaport"], ["--zenoh-config", "/nowhere.json5"]])
+def test_router_checks_its_options(capsys, argv):
+    from spikeloop.nodes import router
+
+    with pytest.raises(SystemExit) as exc:
+        router.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines()[-1].startswith("spikeloop router: error: argument " + argv[0]), err
+
+
+def test_router_on_a_port_in_use(capsys, busy_port):
+    from spikeloop.nodes import router
+
+    assert router.main(["--listen", f"tcp/127.0.0.1:{busy_port}"]) == 1
+    err = capsys.readouterr().err
+    assert err.strip() == f"[router] error: cannot start the router on tcp/127.0.0.1:{busy_port}: address already in use", err
