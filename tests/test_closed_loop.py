@@ -172,9 +172,10 @@ def test_sigint_mid_run_leaves_a_finished_recording(tmp_path, prefix, group):
 
 
 def test_run_names_the_node_that_failed(tmp_path):
-    rc, _, err = launch(["paper-n15", "--controller", "no-such-policy", "--out", str(tmp_path / "f.mcap")], 90, tmp_path)
+    # The controller refuses a device that is neither cpu nor cuda once it builds its policy, after start-up.
+    rc, _, err = launch(["paper-n15", "--device", "no-such-device", "--out", str(tmp_path / "f.mcap")], 90, tmp_path)
     assert rc == 1
-    assert "unknown controller 'no-such-policy'" in err
+    assert "controller.device must be 'cpu' or 'cuda'" in err
     assert "first to fail: controller" in err
     with open(tmp_path / "f.mcap", "rb") as f:
         assert make_reader(f).get_summary() is not None
