@@ -471,10 +471,8 @@ def check_runinfo(args: argparse.Namespace, info: RunInfo, own: tuple[str, ...] 
         data.setdefault(sec, {})[key] = value
         mine, theirs = (getattr(getattr(c, sec), key) for c in (cfgmod.from_dict(data), plant_cfg))
         if mine != theirs:
-            return (
-                f"--set {text}: the plant runs {sec}.{key} = {theirs!r}, and only the plant sets it"
-                + (f" (this node sets {', '.join(s + '.*' for s in own)})" if own else "")
-            )
+            who = "enforces" if f"{sec}.{key}" in PLANT_ENFORCED else "sets"
+            return f"--set {text}: the plant runs {sec}.{key} = {theirs!r}, and only the plant {who} it"
     if getattr(args, "config", None) is None and getattr(args, "seed", None) is None:
         return None
     cfg = cfgmod.load(args.config, overrides(args)) if args.config is not None else plant_cfg

@@ -155,7 +155,8 @@ def test_controller_applies_its_own_overrides_and_refuses_the_plants(spawn, port
     assert bad.wait(CLI_S) == 1, bad.err
     assert "--set synapse.model=hard" in bad.err and "the plant runs synapse.model = 'soft'" in bad.err, bad.err
     wider = spawn.node("controller", *here, "--set", "controller.u_max=80", label="wide-controller")
-    assert wider.wait(CLI_S) == 1 and "controller.u_max" in wider.err, wider.err
+    assert wider.wait(CLI_S) == 1, wider.err
+    assert "controller.u_max = 40.0, and only the plant enforces it" in wider.err, wider.err
     ctl = spawn.node("controller", *here, "--set", "controller.name=random")
     assert plant.wait(CLI_S) == 0, plant.err
     assert ctl.wait(CLI_S) == 0, ctl.err
