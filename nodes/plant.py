@@ -52,6 +52,14 @@ def solve_stats(ms) -> dict[str, float | int]:
     }
 
 
+def decodes(payload: bytes, encoding: str) -> bool:
+    try:
+        decode(payload, RunInfo, encoding=encoding)
+    except DecodeError:
+        return False
+    return True
+
+
 # How long a lost peer waits for this node's own stop signal before it counts as a fault.
 STOP_GRACE_S = 0.3
 
@@ -328,6 +336,13 @@ class PlantNode:
     def run(self) -> dict:
         cfg, n = self.cfg, self.net.n
         self.wait_for_peers()
+        # A plant started beside this one, or one that was not reachable when
+        # this one started, answers here too (this one answers itself).  Only
+        # decoded, not fully checked: that regenerates the network (seconds at
+        # N = 10,000), and junk from a stranger does not decode.
+        plants = sum(1 for _, payload, enc in common.runinfo_replies(self.session, self.k) if decodes(payload, enc))
+        if plants > 1:
+            raise Failure(f"{plants - 1} other plant(s) answer on {self.k.runinfo}; refusing to step: one plant per --prefix")
         self.running = True
         self.out_info.put(self.runinfo)
         self.event("start", json.dumps({"clock": cfg.clock.mode, "n_steps": cfg.n_steps, "init_steps": self.init_steps}))
@@ -422,8 +437,13 @@ def main(argv: list[str] | None = None) -> int:
     except cfgmod.ConfigError as exc:
         log(f"error: {exc}")
         return 1
-    session = common.open_session(args)
+    session = common.open_session(args, node=NODE)
     try:
+        other = common.other_plant(session, Keys(args.prefix))
+        if other:
+            log(f"error: a plant is already running on prefix {args.prefix} (its liveliness token {other} is there); "
+                "refusing to start a second one")
+            return 1
         node = PlantNode(cfg, generate(cfg, args.seed), args, session, log, stop)
         try:
             summary = node.run()
