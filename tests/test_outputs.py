@@ -114,7 +114,7 @@ def test_recorder_refuses_a_killed_recorders_unfinished_file(tmp_path, prefix):
 
 def test_run_refuses_an_existing_output_before_starting_any_node(tmp_path):
     out = precious(tmp_path / "e.mcap")
-    rc, stdout, stderr = launch(["paper-n15", "--controller", "no-such-policy", "--out", str(out)], 60, tmp_path)
+    rc, stdout, stderr = launch(["paper-n15", "--controller", "constant", "--out", str(out)], 60, tmp_path)
     assert rc == 2
     one_line_error(stderr, str(out), "exists", "--overwrite")
     assert "plant " not in stdout + stderr, "a node was started"
@@ -124,9 +124,10 @@ def test_run_refuses_an_existing_output_before_starting_any_node(tmp_path):
 
 def test_failed_run_with_overwrite_keeps_the_existing_file(tmp_path):
     # --overwrite allows replacing the file by a recording, and a run that
-    # fails before its first step has none
+    # fails before its first step has none (the controller refuses the device
+    # once it builds its policy, after every node has started)
     out = precious(tmp_path / "e.mcap")
-    rc, stdout, stderr = launch(["paper-n15", "--controller", "no-such-policy", "--out", str(out), "--overwrite"],
+    rc, stdout, stderr = launch(["paper-n15", "--device", "no-such-device", "--out", str(out), "--overwrite"],
                                 90, tmp_path)
     assert rc == 1 and "first to fail: controller" in stderr, stderr[-3000:]
     assert out.read_bytes() == PRECIOUS
