@@ -8,6 +8,8 @@ says exactly what was run.
 
 from __future__ import annotations
 
+import math
+
 import dataclasses
 import json
 import tomllib
@@ -15,6 +17,9 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+
+TASK_OBJECTIVES = ("sum", "balanced")
 
 
 class ConfigError(ValueError):
@@ -83,6 +88,12 @@ class TaskConfig:
     # repeat that schedule with period 2*t_s.
     t_s: float = 10.0
     t_e: float = 20.0
+    # What a controller that scores plans maximises (success criterion aside):
+    # "sum" is the paper's objective, (V1 - V2 in I1) + (V2 - V1 in I2);
+    # "balanced" weighs the I1 margin by i1_weight, so a plan cannot buy its
+    # score with I2 alone.  Reported results always use the paper's objective.
+    objective: str = "sum"
+    i1_weight: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -341,6 +352,10 @@ def validate(cfg: Config) -> None:
         raise ConfigError("neuron.dt must be > 0")
     if not 0 < task.t_s < task.t_e:
         raise ConfigError("task needs 0 < t_s < t_e")
+    if task.objective not in TASK_OBJECTIVES:
+        raise ConfigError(f"task.objective must be one of {', '.join(TASK_OBJECTIVES)}")
+    if not (math.isfinite(task.i1_weight) and task.i1_weight > 0):
+        raise ConfigError("task.i1_weight must be a finite number > 0")
     for p in ("p_in", "p_out", "inhibitory_fraction", "out_fraction"):
         if not 0.0 <= getattr(net, p) <= 1.0:
             raise ConfigError(f"network.{p} must be in [0, 1]")

@@ -44,7 +44,7 @@ from . import izhikevich as izh
 from .config import Config, ConfigError
 from .controllers import register
 from .network import Network
-from .objective import stage_cost, targets_v1
+from .objective import plan_score, stage_cost, targets_v1
 from .plant import neuron_params, soft_synapse
 
 
@@ -267,14 +267,7 @@ class DefaultMPC(_MPC):
         f = np.empty((fires.shape[0], 4))
         f[:, 0:2] = self.seen[0:2] + fires[:, in_i1].sum(1)
         f[:, 2:4] = self.seen[2:4] + fires[:, ~in_i1].sum(1)
-        objective = f[:, 0] - f[:, 1] + f[:, 3] - f[:, 2]
-        shortfall = (
-            np.maximum(0.0, 2 * f[:, 1] - f[:, 0])
-            + np.maximum(0.0, 2 * f[:, 2] - f[:, 3])
-            + (f[:, 0] == 0)
-            + (f[:, 3] == 0)
-        )
-        return objective - self.cfg.controller.violation_weight * shortfall
+        return plan_score(f, self.cfg, self.cfg.controller.violation_weight)
 
     def _observe(self, k: int, v: np.ndarray) -> None:
         f = v >= self.model.p.v_peak

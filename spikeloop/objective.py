@@ -65,6 +65,26 @@ def fire_counts(v_traj: np.ndarray, cfg: Config, v1, v2) -> Fires:
     )
 
 
+def plan_score(counts: np.ndarray, cfg: Config, violation_weight: float) -> np.ndarray:
+    """What a plan-scoring controller maximises, from whole-run fire counts (B, 4).
+
+    Columns as Fires: V1 and V2 in I1, V1 and V2 in I2.  The task's objective
+    (``task.objective``) minus `violation_weight` times the shortfall from
+    Table I's criterion (how far each phase is from "the target fires, at
+    least twice as often as the other").
+    """
+    f = np.asarray(counts, dtype=np.float64)
+    m1, m2 = f[:, 0] - f[:, 1], f[:, 3] - f[:, 2]
+    w1 = cfg.task.i1_weight if cfg.task.objective == "balanced" else 1.0
+    shortfall = (
+        np.maximum(0.0, 2 * f[:, 1] - f[:, 0])
+        + np.maximum(0.0, 2 * f[:, 2] - f[:, 3])
+        + (f[:, 0] == 0)
+        + (f[:, 3] == 0)
+    )
+    return w1 * m1 + m2 - violation_weight * shortfall
+
+
 def stage_cost(v, v_next, target_v1, v1, v2, v_peak: float, c: float):
     """One term of eq. (cost_first) (target_v1 True) or (cost_last) (False).
 
