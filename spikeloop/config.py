@@ -18,6 +18,9 @@ from pathlib import Path
 from typing import Any
 
 
+TASK_OBJECTIVES = ("sum", "balanced")
+
+
 class ConfigError(ValueError):
     """A config file, preset name or override that cannot be used."""
 
@@ -84,6 +87,12 @@ class TaskConfig:
     # repeat that schedule with period 2*t_s.
     t_s: float = 10.0
     t_e: float = 20.0
+    # What a controller that scores plans maximises (success criterion aside):
+    # "sum" is the paper's objective, (V1 - V2 in I1) + (V2 - V1 in I2);
+    # "balanced" weighs the I1 margin by i1_weight, so a plan cannot buy its
+    # score with I2 alone.  Reported results always use the paper's objective.
+    objective: str = "sum"
+    i1_weight: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -374,7 +383,7 @@ _RULES: dict[str, dict[str, tuple]] = {
     "neuron": {"a": _FINITE, "b": _FINITE, "c": _FINITE, "d": _FINITE, "v_peak": _FINITE, "dt": _POSITIVE},
     "synapse": {"model": _one_of("soft", "hard"), "sigma": _POSITIVE, "v_half": _FINITE, "tau": _AT_LEAST_1},
     "init": {"steps": _COUNT, "distribution": _one_of("uniform", "normal"), "amplitude": _NONNEG},
-    "task": {"t_s": _POSITIVE, "t_e": _POSITIVE},
+    "task": {"t_s": _POSITIVE, "t_e": _POSITIVE, "objective": _one_of(*TASK_OBJECTIVES), "i1_weight": _POSITIVE},
     "controller": {
         "name": (lambda x: bool(x.strip()), "a non-empty name"),
         "horizon": _AT_LEAST_1, "u_min": _FINITE, "u_max": _FINITE,
