@@ -28,6 +28,7 @@ import zenoh
 from spikeloop.messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials, decode
 from spikeloop import config as cfgmod
 from spikeloop import controllers
+from spikeloop.anytime import AnytimeController, PlannerFailed, ProcessPlanner
 from spikeloop.network import Network
 from spikeloop.observer import UObserver
 from spikeloop.plant import neuron_params
@@ -51,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     log, stop = common.Log(NODE), common.stop_on_signals()
     k = Keys(args.prefix)
     session = common.open_session(args)
+    closers: list = []
     try:
         counters = common.Counters(NODE, common.Out(session, f"{args.prefix}/{NODE}/diagnostics", Diagnostics))
         rejections = common.RejectLog(log)
@@ -68,11 +70,27 @@ def main(argv: list[str] | None = None) -> int:
             if args.device:
                 cfg = cfg.replace(controller=dataclasses.replace(cfg.controller, device=args.device))
             net = Network.from_dict(json.loads(info.network_json))
-            ctl = controllers.make(cfg, net, int(info.seed), args.controller)
+            name = args.controller or cfg.controller.name
+            if cfg.clock.mode == "realtime" and name in ("default", "anytime"):
+                # A plant that does not wait: the default's search runs in a
+                # planner process, the anytime executor answers every step.
+                ctl = AnytimeController(cfg, net, int(info.seed), planner=ProcessPlanner(cfg, net, int(info.seed)))
+                closers.append(ctl.close)
+                took = ctl.calibrate()
+                log(f"planner process ready; a first plan takes {took * 1e3:.0f} ms here, so it is made for "
+                    f"{ctl.first_delay} steps ahead")
+                ctl.on_count = counters.count
+            else:
+                ctl = controllers.make(cfg, net, int(info.seed), name)
         except (cfgmod.ConfigError, KeyError) as exc:
             log(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}")  # KeyError's str() adds quotes
             return 1
+        except PlannerFailed as exc:
+            log(f"error: {exc}")
+            return 1
         ctl.reset()
+        anytime = hasattr(ctl, "answer")
+        planner_failed = False
         obs = UObserver(net.n, neuron_params(cfg))
         init_steps, n_steps = cfg.init.steps, cfg.n_steps
         lo, hi = cfg.controller.u_min, cfg.controller.u_max
@@ -85,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             inbox.watch(session, k.alive("plant"), "plant"),
         ]
         out = common.Out(session, k.currents, Currents, express=True)
+        events = common.Out(session, k.events, Event)
         # Only now: the plant starts stepping when it sees this token, and the
         # subscriber above must already exist so that no potentials are missed.
         token = session.liveliness().declare_token(k.alive(NODE))  # noqa: F841  (alive while held)
@@ -115,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
                     if ev.node == "plant" and ev.kind in ("end", "stopped", "error"):
                         log(f"plant {ev.kind} at step {ev.step}; answered {acted} control steps")
                         counters.maybe_publish(int(ev.step), float(ev.time_ms), force=True)
-                        return 1 if ev.kind == "error" else 0
+                        return 1 if ev.kind == "error" or planner_failed else 0
                 else:
                     try:
                         pot = decode(m.payload, Potentials, encoding=m.encoding)
@@ -137,20 +156,32 @@ def main(argv: list[str] | None = None) -> int:
                     last_step = step
                     u_hat = obs.observe(step, pot.v)
                     if 0 <= step - init_steps < n_steps:
+                        if anytime and latest is not None:
+                            ctl.observe(latest[0] - init_steps, latest[1], latest[2])
                         latest = (step, pot.v, u_hat)
             if latest is None:
                 continue
             step, v, u_hat = latest
             t0 = time.perf_counter()
-            i_ctrl = np.asarray(ctl.act(step - init_steps, v, u_hat), dtype=np.float64)
+            kc = step - init_steps
+            i_ctrl = np.asarray((ctl.answer if anytime else ctl.act)(kc, v, u_hat), dtype=np.float64)
             solve_ms = (time.perf_counter() - t0) * 1e3
             # Clipped exactly as spikeloop.episode.run does, so lock-step runs agree.
             out.put(Currents(step, ctrl, np.clip(i_ctrl, lo, hi), solve_ms))
             acted += 1
+            if anytime:
+                # the next plan is asked for only once this step's answer is out
+                ctl.after(kc)
+                if ctl.failed is not None and not planner_failed:
+                    planner_failed = True
+                    log(f"error: planner failed at step {step}: {ctl.failed}; answering zero current from now on")
+                    events.put(Event(step, kc * cfg.neuron.dt, NODE, "planner_failed", ctl.failed))
         log(f"stopped by signal after {acted} control steps")
         counters.maybe_publish(max(last_step, 0), (max(last_step, 0) - init_steps) * cfg.neuron.dt, force=True)
-        return 0
+        return 1 if planner_failed else 0
     finally:
+        for close in closers:
+            close()
         session.close()
 
 

@@ -164,6 +164,14 @@ class ControllerConfig:
     # improving the plan (8); steady_rounds = 0 is the fast variant.
     event_tolerance: float = 1e-6
     steady_rounds: int = 8
+    # "anytime" (spikeloop/anytime.py): every plan searches with
+    # anytime_candidates plans a round for at most anytime_rounds rounds, and
+    # stops as soon as its period meets Table I's criterion on the model.
+    # Smaller than the default's search because a plan must be ready within
+    # about a period (2 T_s of wall time) on a real-time clock; the first plan
+    # gets no larger search, so lock-step and real time run the same planner.
+    anytime_candidates: int = 128
+    anytime_rounds: int = 8
     dtype: str = "float64"
     device: str = "cpu"
     seed_offset: int = 1_000_003

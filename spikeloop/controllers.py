@@ -84,13 +84,13 @@ def register(name: str, factory: Factory) -> None:
 def make(cfg: Config, net: Network, seed: int, name: str | None = None) -> Controller:
     name = name or cfg.controller.name
     if name not in REGISTRY:
-        from . import mpc  # noqa: F401  (registers the TDU-MPC controllers)
+        from . import anytime, mpc  # noqa: F401  (register the TDU-MPC and anytime controllers)
     if name not in REGISTRY:
         raise KeyError(f"unknown controller {name!r}; known: {', '.join(sorted(REGISTRY))}")
     return REGISTRY[name](cfg, net, seed)
 
 
 def names() -> list[str]:
-    from . import mpc  # noqa: F401
+    from . import anytime, mpc  # noqa: F401
 
     return sorted(REGISTRY)

@@ -1,0 +1,562 @@
+"""The anytime controller: an executor that answers every step from the plan it holds.
+
+A plant on a real-time clock does not wait: a step is 1 ms, a search of the
+exact model takes tens to hundreds of ms.  So answering and planning are split:
+
+* the **executor** (``AnytimeController``) answers step k with the entry for k
+  of the plan it holds, or zero current where it holds none, without waiting;
+* the **planner** (``PlanSearch``, run in-line, in a worker process or
+  anywhere else that takes a ``Request`` and returns a ``Plan``) searches
+  concurrently and hands back plans that the executor swaps in.
+
+Every plan is indexed by absolute control step: a plan made for steps
+[s0, s0 + H) is only ever applied to those steps.  Its search starts from the
+state predicted for s0 (delay compensation, as in real-time iteration MPC):
+the executor sends the latest observation (step k_obs) and the inputs it has
+already committed for k_obs .. s0 - 1, the planner rolls the exact model
+forward through them.  s0 lies far enough ahead (the measured planning time,
+with a margin) that the plan arrives before step s0 is answered; one that
+arrives later is discarded, never shifted onto other steps.  A plan is also
+discarded when the plant left the path the plan was predicted from, which the
+executor sees by comparing the observations since k_obs with the plan's
+prediction.
+
+Plans cover schedule periods (2 T_s: V1 targeted, then V2) and are scored per
+period by Table I's criterion, so on long runs every period is a task of its
+own.  The planner stays one period ahead: while period p runs, the plan for
+p + 1 is made from the state predicted for its first step.  On the nominal
+plant the prediction is exact and nothing else needs re-planning; a deviation
+(a held or zeroed input, a model mismatch) triggers a plan from k + delay.
+Each search first scores the cheap candidates (the previous period's plan at
+the same phase, the held plan) in one batched rollout and returns at once when
+one already meets the criterion; otherwise it runs the cross-entropy search of
+the ``default`` controller and stops as soon as the criterion holds.
+
+In lock-step (and in ``spikeloop evaluate``) the planner runs in-line with a
+delay of zero: the plan for a step is ready before the step is answered, which
+is this controller without time pressure, deterministic for a seed.  If the
+planner fails, the executor drops every plan it holds and answers zero from
+then on (``failed`` says why): stale stimulation is worse than none.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import Config
+from .controllers import register
+from .network import Network
+from .objective import targets_v1
+
+
+@dataclass
+class Request:
+    rid: int
+    k_obs: int  # step of the observation the plan is predicted from
+    v: np.ndarray  # observed v[k_obs]
+    u: np.ndarray  # reconstructed u[k_obs]
+    committed: np.ndarray  # (s0 - k_obs, n_ctrl): the inputs of steps k_obs .. s0 - 1
+    seen: np.ndarray  # (4,) fires observed in period(s0) up to k_obs: V1, V2 in I1; V1, V2 in I2
+    s0: int  # first step the plan is for
+    horizon: int
+    warm: list[np.ndarray]  # (horizon, n_ctrl) candidates scored before any search
+    candidates: int
+    rounds: int
+
+
+@dataclass
+class Plan:
+    rid: int
+    k_obs: int
+    s0: int
+    currents: np.ndarray  # (horizon, n_ctrl): inputs of steps s0 .. s0 + horizon - 1
+    pred_v: np.ndarray  # (s0 + horizon - k_obs, n): predicted v at steps k_obs + 1 .. s0 + horizon
+    pred_u: np.ndarray
+    meets: bool  # the fully covered periods meet Table I's criterion on the model
+    rounds: int  # search rounds run (0: a warm candidate was good enough)
+    solve_s: float
+
+
+class PlannerFailed(Exception):
+    """The planner is gone or raised; the message says why."""
+
+
+class PlanSearch:
+    """Delay-compensated start state, then a per-period search on the exact model."""
+
+    def __init__(self, cfg: Config, net: Network, seed: int):
+        from .mpc import Model  # the exact numpy rollout the default MPC uses
+
+        self.cfg, self.net = cfg, net
+        self.model = Model(cfg, net)
+        self.lo, self.hi = cfg.controller.u_min, cfg.controller.u_max
+        self.period, self.k_end = 2 * cfg.switch_step, cfg.n_steps
+        self.rng = np.random.default_rng([int(seed), int(cfg.controller.seed_offset), 1])
+
+    def start_state(self, req: Request) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted v, u at k_obs + 1 .. s0 through the committed inputs: (s0 - k_obs, n) each."""
+        if req.committed.shape[0] == 0:
+            n = req.v.size
+            return np.empty((0, n)), np.empty((0, n))
+        return self.model.trajectory(req.v, req.u, req.committed)
+
+    def solve(self, req: Request) -> Plan:
+        t0 = time.perf_counter()
+        m, c = self.model, self.cfg.controller
+        pv, pu = self.start_state(req)
+        v0, u0 = (pv[-1], pu[-1]) if pv.shape[0] else (req.v, req.u)
+        score = PeriodScore(self.cfg, self.net, req, pv)
+        hz, nc = req.horizon, self.net.ctrl.size
+        warm = np.stack(req.warm) if req.warm else np.full((1, hz, nc), self.lo)
+        s, meets = score(m.fires_exact(v0, u0, warm))
+        i = int(np.argmax(s))
+        best, best_s, ok = warm[i].copy(), float(s[i]), bool(meets[i])
+        rounds = 0
+        if not ok and req.rounds > 0:
+            best, best_s, ok, rounds = self._search(v0, u0, best, best_s, score, req)
+        tv, tu = m.trajectory(v0, u0, best)
+        return Plan(
+            req.rid, req.k_obs, req.s0, best, np.concatenate([pv, tv]), np.concatenate([pu, tu]), ok, rounds,
+            time.perf_counter() - t0,
+        )
+
+    def _search(self, v0, u0, best, best_s, score, req: Request):
+        """The default MPC's cross-entropy search, stopped once the best plan meets the criterion."""
+        c = self.cfg.controller
+        lo, hi = self.lo, self.hi
+        hz, nc = best.shape
+        on = np.clip(0.15 + 0.7 * (best > (lo + hi) / 2), 0.0, 1.0) if best.any() else np.full((hz, nc), 0.5)
+        mean, sd = lo + on * (hi - lo), np.full((hz, nc), (hi - lo) / 4)
+        n_elite = max(2, int(round(c.elite_fraction * req.candidates)))
+        ok = False
+        r = 0
+        while r < req.rounds and not ok:
+            r += 1
+            nb = req.candidates // 2
+            binary = np.where(self.rng.random((nb, hz, nc)) < on, hi, lo)
+            cont = np.clip(mean + sd * self.rng.standard_normal((req.candidates - nb, hz, nc)), lo, hi)
+            plans = np.concatenate([best[None], binary, cont])
+            s, meets = score(self.model.fires_exact(v0, u0, plans))
+            order = np.argsort(-s, kind="stable")
+            if s[order[0]] > best_s:
+                best, best_s, ok = plans[order[0]].copy(), float(s[order[0]]), bool(meets[order[0]])
+            elite = plans[order[:n_elite]]
+            on = np.clip(0.7 * (elite > (lo + hi) / 2).mean(0) + 0.3 * on, 0.05, 0.95)
+            mean, sd = elite.mean(0), np.maximum(elite.std(0), (hi - lo) / 20)
+        return best, best_s, ok, r
+
+
+def period_of(k, period: int, k_end: int):
+    """Schedule period of step k; v[k_end] closes the last period (Table I's closed I2)."""
+    return np.minimum(np.asarray(k), k_end - 1) // period
+
+
+class PeriodScore:
+    """Score plans by Table I's criterion per schedule period, on the predicted fires."""
+
+    def __init__(self, cfg: Config, net: Network, req: Request, pred_v: np.ndarray):
+        self.w = cfg.controller.violation_weight
+        per, ke, ks = 2 * cfg.switch_step, cfg.n_steps, cfg.switch_step
+        vp = cfg.neuron.v_peak
+        p0 = int(period_of(req.s0, per, ke))
+        steps = req.s0 + 1 + np.arange(req.horizon)
+        rel = period_of(steps, per, ke) - p0
+        i1 = targets_v1(steps, ks, ke)
+        n_p = int(rel.max()) + 1 if rel.size else 1
+        self.seen = np.zeros((n_p, 4))
+        self.seen[0] = req.seen
+        # fires the committed inputs lead to, from k_obs + 1 to s0, in the plan's first period
+        for j, kk in enumerate(range(req.k_obs + 1, req.s0 + 1)):
+            if int(period_of(kk, per, ke)) == p0:
+                f = pred_v[j] >= vp
+                col = 0 if targets_v1(kk, ks, ke) else 2
+                self.seen[0, col] += f[net.v1].sum()
+                self.seen[0, col + 1] += f[net.v2].sum()
+        self.masks = [(p, col, (rel == p) & (i1 if col == 0 else ~i1)) for p in range(n_p) for col in (0, 2)]
+        last = [min((p0 + p + 1) * per - 1, ke) if p0 + p + 1 < math.ceil(ke / per) else ke for p in range(n_p)]
+        self.full = np.array([lp <= req.s0 + req.horizon for lp in last])
+
+    def __call__(self, fires: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """fires (B, H, 2) -> (score (B,), meets (B,))."""
+        f = np.broadcast_to(self.seen, (fires.shape[0], *self.seen.shape)).copy()
+        for p, col, mask in self.masks:
+            f[:, p, col:col + 2] += fires[:, mask].sum(1)
+        objective = (f[..., 0] - f[..., 1] + f[..., 3] - f[..., 2]).sum(1)
+        short = (
+            np.maximum(0.0, 2 * f[..., 1] - f[..., 0]) + np.maximum(0.0, 2 * f[..., 2] - f[..., 3])
+            + (f[..., 0] == 0) + (f[..., 3] == 0)
+        )
+        meets = (short[:, self.full] == 0).all(1) if self.full.any() else np.zeros(fires.shape[0], bool)
+        return objective - self.w * short.sum(1), meets
+
+
+# -- planners ---------------------------------------------------------------
+
+
+class InlinePlanner:
+    """Plans at once, in the caller's thread: lock-step and in-process runs."""
+
+    sync = True
+
+    def __init__(self, search: PlanSearch):
+        self.search = search
+        self.done: list[Plan] = []
+
+    def submit(self, req: Request) -> None:
+        self.done.append(self.search.solve(req))
+
+    def poll(self) -> list[Plan]:
+        out, self.done = self.done, []
+        return out
+
+    def close(self) -> None:
+        pass
+
+
+def _worker(conn, cfg_json: str, net_dict: dict, seed: int, nice: int) -> None:
+    from . import config as cfgmod
+
+    if nice:
+        try:
+            os.nice(nice)
+        except OSError:
+            pass
+    try:
+        search = PlanSearch(cfgmod.from_json(cfg_json), Network.from_dict(net_dict), seed)
+        conn.send(("ready", None))
+        while True:
+            req = conn.recv()
+            if req is None:
+                return
+            conn.send(("plan", search.solve(req)))
+    except (EOFError, KeyboardInterrupt):
+        return
+    except Exception as exc:  # the executor reports it and falls back to zero current
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+class ProcessPlanner:
+    """PlanSearch in a worker process (spawned: no Zenoh session, no GIL shared with the executor).
+
+    The worker runs at a lower priority (`nice`), so on a small machine the
+    plant, the executor and the recorder, which have deadlines, come first.
+    """
+
+    sync = False
+
+    def __init__(self, cfg: Config, net: Network, seed: int, nice: int = 10, timeout_s: float = 120.0):
+        ctx = mp.get_context("spawn")
+        self.conn, child = ctx.Pipe()
+        # one BLAS thread: the machine's cores belong to the nodes with deadlines
+        saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+        os.environ.update(dict.fromkeys(saved, "1"))
+        try:
+            self.proc = ctx.Process(
+                target=_worker, args=(child, cfg.to_json(), net.to_dict(), int(seed), nice), daemon=True,
+                name="spikeloop-planner",
+            )
+            self.proc.start()
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+        child.close()
+        if not self.conn.poll(timeout_s):
+            self.close()
+            raise PlannerFailed(f"the planner process did not start within {timeout_s:g} s")
+        self._check(self.conn.recv())
+
+    def _check(self, msg):
+        kind, body = msg
+        if kind == "error":
+            raise PlannerFailed(f"the planner raised {body}")
+        return body
+
+    def submit(self, req: Request) -> None:
+        try:
+            self.conn.send(req)
+        except (BrokenPipeError, OSError) as exc:
+            raise PlannerFailed(f"the planner process is gone ({exc})") from None
+
+    def poll(self) -> list[Plan]:
+        out = []
+        try:
+            while self.conn.poll():
+                out.append(self._check(self.conn.recv()))
+        except (EOFError, OSError):
+            raise PlannerFailed(f"the planner process exited (status {self.proc.exitcode})") from None
+        if not out and not self.proc.is_alive():
+            raise PlannerFailed(f"the planner process exited (status {self.proc.exitcode})")
+        return out
+
+    def close(self) -> None:
+        try:
+            self.conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self.proc.join(2.0)
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(2.0)
+        self.conn.close()
+
+
+# -- the executor -----------------------------------------------------------
+
+# Real time: s0 lies DELAY_FACTOR x the recent worst planning time ahead, plus
+# DELAY_MARGIN steps for the hand-over (the plan must be installed before s0's
+# Potentials are answered).
+DELAY_FACTOR = 1.5
+DELAY_MARGIN = 2
+RECENT_PLANS = 16
+# Periods planned past the committed one.  Without it a plan happily leaves
+# the next period a network ignited beyond control (paper-n15, seeds 0:3, 10
+# periods each, lock-step: 7 -> 14 successful periods of 30).
+LOOKAHEAD = 1
+
+
+class AnytimeController:
+    """Answers from the held plan; plans are requested from, and swapped in from, a planner."""
+
+    name = "anytime"
+
+    def __init__(self, cfg: Config, net: Network, seed: int, planner=None, step_s: float | None = None):
+        self.cfg, self.net, self.seed = cfg, net, seed
+        self.planner = planner if planner is not None else InlinePlanner(PlanSearch(cfg, net, seed))
+        self.sync = self.planner.sync
+        self.period, self.k_end = 2 * cfg.switch_step, cfg.n_steps
+        # wall time of one plant step, to turn planning times into steps
+        self.step_s = step_s if step_s is not None else cfg.neuron.dt / cfg.clock.speed / 1e3
+        self.first_delay = 0 if self.sync else 1000
+        self.tol = cfg.controller.event_tolerance
+        self.on_count = None  # optional callback(name) for a node's counters
+        self.reset()
+
+    def reset(self) -> None:
+        nc = self.net.ctrl.size
+        self.zero = np.zeros(nc)
+        self.schedule: dict[int, tuple[np.ndarray, int]] = {}  # step -> (currents, k_obs of its plan)
+        self.pred: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # step -> predicted (v, u)
+        self.obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # recent observations
+        self.seen: dict[int, np.ndarray] = {}  # period -> observed fires (4,)
+        self.end = 0  # the schedule holds entries for steps < end
+        self.outstanding: tuple[int, float, bool, int] | None = None  # (rid, submitted at, first plan, k_obs)
+        self.rid = 0
+        self.installed = 0
+        self.replan = True
+        self.answered = -1
+        self.latest = -1
+        self.plan_times: deque[float] = deque(maxlen=RECENT_PLANS)
+        self.failed: str | None = None
+        self.counts: dict[str, int] = {}
+        self.last_age: int | None = None
+
+    def count(self, name: str) -> None:
+        self.counts[name] = self.counts.get(name, 0) + 1
+        if self.on_count is not None:
+            self.on_count(name)
+
+    # -- observing ----------------------------------------------------------
+
+    def observe(self, k: int, v: np.ndarray, u: np.ndarray) -> None:
+        """Every observed step, answered or not."""
+        v, u = np.asarray(v, dtype=np.float64), np.asarray(u, dtype=np.float64)
+        self.latest = k
+        self.obs[k] = (v, u)
+        p = int(period_of(k, self.period, self.k_end))
+        f = v >= self.cfg.neuron.v_peak
+        col = 0 if targets_v1(k, self.cfg.switch_step, self.k_end) else 2
+        seen = self.seen.setdefault(p, np.zeros(4))
+        seen[col] += f[self.net.v1].sum()
+        seen[col + 1] += f[self.net.v2].sum()
+        pr = self.pred.get(k)
+        if pr is None or max(np.abs(v - pr[0]).max(), np.abs(u - pr[1]).max()) > self.tol:
+            if pr is not None:
+                self.count("deviations")
+            # the predictions past k were made for a path the plant is not on
+            self.pred.clear()
+            self.replan = True
+        old = k - 3 * self.period
+        if self.outstanding is not None:  # its plan is checked against the observations since its k_obs
+            old = min(old, self.outstanding[3])
+        for d in (self.obs, self.schedule):
+            for s in [s for s in d if s < old]:
+                del d[s]
+        for q in [q for q in self.seen if q < p - 1]:
+            del self.seen[q]
+
+    # -- plans in -----------------------------------------------------------
+
+    def delay(self) -> int:
+        if self.sync:
+            return 0
+        if not self.installed:
+            return self.first_delay  # the first search is the large one
+        if not self.plan_times:
+            return self.period
+        return int(math.ceil(DELAY_FACTOR * max(self.plan_times) / self.step_s)) + DELAY_MARGIN
+
+    def calibrate(self) -> float:
+        """Time one full search from rest (before the plant starts) to set the first plan's delay."""
+        from .plant import neuron_params
+
+        prm = neuron_params(self.cfg)
+        n, nc, per = self.net.n, self.net.ctrl.size, self.period
+        hz = min(2 * per, self.k_end)
+        c = self.cfg.controller
+        req = Request(0, 0, np.full(n, prm.c), np.full(n, prm.b * prm.c), np.empty((0, nc)), np.zeros(4), 0, hz, [],
+                      c.anytime_candidates, c.anytime_rounds)
+        t0 = time.monotonic()
+        self.planner.submit(req)
+        while not self.planner.poll():
+            time.sleep(0.005)
+        took = time.monotonic() - t0
+        self.first_delay = int(math.ceil(2 * took / self.step_s)) + DELAY_MARGIN
+        return took
+
+    def collect(self) -> None:
+        if self.failed is not None:
+            return
+        try:
+            plans = self.planner.poll()
+        except PlannerFailed as exc:
+            self.fail(str(exc))
+            return
+        for plan in plans:
+            if self.outstanding is None or plan.rid != self.outstanding[0]:
+                continue
+            rid, at, first, _ = self.outstanding
+            took = time.monotonic() - at
+            if first:  # it had no measured delay of its own; the next first plan gets one
+                self.first_delay = max(self.first_delay, int(math.ceil(DELAY_FACTOR * took / self.step_s)) + DELAY_MARGIN)
+            else:
+                self.plan_times.append(took)
+            self.outstanding = None
+            self.install(plan)
+
+    def install(self, plan: Plan) -> bool:
+        if plan.s0 <= self.answered:
+            # too late for its first step: its start state assumed inputs that
+            # were never applied, so it cannot be moved onto later steps
+            self.count("plans_late")
+            self.replan = True
+            return False
+        # the observations since k_obs must lie on the plan's predicted path
+        for s in range(plan.k_obs + 1, min(self.latest, plan.s0) + 1):
+            o = self.obs.get(s)
+            j = s - plan.k_obs - 1
+            if o is None or max(np.abs(o[0] - plan.pred_v[j]).max(), np.abs(o[1] - plan.pred_u[j]).max()) > self.tol:
+                self.count("plans_stale")
+                self.replan = True
+                return False
+        for s in [s for s in self.schedule if s >= plan.s0]:
+            del self.schedule[s]
+        self.pred = {plan.k_obs + 1 + j: (plan.pred_v[j], plan.pred_u[j]) for j in range(plan.pred_v.shape[0])}
+        for j in range(plan.currents.shape[0]):
+            self.schedule[plan.s0 + j] = (plan.currents[j], plan.k_obs)
+        # entries past the committed part stay as a fallback and warm start; the next plan replaces them
+        self.end = min(plan.s0 + plan.currents.shape[0], self.commit_end)
+        self.installed += 1
+        self.replan = False
+        self.count("plans_installed")
+        if not plan.meets:
+            self.count("plans_short")
+        return True
+
+    def fail(self, why: str) -> None:
+        self.failed = why
+        self.schedule.clear()
+        self.pred.clear()
+        self.end = 0
+        self.count("planner_failed")
+
+    # -- requests out -------------------------------------------------------
+
+    def maybe_request(self, k: int) -> None:
+        if self.failed is not None or self.outstanding is not None:
+            return
+        d = self.delay()
+        if self.replan:
+            s0 = k + d
+        elif self.end < min(k + d + self.period, self.k_end):
+            s0 = max(self.end, k + d)
+        else:
+            return
+        if s0 >= self.k_end:
+            return
+        per = self.period
+        # to the end of s0's period (what gets committed) and on through the
+        # next one (LOOKAHEAD): a plan must not leave the next period a network
+        # it cannot control
+        stop = min((int(period_of(s0, per, self.k_end)) + 1) * per, self.k_end)
+        if stop - s0 < per // 2:
+            stop = min(stop + per, self.k_end)
+        self.commit_end = stop
+        stop = min(stop + LOOKAHEAD * per, self.k_end)
+        hz = stop - s0
+        nc = self.net.ctrl.size
+        committed = np.array([self.schedule.get(s, (self.zero,))[0] for s in range(k, s0)]).reshape(s0 - k, nc)
+        warm = []
+        prev = [self.schedule.get(s) for s in range(s0 - per, s0 - per + hz)]
+        if all(e is not None for e in prev):
+            warm.append(np.array([e[0] for e in prev]))
+        held = [self.schedule.get(s) for s in range(s0, s0 + hz)]
+        if all(e is not None for e in held):
+            warm.append(np.array([e[0] for e in held]))
+        first = self.installed == 0
+        p0 = int(period_of(s0, per, self.k_end))
+        seen = self.seen.get(p0, np.zeros(4)).copy() if int(period_of(k, per, self.k_end)) == p0 else np.zeros(4)
+        v, u = self.obs[k]
+        self.rid += 1
+        c = self.cfg.controller
+        req = Request(self.rid, k, v, u, committed, seen, s0, hz, warm, c.anytime_candidates, c.anytime_rounds)
+        self.outstanding = (self.rid, time.monotonic(), first, k)
+        self.count("plans_requested")
+        try:
+            self.planner.submit(req)
+        except PlannerFailed as exc:
+            self.fail(str(exc))
+
+    # -- answering ----------------------------------------------------------
+
+    def answer(self, k: int, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The currents for step k, from the plan held now: never waits for a solve."""
+        self.observe(k, v, u)
+        self.collect()
+        if self.sync:
+            self.maybe_request(k)
+            self.collect()
+        self.answered = k
+        e = self.schedule.get(k)
+        if e is None:
+            self.last_age = None
+            self.count("unplanned")
+            return self.zero.copy()
+        self.last_age = k - e[1]
+        self.count(f"plan_age.{self.last_age}")
+        return e[0].copy()
+
+    def after(self, k: int) -> None:
+        """Once step k is answered: ask for the next plan if one is due."""
+        if not self.sync:
+            self.maybe_request(k)
+
+    def act(self, k: int, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        cur = self.answer(k, v, u)
+        self.after(k)
+        return cur
+
+    def close(self) -> None:
+        self.planner.close()
+
+
+register("anytime", AnytimeController)
