@@ -270,10 +270,16 @@ class ProcessPlanner:
                 else:
                     os.environ[k] = v
         child.close()
-        if not self.conn.poll(timeout_s):
+        try:
+            if not self.conn.poll(timeout_s):
+                raise PlannerFailed(f"the planner process did not start within {timeout_s:g} s")
+            self._check(self.conn.recv())
+        except (EOFError, OSError):
             self.close()
-            raise PlannerFailed(f"the planner process did not start within {timeout_s:g} s")
-        self._check(self.conn.recv())
+            raise PlannerFailed(f"the planner process exited while starting (status {self.proc.exitcode})") from None
+        except PlannerFailed:
+            self.close()
+            raise
 
     def _check(self, msg):
         kind, body = msg
