@@ -16,6 +16,12 @@ Parts (``--only`` picks some):
   ``random`` controller (60 s, 10 s with --quick): lost messages, late and
   missing inputs, each node's RSS at start and end (benchmarks/soak.py).
 * cuda: whether the controller could run with controller.device = cuda.
+* realtime: ``spikeloop run PRESET --clock realtime`` with the default policy
+  (the anytime executor and its planner process) for --seconds of real time on
+  --seeds, paper-n15 and paper-n30: late + missing inputs, the plant-measured
+  answer latency, plan ages, period success beside the lock-step baseline of
+  the same controller and seed (benchmarks/realtime.py).  Not part of the
+  default set (10 runs of a minute): ``--only realtime``.
 """
 
 from __future__ import annotations
@@ -30,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-PARTS = ("controller", "loop", "plant", "recorder", "soak", "cuda")
+PARTS = ("controller", "loop", "plant", "recorder", "soak", "cuda", "realtime")
+DEFAULT_PARTS = PARTS[:-1]
 # Aizawa et al., Sec. IV: mean computation time of one control input (1 ms of plant time).
 PAPER_SOLVE_S = {"paper-n15": 106.0, "paper-n30": 353.0}
 
@@ -120,18 +127,31 @@ def part_cuda(quick: bool, log) -> dict:
     return {"available": True, "device": torch.cuda.get_device_name(0), "note": "run with --device cuda (spikeloop run / evaluate / controller)"}
 
 
+def part_realtime(quick: bool, log, seeds: range, seconds: float | None) -> dict:
+    from spikeloop.benchmarks import realtime
+
+    return realtime.bench(seeds, seconds if seconds is not None else (10.0 if quick else 60.0), log=log)
+
+
 def main(argv: list[str] | None = None) -> int:
+    from spikeloop.benchmarks.realtime import parse_seeds
+
     ap = argparse.ArgumentParser(prog="spikeloop bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object with every figure")
     ap.add_argument("--quick", action="store_true", help="fewer seeds and steps: about a minute")
     ap.add_argument("--only", nargs="+", choices=PARTS, default=None, metavar="NAME", help=f"parts: {', '.join(PARTS)}")
+    ap.add_argument("--seeds", type=parse_seeds, default=range(0, 5), metavar="A:B", help="realtime part (default 0:5)")
+    ap.add_argument("--seconds", type=float, default=None, metavar="S", help="realtime part: real time per run (60; 10 with --quick)")
     args = ap.parse_args(argv)
+    if args.seconds is not None and not args.seconds > 0:
+        ap.error(f"--seconds must be > 0, got {args.seconds:g}")
     log = lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True)  # noqa: E731
     funcs = {"controller": part_controller, "loop": part_loop, "plant": part_plant,
-             "recorder": part_recorder, "soak": part_soak, "cuda": part_cuda}
+             "recorder": part_recorder, "soak": part_soak, "cuda": part_cuda,
+             "realtime": lambda quick, log: part_realtime(quick, log, args.seeds, args.seconds)}
     result = {"machine": machine(), "quick": args.quick}
     t0 = time.monotonic()
-    for name in args.only or PARTS:
+    for name in args.only or DEFAULT_PARTS:
         try:
             result[name] = funcs[name](args.quick, log)
         except Exception as exc:  # one broken part must not hide the others' figures
@@ -206,6 +226,15 @@ def render(r: dict) -> str:
     if "cuda" in r:
         v = r["cuda"]
         lines.append("cuda: " + (f"skipped: {v['skipped']}" if "skipped" in v else json.dumps(v)))
+    if "realtime" in r:
+        from spikeloop.benchmarks import realtime
+
+        v = r["realtime"]
+        if "skipped" in v:
+            lines.append(f"realtime: skipped: {v['skipped']}")
+        else:
+            lines.append("real-time closed loop, default policy (baseline: lock-step, same controller and seed):")
+            lines += ["  " + x for x in realtime.format_rows(v)]
     lines.append(f"(bench took {r['wall_s']:.0f} s)")
     return "\n".join(lines)
 

@@ -28,7 +28,7 @@ import zenoh
 from spikeloop.messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials, decode
 from spikeloop import config as cfgmod
 from spikeloop import controllers
-from spikeloop.anytime import AnytimeController, PlannerFailed, ProcessPlanner
+from spikeloop.anytime import AnytimeController, PlannerFailed, ProcessPlanner, plan_age_stats, render_plan_age
 from spikeloop.network import Network
 from spikeloop.observer import UObserver
 from spikeloop.plant import neuron_params
@@ -79,7 +79,6 @@ def main(argv: list[str] | None = None) -> int:
                 took = ctl.calibrate()
                 log(f"planner process ready; a first plan takes {took * 1e3:.0f} ms here, so it is made for "
                     f"{ctl.first_delay} steps ahead")
-                ctl.on_count = counters.count
             else:
                 ctl = controllers.make(cfg, net, int(info.seed), name)
         except (cfgmod.ConfigError, KeyError) as exc:
@@ -90,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         ctl.reset()
         anytime = hasattr(ctl, "answer")
+        if anytime:  # plan ages and plan swaps go out with the node's diagnostics
+            ctl.on_count = counters.count
         planner_failed = False
         obs = UObserver(net.n, neuron_params(cfg))
         init_steps, n_steps = cfg.init.steps, cfg.n_steps
@@ -133,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
                         continue
                     if ev.node == "plant" and ev.kind in ("end", "stopped", "error"):
                         log(f"plant {ev.kind} at step {ev.step}; answered {acted} control steps")
+                        if anytime:
+                            log(render_plan_age(plan_age_stats(ctl.counts)))
                         counters.maybe_publish(int(ev.step), float(ev.time_ms), force=True)
                         return 1 if ev.kind == "error" or planner_failed else 0
                 else:

@@ -14,7 +14,10 @@ from typing import Any
 
 from spikeloop.messages import Keys, Potentials
 
+from spikeloop.anytime import plan_age_stats
+
 from .recording import RecordingError, open_recording
+from .report import realtime_lines
 
 
 def summarize(path: str) -> dict[str, Any]:
@@ -83,6 +86,7 @@ def summarize(path: str) -> dict[str, Any]:
         "missing": sorted(set(range(cfg.n_steps + 1)) - set(control)),
     }
     out["counters"] = r.counters()
+    out["plan_age"] = plan_age_stats(out["counters"].get("controller", {}))
     out["end"] = r.end_summary()
     return out
 
@@ -117,8 +121,11 @@ def render(s: dict[str, Any]) -> str:
     for name, t in s["topics"].items():
         rate = f"{t['rate_hz']:9.1f} Hz" if t["rate_hz"] else "        - "
         lines.append(f"  {name:<{width}}  {t['count']:7d}  {rate}  {t['schema'] or t['encoding']}")
-    for node, counters in (s.get("counters") or {}).items():
-        lines.append(f"counters [{node}]: " + ", ".join(f"{k}={v}" for k, v in counters.items()))
+    end = s.get("end") or {}
+    per = end.get("periods") or {}
+    if per.get("n", 0) > 1:
+        lines.append(f"period success: {per['success']}/{per['n']} schedule periods ({100 * per['rate']:.1f} %)")
+    lines += realtime_lines(end.get("latency_ms"), s.get("counters") or {})
     if s.get("end"):
         lines.append(f"end: {json.dumps(s['end'], sort_keys=True)}")
     return "\n".join(lines)

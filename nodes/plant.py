@@ -25,7 +25,7 @@ from spikeloop.messages import Currents, DecodeError, Diagnostics, Event, Keys, 
 from spikeloop import config as cfgmod
 from spikeloop import safety
 from spikeloop.network import generate
-from spikeloop.objective import FireCounter
+from spikeloop.objective import FireCounter, PeriodCounter
 from spikeloop.plant import Plant
 
 from . import common
@@ -50,6 +50,14 @@ def solve_stats(ms) -> dict[str, float | int]:
         "n": int(a.size), "mean": float(a.mean()), "median": float(np.median(a)),
         "p95": float(np.percentile(a, 95)), "max": float(a.max()), "min": float(a.min()),
     }
+
+
+def latency_stats(ms) -> dict[str, float | int]:
+    if not len(ms):
+        return {"n": 0}
+    a = np.asarray(ms)
+    p50, p90, p99 = np.percentile(a, [50, 90, 99])
+    return {"n": int(a.size), "p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(a.max())}
 
 
 # How long a lost peer waits for this node's own stop signal before it counts as a fault.
@@ -82,7 +90,11 @@ class PlantNode:
         self.last_input_at: float | None = None  # realtime watchdog: monotonic time of the last accepted input
         self.accepted = safety.RecentSteps()  # steps taken with currents of their own
         self.pending: dict[int, tuple[np.ndarray, float]] = {}  # step -> (currents, solve_ms)
-        self.solve_ms = array("d")  # 8 bytes a step: the only per-step state kept
+        self.solve_ms = array("d")  # 8 bytes a step, as the answer latency below
+        # Potentials published -> that step's first valid Currents received, ms
+        # (late ones too: they are what a late answer costs)
+        self.latency_ms = array("d")
+        self.published_at: dict[int, float] = {}  # recent steps only
         self.last: tuple[int, np.ndarray, float] | None = None  # the latest accepted input (realtime hold)
         self.step = 0
         info = RunInfo(
@@ -206,6 +218,10 @@ class PlantNode:
             self.reject(m.key, f"decode_{exc.reason}", None)
             return
         verdict = safety.validate(msg, self.spec, self.step, self.accepted)
+        if not isinstance(verdict, str) or verdict == "past_step":
+            sent = self.published_at.pop(int(msg.step), None)
+            if sent is not None:
+                self.latency_ms.append((time.monotonic() - sent) * 1e3)
         if isinstance(verdict, str):
             if verdict == "past_step" and self.realtime:
                 self.count("late")  # the clock did not wait for it: expected, not an attack
@@ -341,6 +357,7 @@ class PlantNode:
         ctrl = self.spec.ctrl.astype(np.uint32)
         every = self.args.progress if self.args.progress is not None else max(1, cfg.n_steps // 5)
         counter = FireCounter(cfg, self.net.v1, self.net.v2)
+        periods = PeriodCounter(cfg, self.net.v1, self.net.v2)
         total = self.init_steps + cfg.n_steps
         init_cur = self.sim.init_currents(self.args.seed)
         for s in range(total):
@@ -353,6 +370,9 @@ class PlantNode:
             v = self.sim.state.v.copy()
             self.current = Potentials(s, self.time_ms, v)
             self.out_pot.put(self.current)
+            if s >= self.init_steps:
+                self.published_at[s] = time.monotonic()
+                self.published_at.pop(s - 64, None)  # an answer that much later is not waited for
             self.resend = False
             if s < self.init_steps:
                 self.pump(take_at if take_at is not None else time.monotonic())
@@ -360,6 +380,7 @@ class PlantNode:
                 self.sim.advance(init_cur[s])
                 continue
             counter.add(s - self.init_steps, v)
+            periods.add(s - self.init_steps, v)
             if s == self.init_steps:
                 self.last_input_at = time.monotonic()
             cur, ms = self.control_input(s, take_at)
@@ -372,6 +393,7 @@ class PlantNode:
         self.running = False
         v = self.sim.state.v.copy()
         counter.add(cfg.n_steps, v)
+        periods.add(cfg.n_steps, v)
         self.out_pot.put(Potentials(total, self.time_ms, v))
         fires = counter.fires
         summary = {
@@ -379,6 +401,8 @@ class PlantNode:
             "objective": fires.objective,
             "success": fires.success,
             "solve_ms": solve_stats(self.solve_ms),
+            "latency_ms": latency_stats(self.latency_ms),
+            "periods": periods.summary(),
             "counters": dict(sorted(self.counters.items())),
             "clock": cfg.clock.mode,
             "n_steps": cfg.n_steps,

@@ -19,6 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from spikeloop.anytime import plan_age_stats, render_plan_age
+from spikeloop.objective import period_success
+
 from .recording import Recording, RecordingError, RunMeta, Trajectory, compact_ranges, open_recording
 
 # File name -> (width, height) in pixels: figures are saved at a fixed size
@@ -62,6 +65,10 @@ def analyse(r: Recording) -> dict[str, Any]:
         "objective": fires.objective,
         "success": fires.success,
         "solve_ms": _stats(solve),
+        # the fraction of schedule periods meeting Table I's criterion, from the potentials
+        "periods": period_success(traj.v, cfg, net.v1, net.v2),
+        "latency_ms": (end or {}).get("latency_ms"),
+        "plan_age": plan_age_stats(r.counters().get("controller", {})),
         "counters": r.counters(),
         "end_event": end,
         # None when the run recorded no end event (e.g. a truncated file)
@@ -69,6 +76,23 @@ def analyse(r: Recording) -> dict[str, Any]:
         "plots": [],
     }
     return out
+
+
+def realtime_lines(latency: dict | None, counters: dict[str, dict[str, int]]) -> list[str]:
+    """The plant's answer latency, the controller's plan ages, and every node's counters (plan ages folded)."""
+    lines = []
+    if latency and latency.get("n"):
+        lines.append(
+            f"answer latency [ms] over {latency['n']} answers (plant: potentials out -> currents in): "
+            f"p50 {latency['p50']:.3f}, p90 {latency['p90']:.3f}, p99 {latency['p99']:.3f}, max {latency['max']:.2f}"
+        )
+    ctl = counters.get("controller", {})
+    if any(k.startswith("plan_age.") or k == "unplanned" for k in ctl):
+        lines.append(render_plan_age(plan_age_stats(ctl)))
+    for node, c in counters.items():
+        shown = {k: v for k, v in c.items() if not k.startswith("plan_age.")}
+        lines.append(f"counters [{node}]: " + ", ".join(f"{k}={v}" for k, v in shown.items()))
+    return lines
 
 
 def _stats(x: np.ndarray) -> dict[str, Any]:
@@ -112,8 +136,10 @@ def render(a: dict[str, Any]) -> str:
             f"solve time per step: mean {s['mean']:.3f} ms, median {s['median']:.3f} ms, "
             f"p99 {s['p99']:.3f} ms, max {s['max']:.3f} ms over {s['count']} steps"
         )
-    for node, counters in a["counters"].items():
-        lines.append(f"counters [{node}]: " + ", ".join(f"{k}={v}" for k, v in counters.items()))
+    per = a["periods"]
+    if per["n"] > 1:
+        lines.append(f"period success: {per['success']}/{per['n']} schedule periods ({100 * per['rate']:.1f} %)")
+    lines += realtime_lines(a["latency_ms"], a["counters"])
     if a["end_event_agrees"] is False:
         lines.append(f"WARNING: the end event reports fires {a['end_event'].get('fires')}, the potentials give {f}")
     for p in a["plots"]:

@@ -149,6 +149,19 @@ def table(summary: dict, spec_name: str) -> str:
             f"  solve time over {s['n']} steps [ms]: mean {s['mean']:.2f}  median {s['median']:.2f}  "
             f"p95 {s['p95']:.2f}  max {s['max']:.2f}"
         )
+    lat = summary.get("latency_ms", {})
+    if lat.get("n"):
+        lines.append(
+            f"  answer latency over {lat['n']} answers [ms] (plant: potentials out -> currents in): "
+            f"p50 {lat['p50']:.3f}  p90 {lat['p90']:.3f}  p99 {lat['p99']:.3f}  max {lat['max']:.2f}"
+        )
+    c = summary.get("counters", {})
+    if summary.get("clock") == "realtime" and summary.get("n_steps"):
+        bad = c.get("late", 0) + c.get("missing", 0)
+        lines.append(f"  late + missing inputs: {bad} of {summary['n_steps']} steps ({100 * bad / summary['n_steps']:.2f} %)")
+    per = summary.get("periods", {})
+    if per.get("n", 0) > 1:
+        lines.append(f"  period success: {per['success']}/{per['n']} schedule periods ({100 * per['rate']:.1f} %)")
     lines.append(f"  plant counters: {json.dumps(summary.get('counters', {}))}")
     return "\n".join(lines)
 

@@ -197,6 +197,30 @@ class PeriodScore:
         return objective - self.w * short.sum(1), meets
 
 
+def plan_age_stats(counts: dict[str, int]) -> dict:
+    """Percentiles of the plan age (steps from a plan's observation to the step it answered).
+
+    `counts` are an executor's counters: ``plan_age.<steps>`` per answer from
+    a plan, ``unplanned`` per answer of zero without one.
+    """
+    ages = {int(k.split(".", 1)[1]): v for k, v in counts.items() if k.startswith("plan_age.")}
+    out: dict = {"n": int(sum(ages.values())), "unplanned": int(counts.get("unplanned", 0))}
+    if ages:
+        a = np.repeat(np.array(list(ages), dtype=float), list(ages.values()))
+        p50, p90, p99 = np.percentile(a, [50, 90, 99])
+        out.update(p50=float(p50), p90=float(p90), p99=float(p99), max=int(a.max()))
+    return out
+
+
+def render_plan_age(s: dict) -> str:
+    if not s.get("n"):
+        return f"plan age: no answer from a plan ({s.get('unplanned', 0)} answered zero without one)"
+    return (
+        f"plan age [steps] over {s['n']} answers: p50 {s['p50']:g}  p90 {s['p90']:g}  p99 {s['p99']:g}  "
+        f"max {s['max']}; {s['unplanned']} answered zero without a plan"
+    )
+
+
 # -- planners ---------------------------------------------------------------
 
 

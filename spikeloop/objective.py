@@ -97,3 +97,42 @@ class FireCounter:
     def fires(self) -> Fires:
         return Fires(*(int(c) for c in self.counts))
 
+
+
+class PeriodCounter:
+    """Fire counts per schedule period (2 T_s), for the period success rate of long runs.
+
+    Period p holds v[2 p T_s .. 2 (p + 1) T_s - 1]; v[n_steps] closes the last
+    one, as Table I's I2 is closed.  A run shorter than one period has none.
+    """
+
+    def __init__(self, cfg: Config, v1, v2):
+        self.vp, self.ks, self.ke = cfg.neuron.v_peak, cfg.switch_step, cfg.n_steps
+        self.per = 2 * self.ks
+        self.v1, self.v2 = np.asarray(v1), np.asarray(v2)
+        self.counts = np.zeros((max(1, self.ke // self.per), 4), dtype=np.int64)
+
+    def add(self, k: int, v: np.ndarray) -> None:
+        p = min(k, self.ke - 1) // self.per
+        if k > self.ke or p >= self.counts.shape[0]:
+            return  # past the end, or the tail of a run that is not a whole number of periods
+        f = np.asarray(v) >= self.vp
+        off = 0 if targets_v1(k, self.ks, self.ke) else 2
+        self.counts[p, off] += int(f[self.v1].sum())
+        self.counts[p, off + 1] += int(f[self.v2].sum())
+
+    def successes(self) -> np.ndarray:
+        c = self.counts
+        return (c[:, 0] > 0) & (c[:, 0] >= 2 * c[:, 1]) & (c[:, 3] > 0) & (c[:, 3] >= 2 * c[:, 2])
+
+    def summary(self) -> dict:
+        ok = self.successes() if self.ke >= self.per else np.zeros(0, bool)
+        return {"n": int(ok.size), "success": int(ok.sum()), "rate": float(ok.mean()) if ok.size else None}
+
+
+def period_success(v_traj: np.ndarray, cfg: Config, v1, v2) -> dict:
+    """PeriodCounter's summary over a whole trajectory v[0..n_steps]."""
+    pc = PeriodCounter(cfg, v1, v2)
+    for k, v in enumerate(np.asarray(v_traj)[: cfg.n_steps + 1]):
+        pc.add(k, v)
+    return pc.summary()

@@ -1,0 +1,144 @@
+"""Real-time closed loop with the default policy: `spikeloop run PRESET --clock realtime` per seed.
+
+For every preset and seed: one real-time run through the launcher (plant,
+controller with its planner process, recorder: every process of a user's run,
+on this machine's cores), read back from its recording, beside the lock-step
+baseline of the same controller on the same seed (``anytime`` in-process for
+``baseline_ms`` of simulated time: the lock-step node run gives the same
+result, which the tests check for the deterministic controllers).
+
+Goals (the acceptance of real-time control): exit 0, late + missing inputs at
+most 0.1 % of steps, answer latency p99 at most 1 ms (measured by the plant),
+period success within 10 points of lock-step.
+
+    python -m spikeloop.benchmarks.realtime --seeds 0:5 --seconds 60
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+PRESETS = ("paper-n15", "paper-n30")
+GOALS = {"late_missing_pct": 0.1, "latency_p99_ms": 1.0, "period_gap_points": 10.0}
+
+
+def lockstep_baseline(preset: str, seed: int, t_end_ms: float) -> dict:
+    from spikeloop import config, episode
+    from spikeloop.objective import period_success
+
+    cfg = config.load(preset, [f"task.t_e={t_end_ms:g}"])
+    ep = episode.run(cfg, seed, "anytime")
+    return period_success(ep.v, cfg, ep.net.v1, ep.net.v2)
+
+
+def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None) -> dict:
+    from spikeloop.anytime import plan_age_stats
+    from spikeloop.nodes.recording import open_recording
+
+    cmd = [sys.executable, "-m", "spikeloop.nodes.run", preset, "--clock", "realtime", "--t-end", f"{seconds * 1e3:g}",
+           "--seed", str(seed), "--out", str(out), "--progress", "0"]
+    t0 = time.monotonic()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    row: dict = {"preset": preset, "seed": seed, "exit": p.returncode, "wall_s": time.monotonic() - t0,
+                 "command": " ".join(["spikeloop run", *cmd[3:]])}
+    if p.returncode != 0 and log:
+        log(f"realtime: {preset} seed {seed} exit {p.returncode}: {p.stderr.strip().splitlines()[-1:]}")
+    try:
+        r = open_recording(out)
+    except Exception as exc:  # a run that left no readable file is reported, not fatal
+        row["error"] = f"{type(exc).__name__}: {exc}"
+        return row
+    end = r.end_summary() or {}
+    c = end.get("counters", {})
+    n = end.get("n_steps") or 0
+    row.update(
+        steps=n,
+        late=c.get("late", 0), missing=c.get("missing", 0), held=c.get("held", 0), zeroed=c.get("zeroed", 0),
+        overrun=c.get("overrun", 0),
+        late_missing_pct=100.0 * (c.get("late", 0) + c.get("missing", 0)) / n if n else None,
+        latency_ms=end.get("latency_ms", {}),
+        periods=end.get("periods", {}),
+        plan_age=plan_age_stats(r.counters().get("controller", {})),
+        controller=r.counters().get("controller", {}),
+    )
+    row["controller"] = {k: v for k, v in row["controller"].items() if not k.startswith("plan_age.")}
+    return row
+
+
+def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRESETS, log=None) -> dict:
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="spikeloop-rt-") as tmp:
+        for preset in presets:
+            for seed in seeds:
+                if log:
+                    log(f"realtime: {preset} seed {seed}, {seconds:g} s real time, then lock-step {baseline_ms:g} ms")
+                row = realtime_run(preset, seed, seconds, Path(tmp) / f"{preset}-{seed}.mcap", log)
+                row["lockstep_periods"] = lockstep_baseline(preset, seed, baseline_ms)
+                rows.append(row)
+    for row in rows:
+        rt, ls = (row.get("periods") or {}).get("rate"), row["lockstep_periods"].get("rate")
+        lat = (row.get("latency_ms") or {}).get("p99")
+        row["gap_points"] = None if rt is None or ls is None else 100.0 * (ls - rt)
+        row["meets"] = bool(
+            row["exit"] == 0 and row.get("late_missing_pct") is not None
+            and row["late_missing_pct"] <= GOALS["late_missing_pct"]
+            and lat is not None and lat <= GOALS["latency_p99_ms"]
+            and row["gap_points"] is not None and row["gap_points"] <= GOALS["period_gap_points"]
+        )
+    return {"seconds": seconds, "baseline_ms": baseline_ms, "goals": GOALS, "rows": rows}
+
+
+def _f(x, fmt):
+    return "-" if x is None else format(x, fmt)
+
+
+def format_rows(r: dict) -> list[str]:
+    head = (f"{'preset':<10} {'seed':>4} {'exit':>4} {'late+miss %':>11} {'lat p50':>8} {'lat p99':>8} "
+            f"{'age p50':>7} {'age p99':>7} {'periods RT':>10} {'LS':>6} {'gap':>6}  goals")
+    lines = [head]
+    for x in r["rows"]:
+        lat, per, age = x.get("latency_ms") or {}, x.get("periods") or {}, x.get("plan_age") or {}
+        rt = per.get("rate")
+        ls = x["lockstep_periods"].get("rate")
+        lines.append(
+            f"{x['preset']:<10} {x['seed']:>4} {x['exit']:>4} {_f(x.get('late_missing_pct'), '11.3f')} "
+            f"{_f(lat.get('p50'), '8.3f')} {_f(lat.get('p99'), '8.3f')} {_f(age.get('p50'), '7.0f')} "
+            f"{_f(age.get('p99'), '7.0f')} {_f(None if rt is None else 100 * rt, '9.1f')}% "
+            f"{_f(None if ls is None else 100 * ls, '5.1f')}% {_f(x.get('gap_points'), '6.1f')}  "
+            f"{'met' if x['meets'] else 'MISSED'}" + (f"  ({x['error']})" if x.get("error") else "")
+        )
+    lines.append(
+        f"(real time: {r['seconds']:g} s per run; LS: lock-step anytime, {r['baseline_ms']:g} ms, same seed; "
+        f"lat: plant-measured answer latency in ms; age: plan age in steps; goals {r['goals']})"
+    )
+    return lines
+
+
+def parse_seeds(text: str) -> range:
+    try:
+        a, b = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds wants A:B (e.g. 0:5), got {text!r}") from None
+    if b <= a or a < 0:
+        raise argparse.ArgumentTypeError(f"--seeds A:B needs 0 <= A < B, got {text!r}")
+    return range(a, b)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", type=parse_seeds, default=range(0, 5), metavar="A:B")
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--presets", nargs="+", default=list(PRESETS))
+    args = ap.parse_args(argv)
+    r = bench(args.seeds, args.seconds, presets=args.presets, log=lambda m: print(m, file=sys.stderr, flush=True))
+    print("\n".join(format_rows(r)))
+    return 0 if all(x["meets"] for x in r["rows"]) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
