@@ -352,6 +352,7 @@ RECENT_PLANS = 16
 # the next period a network ignited beyond control (paper-n15, seeds 0:3, 10
 # periods each, lock-step: 7 -> 14 successful periods of 30).
 LOOKAHEAD = 1
+MAX_PERIODS = 20
 
 
 class AnytimeController:
@@ -527,9 +528,12 @@ class AnytimeController:
         # to the end of s0's period (what gets committed) and on through the
         # next one (LOOKAHEAD): a plan must not leave the next period a network
         # it cannot control
-        stop = min((int(period_of(s0, per, self.k_end)) + 1) * per, self.k_end)
+        stop = (int(period_of(s0, per, self.k_end)) + 1) * per
         if stop - s0 < per // 2:
-            stop = min(stop + per, self.k_end)
+            stop += per
+        # A plan must last until the next one lands, about a delay later: with
+        # planning slower than a period, each plan commits several periods.
+        stop = min(stop + per * min(MAX_PERIODS - 1, d // per), self.k_end)
         self.commit_end = stop
         stop = min(stop + LOOKAHEAD * per, self.k_end)
         hz = stop - s0

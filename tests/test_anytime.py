@@ -111,9 +111,25 @@ def test_executor_answers_from_its_plan_while_the_planner_is_slow():
     slow.close()
 
 
+class FirstPlanStimulates(ThreadPlanner):
+    """The real search, except that the first plan is a steady 8 pA into V_ctrl (so inputs are committed)."""
+
+    def _run(self, req):
+        self.gate.acquire()
+        if req.rid == 1:
+            pv, pu = self.search.start_state(req)
+            v0, u0 = (pv[-1], pu[-1]) if pv.shape[0] else (req.v, req.u)
+            cur = np.full((req.horizon, req.committed.shape[1]), 8.0)
+            tv, tu = self.search.model.trajectory(v0, u0, cur)
+            self.done.put(Plan(req.rid, req.k_obs, req.s0, cur, np.concatenate([pv, tv]), np.concatenate([pu, tu]),
+                               False, 0, 0.0))
+        else:
+            self.done.put(self.search.solve(req))
+
+
 def test_delay_compensated_start_state_is_the_plants_state_at_s0():
     cfg, net = setup("paper-n30", seed=2)
-    slow = ThreadPlanner(PlanSearch(cfg, net, 2))
+    slow = FirstPlanStimulates(PlanSearch(cfg, net, 2))
     ctl = AnytimeController(cfg, net, 2, planner=slow, step_s=1e-3)
     ctl.first_delay = 4
     states, answers = {}, {}
@@ -138,7 +154,7 @@ def test_delay_compensated_start_state_is_the_plants_state_at_s0():
         np.testing.assert_allclose(pv[j], states[k][0], rtol=0, atol=1e-9)
         np.testing.assert_allclose(pu[j], states[k][1], rtol=0, atol=1e-9)
         assert ((pv[j] >= 30) == (states[k][0] >= 30)).all()
-    assert any((pv[j] >= 30).any() for j in range(pv.shape[0])) or np.ptp(pv[:, net.ctrl]) > 1.0
+    assert (pv >= 30).any(), "the stimulated network fires on the way to s0"
     slow.close()
 
 
