@@ -67,3 +67,22 @@ def test_realtime_run_with_the_default_policy_plans_and_measures(tmp_path):
     info = subprocess.run([sys.executable, "-m", "spikeloop.nodes.info", str(out)], cwd=REPO, capture_output=True,
                           text=True, timeout=120)
     assert info.returncode == 0 and "answer latency [ms]" in info.stdout and "plan_age.1" not in info.stdout
+
+
+def test_lockstep_anytime_over_the_bus_is_the_in_process_run(tmp_path):
+    from spikeloop import episode
+
+    out = tmp_path / "ls.mcap"
+    p = subprocess.run(
+        [sys.executable, "-m", "spikeloop.nodes.run", "paper-n15", "--controller", "anytime", "--t-end", "100",
+         "--seed", "1", "--out", str(out), "--progress", "0"],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    r = open_recording(out)
+    meta = r.run()
+    traj = r.trajectory(meta)
+    ep = episode.run(config.load("paper-n15", ["task.t_e=100", "controller.name=anytime"]), 1, "anytime")
+    np.testing.assert_array_equal(traj.applied, ep.i_ctrl)
+    np.testing.assert_array_equal(traj.v, ep.v)
+    assert r.fires(meta, traj) == ep.fires and ep.i_ctrl.any()
