@@ -6,6 +6,13 @@ the plant's; --config / --seed, when given, are only checked against it.  It
 observes the potentials of every step, initialisation included (u is
 reconstructed from v), and answers each control step with Currents.
 
+On a real-time plant the ``default`` (and ``anytime``) policy is served by
+spikeloop.anytime: this process answers every step from the plan it holds, a
+spawned planner process (started before the plant steps) plans ahead, and
+plan ages and plan swaps are counted in the node's diagnostics.  A planner
+that fails means zero current from then on, an Event ``planner_failed`` and
+exit status 1 at the end.
+
 Input it cannot use (undecodable samples, potentials of the wrong size, not
 finite, for a step already seen or outside the run, invalid RunInfo replies)
 is dropped with a rate-limited log line and counted per reason; the counters
