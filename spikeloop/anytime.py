@@ -352,7 +352,10 @@ RECENT_PLANS = 16
 # the next period a network ignited beyond control (paper-n15, seeds 0:3, 10
 # periods each, lock-step: 7 -> 14 successful periods of 30).
 LOOKAHEAD = 1
-MAX_PERIODS = 20
+# A longer plan costs proportionally more to make, which lengthens the delay
+# and so the next plan: uncapped, that loop diverged on a loaded machine
+# (paper-n15, 8 s real time: 6 plans, plan ages over 2,000 steps).
+MAX_PERIODS = 3
 
 
 class AnytimeController:
