@@ -243,3 +243,28 @@ def test_recent_steps_forgets_old_steps_but_never_lets_them_through():
     msg.step = 14
     assert safety.validate(msg, spec, awaited=15, accepted=recent) == "duplicate_step"
 
+
+
+def test_recorder_counts_steps_lost_before_its_first_sample_and_late_ones_apart(spawn, port, prefix, tmp_path):
+    """Potentials 2, 3, 5, 4, 6: steps 0 and 1 never came, 4 came late; the late one must not rewind the count."""
+    k = Keys(prefix)
+    path = tmp_path / "cont.mcap"
+    ses = session_on(port)
+    try:
+        qa = serve_runinfo(ses, k, runinfo(config.load("paper-n15"), 0))  # noqa: F841  (serving while held)
+        plant_token = ses.liveliness().declare_token(k.alive("plant"))  # noqa: F841
+        rec = spawn.node("recorder", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--out", str(path),
+                         "--wait-for", "none")
+        assert not common.wait_for_tokens(ses, k, ["recorder"], 60)
+        pot = common.Out(ses, k.potentials, Potentials)
+        for s in (2, 3, 5, 4, 6):
+            pot.put(Potentials(s, s - 10.0, np.zeros(15)))
+        common.Out(ses, k.events, Event).put(Event(7, -3.0, "plant", "end", "{}"))
+        assert rec.wait(30) == 0, rec.err[-2000:]
+    finally:
+        ses.close()
+    with open(path, "rb") as f:
+        msgs = [(ch.topic, m.data) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert [decode(d, Potentials).step for t, d in msgs if t == k.potentials] == [2, 3, 5, 4, 6]
+    (cont,) = [e for e in (decode(d, Event) for t, d in msgs if t == k.events) if e.kind == "continuity"]
+    assert json.loads(cont.detail)[k.potentials] == {"received": 5, "first": 2, "last": 6, "lost": 3, "out_of_order": 1}
