@@ -268,3 +268,88 @@ def test_recorder_counts_steps_lost_before_its_first_sample_and_late_ones_apart(
     assert [decode(d, Potentials).step for t, d in msgs if t == k.potentials] == [2, 3, 5, 4, 6]
     (cont,) = [e for e in (decode(d, Event) for t, d in msgs if t == k.events) if e.kind == "continuity"]
     assert json.loads(cont.detail)[k.potentials] == {"received": 5, "first": 2, "last": 6, "lost": 3, "out_of_order": 1}
+
+
+def test_realtime_hold_stops_at_staleness_and_the_counters_add_up(spawn, port, prefix):
+    """This process plays a controller that answers every 8th step on time, one step late, and nothing at the end.
+
+    Every applied current is traced back to the message it came from (its
+    solve_ms names the step it was sent for): its own step's, the last
+    accepted one held for at most clock.staleness_ms, or zero.
+    """
+    k = Keys(prefix)
+    cfg = config.load("paper-n15", ["clock.mode=realtime", "clock.speed=0.05", "task.t_e=96"])
+    init, n, stale = cfg.init.steps, cfg.n_steps, cfg.clock.staleness_ms
+    assert cfg.clock.hold and stale == 3.0
+
+    def sent_for(s: int) -> Currents:
+        kk = s - init
+        return Currents(s, CTRL, np.full(5, 1.0 + kk % 37), kk + 0.5)
+
+    ses = session_on(port)
+    on_time, late = set(), 0
+    try:
+        inbox = common.Inbox()
+        subs = [inbox.subscribe(ses, k.potentials, "pot"), inbox.subscribe(ses, k.applied, "applied"),  # noqa: F841
+                inbox.subscribe(ses, k.events, "events")]
+        out = common.Out(ses, k.currents, Currents)
+        plant = spawn.node(
+            "plant", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder", "--progress", "0",
+            *(a for s in ("clock.mode=realtime", "clock.speed=0.05", "task.t_e=96") for a in ("--set", s)),
+        )
+        token = ses.liveliness().declare_token(k.alive("controller"))  # noqa: F841
+        applied, end = {}, None
+        deadline = time.monotonic() + 120
+        # Applied and events are two publishers: the end event may overtake the last applied.
+        while (end is None or len(applied) < init + n) and time.monotonic() < deadline:
+            m = inbox.get(0.2)
+            if m is None:
+                assert plant.popen.poll() is None, plant.err[-3000:]
+                continue
+            if m.tag == "applied":
+                a = decode(m.payload, Currents)
+                applied[int(a.step)] = a
+            elif m.tag == "events":
+                ev = decode(m.payload, Event)
+                if ev.kind == "end":
+                    end = json.loads(ev.detail)
+            else:
+                s = int(decode(m.payload, Potentials).step)
+                kk = s - init
+                if not 0 <= kk < n - 10:  # silence at the end: every message sent is judged before the run ends
+                    continue
+                if kk % 8 == 0:
+                    out.put(sent_for(s))
+                    on_time.add(s)
+                elif kk % 8 == 5:
+                    out.put(sent_for(s - 1))  # for the step just taken without it
+                    late += 1
+        assert end is not None, plant.err[-3000:]
+        assert plant.wait(30) == 0, plant.err[-3000:]
+    finally:
+        ses.close()
+    assert sorted(applied) == list(range(init + n))
+    accepted, held, zeroed, stale_zeroed = set(), 0, 0, 0
+    last = None
+    for s in range(init, init + n):
+        a = applied[s]
+        assert a.neurons.tolist() == CTRL.tolist()
+        own = sent_for(s)
+        if s in on_time and a.solve_ms == own.solve_ms:
+            np.testing.assert_array_equal(a.amplitude, own.amplitude)
+            accepted.add(s)
+            last = s
+        elif last is not None and (s - last) * cfg.neuron.dt <= stale:
+            prev = sent_for(last)
+            assert (a.solve_ms, a.amplitude.tolist()) == (prev.solve_ms, prev.amplitude.tolist()), f"step {s} not held"
+            held += 1
+        else:
+            assert not a.amplitude.any() and a.solve_ms == 0.0, f"step {s}: {a.amplitude} applied, {s - last} steps stale"
+            zeroed += 1
+            stale_zeroed += last is not None
+    c = end["counters"]
+    assert c["accepted"] == len(accepted) and c["held"] == held and c["zeroed"] == zeroed, (c, len(accepted), held, zeroed)
+    assert c["missing"] == held + zeroed == n - len(accepted)
+    assert c["late"] == late + len(on_time - accepted), (c, late, len(on_time), len(accepted))
+    # The case that matters was exercised: inputs held, then dropped once stale.
+    assert len(accepted) >= 3 and held >= 3 and stale_zeroed >= 3, (len(accepted), held, stale_zeroed)
