@@ -112,6 +112,27 @@ def test_realtime_run_reports_its_clock_counters(tmp_path):
     assert counts["accepted"] + counts["missing"] == 40
     (end,) = [e for e in decoded(topics, "events", Event) if e.kind == "end"]
     assert json.loads(end.detail)["counters"] == counts
+    # The counts are those of what was applied: the controller's own currents
+    # (its solve_ms identifies the message), the last of them held for at most
+    # clock.staleness_ms, or zero.
+    sent = {int(c.step): c for c in decoded(topics, "controller/currents", Currents)}
+    applied = decoded(topics, "plant/applied", Currents)[INIT:]
+    assert [int(a.step) for a in applied] == list(range(INIT, INIT + 40))
+    accepted, held, zeroed, last = set(), 0, 0, None
+    for a in applied:
+        s, own = int(a.step), sent.get(int(a.step))
+        if own is not None and a.solve_ms == own.solve_ms and np.array_equal(a.amplitude, own.amplitude):
+            accepted.add(s)
+            last = own
+        elif last is not None and (s - last.step) * CFG.neuron.dt <= CFG.clock.staleness_ms:
+            assert a.solve_ms == last.solve_ms and np.array_equal(a.amplitude, last.amplitude), f"step {s} not held"
+            held += 1
+        else:
+            assert not a.amplitude.any() and a.solve_ms == 0.0, f"step {s}: stale or missing input applied"
+            zeroed += 1
+    assert (counts["accepted"], counts["held"], counts["zeroed"]) == (len(accepted), held, zeroed)
+    # A message that missed its step is late, unless it came after the plant's last step.
+    assert counts["late"] <= len(set(sent) - accepted)
 
 
 def test_controller_started_late_loses_nothing(spawn, port, prefix, tmp_path):
