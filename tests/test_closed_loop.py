@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 
 from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, decode
 from spikeloop import config, episode
+from spikeloop.network import generate
 from spikeloop.objective import fire_counts
 
 from .conftest import REPO, launch
@@ -199,3 +200,32 @@ def test_run_names_the_node_that_failed(tmp_path):
     assert "first to fail: controller" in err
     with open(tmp_path / "f.mcap", "rb") as f:
         assert make_reader(f).get_summary() is not None
+
+
+def table_i(v: np.ndarray, net) -> dict[str, int]:
+    """Table I's counts from potentials v[0..T_e], written out here rather than taken from spikeloop.objective."""
+    fired = v >= CFG.neuron.v_peak
+    i1, i2 = fired[: CFG.switch_step], fired[CFG.switch_step:]
+    return {"v1_i1": int(i1[:, net.v1].sum()), "v2_i1": int(i1[:, net.v2].sum()),
+            "v1_i2": int(i2[:, net.v1].sum()), "v2_i2": int(i2[:, net.v2].sum())}
+
+
+def test_default_controller_succeeds_on_seed_1_and_beats_no_control(tmp_path):
+    """README: seed 1 of paper-n15 is a success in lock-step; no control makes nothing fire."""
+    path = tmp_path / "s1.mcap"
+    rc, out, err = launch(["paper-n15", "--seed", "1", "--out", str(path)], 150, tmp_path)
+    assert rc == 0, err[-3000:]
+    _, meta, topics = read(path)
+    assert meta["spikeloop.run"]["seed"] == "1" and json.loads(meta["spikeloop.run"]["config_json"])["controller"]["name"] == "default"
+    v = np.array([p.v for p in decoded(topics, "plant/potentials", Potentials)])[INIT:]
+    assert v.shape == (N + 1, 15)
+    f = table_i(v, generate(CFG, 1))
+    assert f["v1_i1"] > 0 and f["v1_i1"] >= 2 * f["v2_i1"], f
+    assert f["v2_i2"] > 0 and f["v2_i2"] >= 2 * f["v1_i2"], f
+    objective = f["v1_i1"] - f["v2_i1"] + f["v2_i2"] - f["v1_i2"]
+    (end,) = [e for e in decoded(topics, "events", Event) if e.kind == "end"]
+    summary = json.loads(end.detail)
+    assert summary["fires"] == f and summary["success"] is True and summary["objective"] == objective
+    assert "success yes" in out and f"objective {objective} " in out
+    baseline = episode.run(CFG, 1, "none")
+    assert not baseline.success and objective > baseline.objective
