@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -136,16 +137,27 @@ def test_realtime_run_reports_its_clock_counters(tmp_path):
     assert counts["late"] <= len(set(sent) - accepted)
 
 
-def test_controller_started_late_loses_nothing(spawn, port, prefix, tmp_path):
-    path = tmp_path / "late.mcap"
+# What each node logs once its session is open and it waits for the others.
+READY = {"plant": "waiting for", "recorder": "asking the plant", "controller": "asking the plant"}
+
+
+@pytest.mark.parametrize("order", list(itertools.permutations(("plant", "recorder", "controller"))), ids="-".join)
+def test_nothing_is_lost_whatever_order_the_nodes_start_in(spawn, port, prefix, tmp_path, order):
+    """Each node starts only once the ones before it are up and waiting; the first listens, the others connect."""
+    path = tmp_path / "order.mcap"
     ep = f"tcp/127.0.0.1:{port}"
-    rec = spawn.node("recorder", "--listen", ep, "--prefix", prefix, "--out", str(path))
-    plant = spawn.node("plant", "--connect", ep, "--prefix", prefix, "--set", "controller.name=constant")
-    plant.wait_for_text("waiting for controller", 60)
-    time.sleep(3.0)
-    ctl = spawn.node("controller", "--connect", ep, "--prefix", prefix)
+    argv = {
+        "plant": ["--prefix", prefix, "--set", "controller.name=constant", "--progress", "0"],
+        "recorder": ["--prefix", prefix, "--out", str(path)],
+        "controller": ["--prefix", prefix],
+    }
+    procs = {}
+    for i, name in enumerate(order):
+        procs[name] = spawn.node(name, "--listen" if i == 0 else "--connect", ep, *argv[name])
+        procs[name].wait_for_text(READY[name], 60)
+    plant, ctl, rec = procs["plant"], procs["controller"], procs["recorder"]
     assert plant.wait(90) == 0, plant.err[-3000:]
-    assert ctl.wait(20) == 0 and rec.wait(20) == 0
+    assert ctl.wait(20) == 0 and rec.wait(20) == 0, rec.err[-2000:]
     summary, _, topics = read(path)
     assert summary is not None
     assert set(topics) >= {Keys(prefix).potentials, Keys(prefix).currents}
@@ -153,6 +165,9 @@ def test_controller_started_late_loses_nothing(spawn, port, prefix, tmp_path):
     cur = decoded(topics, "controller/currents", Currents)
     assert [c.step for c in cur] == list(range(INIT, INIT + N))
     assert all(np.all(c.amplitude == CFG.controller.constant) for c in cur)
+    assert [c.step for c in decoded(topics, "plant/applied", Currents)] == list(range(INIT + N))
+    (cont,) = [e for e in decoded(topics, "events", Event) if e.kind == "continuity"]
+    assert json.loads(cont.detail)[Keys(prefix).potentials]["lost"] == 0
 
 
 @pytest.mark.parametrize("group", [False, True], ids=["launcher", "process-group"])
