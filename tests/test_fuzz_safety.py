@@ -7,6 +7,7 @@ lets through is a finite current within [u_min, u_max], for V_ctrl only.
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 from hypothesis import HealthCheck, given, settings
@@ -30,16 +31,60 @@ encodings = st.sampled_from([None, *(str(zenoh_encoding(t)) for t in ALL_TYPES),
                              "application/cdr;spikeloop_msgs/msg/Nope", "", "application/cdr;"])
 
 
+def expected(msg, awaited: int, accepted) -> list[float] | str:
+    """The verdict the wire contract asks for, written out check by check in plain Python.
+
+    Independent of spikeloop.safety: the checks come in the order of
+    safety.REASONS, and the first that fails names the rejection.
+    """
+    step = int(msg.step)
+    if step in accepted:
+        return "duplicate_step"
+    if step != awaited:
+        return "past_step" if step < awaited else "future_step"
+    neurons = [int(x) for x in np.asarray(msg.neurons).reshape(-1).tolist()]
+    amps = [float(x) for x in np.asarray(msg.amplitude, dtype=np.float64).reshape(-1).tolist()]
+    ctrl = [int(x) for x in SPEC.ctrl.tolist()]
+    if len(neurons) != len(amps):
+        return "length_mismatch"
+    if any(not 0 <= x < SPEC.n for x in neurons):
+        return "neuron_out_of_range"
+    if any(x not in ctrl for x in neurons):
+        return "neuron_not_ctrl"
+    if len(set(neurons)) != len(neurons):
+        return "neuron_repeated"
+    if any(not math.isfinite(a) for a in amps):
+        return "non_finite"
+    if any(not SPEC.u_min <= a <= SPEC.u_max for a in amps):
+        return "out_of_bounds"
+    out = [0.0] * len(ctrl)
+    for x, a in zip(neurons, amps):
+        out[ctrl.index(x)] = a
+    return out
+
+
 def check_applied(out, msg) -> None:
     """What validate() accepted: the only thing the plant ever applies."""
     assert isinstance(out, np.ndarray) and out.shape == (SPEC.ctrl.size,) and out.dtype == np.float64
     assert np.isfinite(out).all()
     assert ((out >= SPEC.u_min) & (out <= SPEC.u_max)).all()
-    # Each listed neuron is in V_ctrl and gets exactly its amplitude; the other V_ctrl neurons get zero.
-    listed = dict(zip(np.asarray(msg.neurons).tolist(), np.asarray(msg.amplitude, dtype=np.float64).tolist()))
+    # Each listed neuron is in V_ctrl, listed once, and gets exactly its amplitude; the other V_ctrl neurons get zero.
+    ids = np.asarray(msg.neurons).tolist()
+    assert len(set(ids)) == len(ids), f"neuron listed twice, yet accepted: {ids}"
+    listed = dict(zip(ids, np.asarray(msg.amplitude, dtype=np.float64).tolist()))
     assert set(listed) <= set(SPEC.ctrl.tolist())
     for slot, nid in enumerate(SPEC.ctrl.tolist()):
         assert out[slot] == listed.get(nid, 0.0)
+
+
+def check_verdict(out, msg, awaited: int, accepted) -> None:
+    want = expected(msg, awaited, accepted)
+    if isinstance(want, str):
+        assert out == want, (out, want, msg)
+    else:
+        assert not isinstance(out, str), (out, want, msg)
+        check_applied(out, msg)
+        assert out.tolist() == want
 
 
 def plant_judges(data: bytes, encoding, awaited: int, accepted: set[int]) -> None:
@@ -54,7 +99,7 @@ def plant_judges(data: bytes, encoding, awaited: int, accepted: set[int]) -> Non
         assert out in safety.REASONS
     else:
         assert int(msg.step) == awaited and awaited not in accepted
-        check_applied(out, msg)
+    check_verdict(out, msg, awaited, accepted)
 
 
 @FAST
@@ -87,6 +132,7 @@ def test_structured_currents_never_apply_an_invalid_value(step, neurons, amps, a
         assert verdict in safety.REASONS
         if step == awaited and awaited not in accepted:
             assert verdict == "length_mismatch"
+        check_verdict(verdict, msg, awaited, accepted)
         return
     # Mutate the encoded bytes too: flipped, cut and appended bytes.
     choice = data.draw(st.integers(0, 3))
@@ -100,6 +146,23 @@ def test_structured_currents_never_apply_an_invalid_value(step, neurons, amps, a
     plant_judges(wire, str(zenoh_encoding(Currents)), awaited, accepted)
 
 
+ctrl_id = st.sampled_from(SPEC.ctrl.tolist())
+near_bounds = st.floats(SPEC.u_min - 1, SPEC.u_max + 1) | st.sampled_from([SPEC.u_min, SPEC.u_max])
+
+
+@FAST
+@given(st.data(), st.integers(0, 40), st.sets(st.integers(0, 40), max_size=3))
+def test_messages_close_to_valid_get_exactly_the_contract_s_verdict(data, awaited, accepted):
+    """Mostly V_ctrl ids and amplitudes near the bounds: repeats, bound edges and one bad field at a time."""
+    n = data.draw(st.integers(0, 7))
+    neurons = data.draw(st.lists(ctrl_id | neuron_id, min_size=n, max_size=n))
+    amps = data.draw(st.lists(near_bounds | edgy_float, min_size=n, max_size=n))
+    step = awaited if data.draw(st.booleans()) else data.draw(st.integers(0, 41))
+    msg = Currents(step, np.asarray(neurons, dtype=np.uint32), np.asarray(amps, dtype=np.float64), 0.0)
+    check_verdict(safety.validate(msg, SPEC, awaited, accepted), msg, awaited, accepted)
+    plant_judges(encode(msg), str(zenoh_encoding(Currents)), awaited, accepted)
+
+
 @FAST
 @given(st.lists(st.integers(-(2**40), 2**40), max_size=6), st.lists(edgy_float, max_size=6), st.integers(0, 40))
 def test_validate_on_values_no_decoder_could_produce(neurons, amps, step):
@@ -108,6 +171,7 @@ def test_validate_on_values_no_decoder_could_produce(neurons, amps, step):
     out = safety.validate(msg, SPEC, step)
     if not isinstance(out, str):
         check_applied(out, msg)
+    check_verdict(out, msg, step, ())
 
 
 @FAST
