@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, encode, zenoh_encoding
+from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo, encode, zenoh_encoding
 from spikeloop.nodes import common
+from spikeloop.nodes import recorder
 from spikeloop.nodes import recover as recover_cmd
 from spikeloop import config
 
@@ -162,15 +163,18 @@ def step_of(sample) -> int:
     return int.from_bytes(data[4:12], "little") if len(data) >= 12 else 0
 
 
-def test_garbage_from_an_independent_session_is_counted_recorded_and_never_applied(run, tmp_path, prefix, port):
+def test_garbage_from_an_independent_session_is_counted_recorded_and_never_applied(spawn, tmp_path, prefix, port):
+    """This process is the peer every node connects to, and a stranger answering the runinfo query with junk."""
     k = Keys(prefix)
+    ep = f"tcp/127.0.0.1:{port}"
     path = tmp_path / "g.mcap"
     items = garbage(k)
     sent: dict[str, list[bytes]] = {}
     stop, sent_n = threading.Event(), [0]
-    ses = junk_q = None
-
     awaited = [0]
+    # Undecodable bytes, or a RunInfo that decodes but holds no config.
+    junk = [b"\x00\x01\x00\x00junk", encode(RunInfo("{not json", "{}", "0", 0, "x"))]
+    pick = random.Random(RNG.random())
 
     def inject():
         i = 0
@@ -184,41 +188,47 @@ def test_garbage_from_an_independent_session_is_counted_recorded_and_never_appli
             i += 1
             time.sleep(0.002)
 
-    la = run("paper-n15", "--controller", "constant", "--t-end", "1500", "--clock", "realtime",
-             "--port", str(port), "--out", str(path))
+    ses = zenoh.open(common.zenoh_config(listen=[ep]))
     t = threading.Thread(target=inject, daemon=True)
+    junk_q = ses.declare_queryable(k.runinfo, lambda q: q.reply(k.runinfo, pick.choice(junk), encoding=zenoh_encoding(RunInfo)))
+    # The plant answers the query as well, and its potentials tell which step it awaits.
+    watch = ses.declare_subscriber(k.potentials, lambda smp: awaited.__setitem__(0, step_of(smp)))
     try:
-        la.wait_for("waiting for", 60)  # the plant listens: connect to it
-        ses = zenoh.open(common.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
-        # A stranger also answers the runinfo query, with junk: the nodes must take the plant's answer.
-        junk_q = ses.declare_queryable(k.runinfo, lambda q: q.reply(k.runinfo, b"\x00\x01\x00\x00junk"))
-        # The plant awaits the currents for the step whose potentials it has just published.
-        watch = ses.declare_subscriber(k.potentials, lambda smp: awaited.__setitem__(0, step_of(smp)))
+        rec = spawn.node("recorder", "--connect", ep, "--prefix", prefix, "--out", str(path))
+        ctl = spawn.node("controller", "--connect", ep, "--prefix", prefix)
+        # No plant yet: every reply they get is the stranger's, and both kinds must be refused.
+        for node in (rec, ctl):
+            for reason in ("decode_length", "runinfo_config"):
+                node.wait_for_text(f": {reason}", 60)
+        plant = spawn.node("plant", "--connect", ep, "--prefix", prefix, "--set", "controller.name=constant",
+                           "--t-end", "1500", "--clock", "realtime", "--progress", "0")
+        plant.wait_for_text("waiting for", 60)
         t.start()
-        rc = la.wait(120)
+        rc = plant.wait(120)
+        assert ctl.wait(20) == 0 and rec.wait(20) == 0, rec.err[-2000:] + ctl.err[-2000:]
     finally:
         stop.set()
-        if t.is_alive() or sent_n[0]:
+        if t.is_alive():
             t.join(5)
-        if ses is not None:
-            junk_q.undeclare()
-            watch.undeclare()
-            ses.close()
-    assert rc == 0, la.err[-3000:]
+        junk_q.undeclare()
+        watch.undeclare()
+        ses.close()
+    assert rc == 0, plant.err[-3000:]
     assert sent_n[0] > 2 * len(items)
     summary, _, topics = read(path)
     assert summary is not None
-    plant = counters(topics, "plant/diagnostics")
+    plant_c = counters(topics, "plant/diagnostics")
     for reason in ("decode_truncated", "decode_oversized", "decode_header", "decode_mismatch", "decode_encoding",
                    "decode_empty", "non_finite", "neuron_out_of_range", "neuron_not_ctrl", "out_of_bounds",
                    "future_step"):
-        assert plant.get(f"rejected.{reason}", 0) > 0, (reason, plant)
-    assert plant["accepted"] > 0
-    ctl = counters(topics, "controller/diagnostics")
+        assert plant_c.get(f"rejected.{reason}", 0) > 0, (reason, plant_c)
+    assert plant_c["accepted"] > 0
+    ctl_c = counters(topics, "controller/diagnostics")
     for reason in ("decode_header", "wrong_size", "non_finite", "decode_encoding", "decode_length", "runinfo_config"):
-        assert ctl.get(f"rejected.{reason}", 0) > 0 or reason in ("decode_length", "runinfo_config"), (reason, ctl)
-    rec = counters(topics, "recorder/diagnostics")
-    assert rec.get("rejected.encoding", 0) > 0 and rec.get("rejected.decode_header", 0) > 0, rec
+        assert ctl_c.get(f"rejected.{reason}", 0) > 0, (reason, ctl_c)
+    rec_c = counters(topics, "recorder/diagnostics")
+    for reason in ("encoding", "decode_header", "decode_length", "runinfo_config"):
+        assert rec_c.get(f"rejected.{reason}", 0) > 0, (reason, rec_c)
     # Every value applied is the constant controller's (or zero when its input missed the clock).
     applied = decoded(topics, "plant/applied", Currents)[INIT:]
     assert applied and all(set(a.amplitude.tolist()) <= {0.0, CFG.controller.constant} for a in applied)
@@ -228,7 +238,7 @@ def test_garbage_from_an_independent_session_is_counted_recorded_and_never_appli
     assert b"\xde\xad\xbe\xef" * 5 in recorded["controller/currents"]
     assert b"\x00\x01\x00\x00garbage" in recorded["plant/potentials"]
     # One line per reason and key, not one per message.
-    lines = [ln for ln in la.err.splitlines() if "rejected input on" in ln]
+    lines = [ln for p in (plant, ctl, rec) for ln in p.err.splitlines() if "rejected input on" in ln]
     assert 0 < len(lines) < sent_n[0] / 4, len(lines)
 
 
@@ -237,13 +247,12 @@ def test_garbage_from_an_independent_session_is_counted_recorded_and_never_appli
 
 def test_controller_killed_stops_the_plant_with_a_clear_error(run, tmp_path):
     path = tmp_path / "c.mcap"
+    # The input watchdog is set far beyond the run: only the liveliness token going can tell the plant.
     la = run("paper-n15", "--controller", "constant", "--clock", "realtime", "--t-end", "8000", "--out", str(path),
-             "--set", "faults.on_controller_lost=stop")
+             "--set", "faults.on_controller_lost=stop", "--set", "faults.controller_timeout_s=600")
     la.wait_for("stepping:", 60)
-    delay = RNG.uniform(0.3, 1.5)
-    time.sleep(delay)
+    time.sleep(RNG.uniform(0.3, 1.5))
     os.kill(la.pid("controller"), signal.SIGKILL)
-    killed_at = time.time_ns()
     rc = la.wait(60)
     err = la.err
     assert rc == 1, err[-3000:]
@@ -254,9 +263,8 @@ def test_controller_killed_stops_the_plant_with_a_clear_error(run, tmp_path):
     ev = events(topics)
     (lost,) = [e for e in ev if e.kind == "controller_lost"]
     assert any(e.kind == "error" and e.node == "plant" for e in ev)
-    (m,) = [m for (_, m), e in zip(by_suffix(topics, "events"), ev) if e.kind == "controller_lost"]
-    # noticed within a second of the kill (loopback link closes at once)
-    assert m.log_time - killed_at < 1e9, (delay, (m.log_time - killed_at) / 1e9)
+    # noticed by the link closing at once, not by a timer
+    assert json.loads(lost.detail)["why"] == "its liveliness token went away", lost.detail
     applied = decoded(topics, "plant/applied", Currents)
     assert all(not a.amplitude.any() for a in applied if a.step > lost.step), "non-zero current after the loss"
 
@@ -306,7 +314,7 @@ def test_a_restarted_controller_resumes_control(spawn, port, prefix, tmp_path, p
     assert next(iter(json.loads(cont.detail).values()))["lost"] == 0
 
 
-def test_recorder_killed_leaves_a_file_recoverable_to_within_a_second(run, tmp_path):
+def test_recorder_killed_leaves_a_file_recoverable_up_to_its_last_chunk(run, tmp_path):
     path = tmp_path / "k.mcap"
     la = run("paper-n15", "--controller", "constant", "--clock", "realtime", "--t-end", "5000", "--out", str(path))
     la.wait_for("stepping:", 60)
@@ -323,7 +331,10 @@ def test_recorder_killed_leaves_a_file_recoverable_to_within_a_second(run, tmp_p
     summary, meta, topics = read(fixed)
     assert "spikeloop.run" in meta
     last = max(m.log_time for msgs in topics.values() for _, m in msgs)
-    assert last >= killed_at - 1e9, f"recovered up to {(killed_at - last) / 1e9:.2f} s before the kill"
+    # The recorder closes a chunk every CHUNK_SECONDS; the slack is for a recorder starved of CPU on shared cores.
+    # Without the periodic close the first chunk (1 MiB, several seconds here) would not be written at all.
+    bound = recorder.CHUNK_SECONDS + 2.5
+    assert last >= killed_at - bound * 1e9, f"recovered up to {(killed_at - last) / 1e9:.2f} s before the kill"
     steps = [p.step for p in decoded(topics, "plant/potentials", Potentials)]
     assert steps == list(range(len(steps))) and len(steps) > INIT
 
@@ -338,9 +349,50 @@ def test_plant_killed_the_others_finish_and_the_launcher_names_it(run, tmp_path)
     rc = la.wait(40)
     err = la.err
     assert rc == 1 and "plant died (killed by SIGKILL)" in err and "first to fail: plant" in err, err[-3000:]
-    assert "the plant went away" in err  # both the controller's and the recorder's message
+    for node in ("controller", "recorder"):
+        said = [ln for ln in err.splitlines() if ln.startswith(f"{node:<10} |") and "the plant went away" in ln]
+        assert said, f"{node} did not report the plant's loss\n{err[-3000:]}"
+        assert f"{node} (exit 1)" in err, err[-3000:]
     assert "did not stop, killing it" not in err, "a node hung"
     assert time.monotonic() - t0 < 15
     summary, _, topics = read(path)
     assert summary is not None, "the recorder finished its file"
     assert any(e.kind == "continuity" for e in events(topics))
+
+
+def test_recorder_killed_with_on_recorder_lost_stop_ends_the_run(run, tmp_path):
+    # A run far longer than the test waits: only the stop policy can end it in time.
+    la = run("paper-n15", "--controller", "constant", "--clock", "realtime", "--t-end", "600000",
+             "--out", str(tmp_path / "s.mcap"), "--set", "faults.on_recorder_lost=stop")
+    la.wait_for("stepping:", 60)
+    time.sleep(RNG.uniform(0.3, 1.0))
+    os.kill(la.pid("recorder"), signal.SIGKILL)
+    rc = la.wait(60)
+    err = la.err
+    assert rc == 1 and "recorder died (killed by SIGKILL)" in err and "first to fail: recorder" in err, err[-3000:]
+    assert "recorder lost at step" in err and "(faults.on_recorder_lost=stop)" in err, err[-3000:]
+    assert "plant (exit 1)" in err and "Traceback" not in err, err[-3000:]
+    assert "Table I" not in la.out
+
+
+def test_plant_gives_up_waiting_for_peers_that_never_come(spawn, port, prefix):
+    plant = spawn.node("plant", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--wait-timeout", "2")
+    assert plant.wait(60) == 1
+    assert "error: gave up after 2 s waiting for controller, recorder" in plant.err, plant.err[-2000:]
+    assert "Traceback" not in plant.err and "stepping:" not in plant.err
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_plant_gives_up_when_a_lost_controller_does_not_come_back(spawn, port, prefix, clock):
+    ep = f"tcp/127.0.0.1:{port}"
+    plant = spawn.node("plant", "--listen", ep, "--prefix", prefix, "--no-recorder", "--progress", "0",
+                       "--clock", clock, "--t-end", "600000", "--set", "controller.name=constant",
+                       "--set", "faults.on_controller_lost=wait", "--set", "faults.wait_timeout_s=2")
+    ctl = spawn.node("controller", "--connect", ep, "--prefix", prefix)
+    plant.wait_for_text("stepping:", 60)
+    ctl.popen.kill()
+    plant.wait_for_text("controller lost at step", 30)
+    assert plant.wait(60) == 1
+    err = plant.err
+    assert "error: no controller came back within faults.wait_timeout_s=2 s" in err, err[-2000:]
+    assert "Traceback" not in err
