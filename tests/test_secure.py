@@ -10,15 +10,16 @@ import time
 import numpy as np
 import zenoh
 
-from spikeloop.messages import Currents, Keys, encode, zenoh_encoding
+from spikeloop.messages import Currents, Keys, Potentials, encode, zenoh_encoding
 from spikeloop.nodes import common, secure_config
 from spikeloop import config
 
-from .test_closed_loop import decoded, read
+from .test_closed_loop import by_suffix, decoded, read
 
 CFG = config.load("paper-n15")
 INIT, CTRL = CFG.init.steps, np.array(CFG.network.ctrl, dtype=np.uint32)
 FORGED = 7.0  # within bounds and for V_ctrl: only the access control can keep it out
+FAKE_V = -12.5  # a potential no plant of this run publishes
 
 
 def session(path, **replace) -> zenoh.Session:
@@ -57,10 +58,14 @@ def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_pat
     # No certificate at all, and the wrong password: neither gets a link.
     plain = zenoh.open(common.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
     wrong = session(paths["recorder"], **{"transport/auth/usrpwd/password": "guess"})
+    # A second controller identity: it may put currents, but nothing under plant/.
+    posing = session(paths["controller"])
     awaited, stop, sent, peers = [INIT], threading.Event(), [0], {"intruder": 0, "plain": 0, "wrong": 0}
     watch = intruder.declare_subscriber(
         k.potentials, lambda s: awaited.__setitem__(0, int.from_bytes(s.payload.to_bytes()[4:12], "little"))
     )
+    fake_pot = encode(Potentials(INIT + 1, 1.0, np.full(CFG.network.module_sizes[0] * 3, FAKE_V)))
+    fake_applied = encode(Currents(INIT, CTRL, np.full(CTRL.size, FORGED), 0.0))
 
     def forge():
         while not stop.is_set() and sent[0] < 2000:
@@ -68,6 +73,12 @@ def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_pat
             for name, s in (("intruder", intruder), ("plain", plain), ("wrong", wrong)):
                 s.put(k.currents, data, encoding=zenoh_encoding(Currents))
                 peers[name] = max(peers[name], len(s.info.peers_zid()))
+            for s in (intruder, posing):
+                s.put(k.potentials, fake_pot, encoding=zenoh_encoding(Potentials))
+                s.put(k.applied, fake_applied, encoding=zenoh_encoding(Currents))
+            # Puts each identity owns do arrive: the links the forgeries above would take are up.
+            intruder.put(f"{prefix}/recorder/probe", b"recorder-probe")
+            posing.put(f"{prefix}/controller/probe", b"controller-probe")
             sent[0] += 1
             time.sleep(0.003)
 
@@ -80,7 +91,7 @@ def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_pat
         stop.set()
         t.join(5)
         watch.undeclare()
-        for s in (intruder, plain, wrong):
+        for s in (intruder, plain, wrong, posing):
             s.close()
     assert sent[0] > 100
     assert peers["intruder"] >= 1, "the intruder with a valid certificate linked up"
@@ -94,3 +105,9 @@ def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_pat
     assert all(np.all(a.amplitude == CFG.controller.constant) for a in applied)
     # Nor did the recorder, under the same rules, take the forged puts.
     assert all(not np.any(c.amplitude == FORGED) for c in decoded(topics, "controller/currents", Currents))
+    # Only the plant may put under plant/: neither the recorder's nor the controller's identity got a sample in.
+    assert {m.data for _, m in by_suffix(topics, "recorder/probe")} == {b"recorder-probe"}
+    assert {m.data for _, m in by_suffix(topics, "controller/probe")} == {b"controller-probe"}
+    pots = [m.data for _, m in by_suffix(topics, "plant/potentials")]
+    assert len(pots) == INIT + 2500 + 1 and fake_pot not in pots, "a forged Potentials was recorded"
+    assert fake_applied not in [m.data for _, m in by_suffix(topics, "plant/applied")], "a forged applied was recorded"
