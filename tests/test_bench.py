@@ -1,0 +1,48 @@
+"""`spikeloop bench`: one quick part through the real command, its JSON and its text."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from spikeloop.nodes import bench
+
+from .conftest import REPO
+
+
+@pytest.fixture(scope="module")
+def controller_part():
+    out = subprocess.run([sys.executable, "-m", "spikeloop.nodes.cli", "bench", "--only", "controller", "--quick", "--json"],
+                         capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout)
+
+
+def test_quick_controller_part_measures_both_controllers_against_the_paper(controller_part):
+    r = controller_part
+    assert r["quick"] is True and set(r) == {"machine", "quick", "controller", "wall_s"}
+    c = r["controller"]
+    assert c["seeds"] == [0]
+    for preset, paper_s in (("paper-n15", 106.0), ("paper-n30", 353.0)):
+        for ctl in ("default", "paper"):
+            row = c[f"{preset}/{ctl}"]
+            assert "skipped" not in row, row
+            assert row["steps"] == 20, row  # one seed of 20 control steps
+            assert 0 < row["median_solve_ms"] <= row["p99_solve_ms"]
+            assert row["paper_solve_ms"] == paper_s * 1e3
+            assert row["speedup_vs_paper"] == pytest.approx(row["paper_solve_ms"] / row["median_solve_ms"])
+            assert row["success_rate"] in (0.0, 1.0)
+    # README: seed 0 of paper-n15 is one the default controller fails on.
+    assert c["paper-n15/default"]["success_rate"] == 0.0
+
+
+def test_text_rendering_of_the_same_figures(controller_part):
+    text = bench.render(controller_part)
+    for key in ("paper-n15/default", "paper-n15/paper", "paper-n30/default", "paper-n30/paper"):
+        v = controller_part["controller"][key]
+        (line,) = [ln for ln in text.splitlines() if ln.strip().startswith(key + " ")]
+        assert f"median {v['median_solve_ms']:9.1f} ms" in line and f"{v['speedup_vs_paper']:,.0f}x faster" in line
+        assert f"vs paper {v['paper_solve_ms'] / 1e3:.0f} s" in line and "(20 steps)" in line
