@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -15,6 +16,7 @@ from mcap.reader import make_reader
 
 from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, decode
 from spikeloop import config, episode
+from spikeloop.network import generate
 from spikeloop.objective import fire_counts
 
 from .conftest import REPO, launch
@@ -112,18 +114,50 @@ def test_realtime_run_reports_its_clock_counters(tmp_path):
     assert counts["accepted"] + counts["missing"] == 40
     (end,) = [e for e in decoded(topics, "events", Event) if e.kind == "end"]
     assert json.loads(end.detail)["counters"] == counts
+    # The counts are those of what was applied: the controller's own currents
+    # (its solve_ms identifies the message), the last of them held for at most
+    # clock.staleness_ms, or zero.
+    sent = {int(c.step): c for c in decoded(topics, "controller/currents", Currents)}
+    applied = decoded(topics, "plant/applied", Currents)[INIT:]
+    assert [int(a.step) for a in applied] == list(range(INIT, INIT + 40))
+    accepted, held, zeroed, last = set(), 0, 0, None
+    for a in applied:
+        s, own = int(a.step), sent.get(int(a.step))
+        if own is not None and a.solve_ms == own.solve_ms and np.array_equal(a.amplitude, own.amplitude):
+            accepted.add(s)
+            last = own
+        elif last is not None and (s - last.step) * CFG.neuron.dt <= CFG.clock.staleness_ms:
+            assert a.solve_ms == last.solve_ms and np.array_equal(a.amplitude, last.amplitude), f"step {s} not held"
+            held += 1
+        else:
+            assert not a.amplitude.any() and a.solve_ms == 0.0, f"step {s}: stale or missing input applied"
+            zeroed += 1
+    assert (counts["accepted"], counts["held"], counts["zeroed"]) == (len(accepted), held, zeroed)
+    # A message that missed its step is late, unless it came after the plant's last step.
+    assert counts["late"] <= len(set(sent) - accepted)
 
 
-def test_controller_started_late_loses_nothing(spawn, port, prefix, tmp_path):
-    path = tmp_path / "late.mcap"
+# What each node logs once its session is open and it waits for the others.
+READY = {"plant": "waiting for", "recorder": "asking the plant", "controller": "asking the plant"}
+
+
+@pytest.mark.parametrize("order", list(itertools.permutations(("plant", "recorder", "controller"))), ids="-".join)
+def test_nothing_is_lost_whatever_order_the_nodes_start_in(spawn, port, prefix, tmp_path, order):
+    """Each node starts only once the ones before it are up and waiting; the first listens, the others connect."""
+    path = tmp_path / "order.mcap"
     ep = f"tcp/127.0.0.1:{port}"
-    rec = spawn.node("recorder", "--listen", ep, "--prefix", prefix, "--out", str(path))
-    plant = spawn.node("plant", "--connect", ep, "--prefix", prefix, "--set", "controller.name=constant")
-    plant.wait_for_text("waiting for controller", 60)
-    time.sleep(3.0)
-    ctl = spawn.node("controller", "--connect", ep, "--prefix", prefix)
+    argv = {
+        "plant": ["--prefix", prefix, "--set", "controller.name=constant", "--progress", "0"],
+        "recorder": ["--prefix", prefix, "--out", str(path)],
+        "controller": ["--prefix", prefix],
+    }
+    procs = {}
+    for i, name in enumerate(order):
+        procs[name] = spawn.node(name, "--listen" if i == 0 else "--connect", ep, *argv[name])
+        procs[name].wait_for_text(READY[name], 60)
+    plant, ctl, rec = procs["plant"], procs["controller"], procs["recorder"]
     assert plant.wait(90) == 0, plant.err[-3000:]
-    assert ctl.wait(20) == 0 and rec.wait(20) == 0
+    assert ctl.wait(20) == 0 and rec.wait(20) == 0, rec.err[-2000:]
     summary, _, topics = read(path)
     assert summary is not None
     assert set(topics) >= {Keys(prefix).potentials, Keys(prefix).currents}
@@ -131,6 +165,9 @@ def test_controller_started_late_loses_nothing(spawn, port, prefix, tmp_path):
     cur = decoded(topics, "controller/currents", Currents)
     assert [c.step for c in cur] == list(range(INIT, INIT + N))
     assert all(np.all(c.amplitude == CFG.controller.constant) for c in cur)
+    assert [c.step for c in decoded(topics, "plant/applied", Currents)] == list(range(INIT + N))
+    (cont,) = [e for e in decoded(topics, "events", Event) if e.kind == "continuity"]
+    assert json.loads(cont.detail)[Keys(prefix).potentials]["lost"] == 0
 
 
 @pytest.mark.parametrize("group", [False, True], ids=["launcher", "process-group"])
@@ -179,3 +216,32 @@ def test_run_names_the_node_that_failed(tmp_path):
     assert "first to fail: controller" in err
     # the run failed before the plant's first step: no recording, not an empty one
     assert not (tmp_path / "f.mcap").exists() and not (tmp_path / "f.mcap.part").exists()
+
+
+def table_i(v: np.ndarray, net) -> dict[str, int]:
+    """Table I's counts from potentials v[0..T_e], written out here rather than taken from spikeloop.objective."""
+    fired = v >= CFG.neuron.v_peak
+    i1, i2 = fired[: CFG.switch_step], fired[CFG.switch_step:]
+    return {"v1_i1": int(i1[:, net.v1].sum()), "v2_i1": int(i1[:, net.v2].sum()),
+            "v1_i2": int(i2[:, net.v1].sum()), "v2_i2": int(i2[:, net.v2].sum())}
+
+
+def test_default_controller_succeeds_on_seed_1_and_beats_no_control(tmp_path):
+    """README: seed 1 of paper-n15 is a success in lock-step; no control makes nothing fire."""
+    path = tmp_path / "s1.mcap"
+    rc, out, err = launch(["paper-n15", "--seed", "1", "--out", str(path)], 150, tmp_path)
+    assert rc == 0, err[-3000:]
+    _, meta, topics = read(path)
+    assert meta["spikeloop.run"]["seed"] == "1" and json.loads(meta["spikeloop.run"]["config_json"])["controller"]["name"] == "default"
+    v = np.array([p.v for p in decoded(topics, "plant/potentials", Potentials)])[INIT:]
+    assert v.shape == (N + 1, 15)
+    f = table_i(v, generate(CFG, 1))
+    assert f["v1_i1"] > 0 and f["v1_i1"] >= 2 * f["v2_i1"], f
+    assert f["v2_i2"] > 0 and f["v2_i2"] >= 2 * f["v1_i2"], f
+    objective = f["v1_i1"] - f["v2_i1"] + f["v2_i2"] - f["v1_i2"]
+    (end,) = [e for e in decoded(topics, "events", Event) if e.kind == "end"]
+    summary = json.loads(end.detail)
+    assert summary["fires"] == f and summary["success"] is True and summary["objective"] == objective
+    assert "success yes" in out and f"objective {objective} " in out
+    baseline = episode.run(CFG, 1, "none")
+    assert not baseline.success and objective > baseline.objective
