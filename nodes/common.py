@@ -331,11 +331,12 @@ class Out:
         return bool(self.pub.matching_status)
 
 
-def runinfo_problem(info: RunInfo) -> str | None:
+def runinfo_problem(info: RunInfo, regenerate: bool = True) -> str | None:
     """Why a decoded RunInfo cannot be what a plant serves (a counter name), or None.
 
     The bytes decoded, but the JSON inside is anyone's: it must give a valid
-    config and a network whose fingerprint is the one claimed.
+    config and a network whose fingerprint is the one claimed.  `regenerate`
+    also draws the network from config and seed (seconds at N = 10,000).
     """
     from spikeloop import config as cfgmod
     from spikeloop.network import Network, generate
@@ -355,7 +356,7 @@ def runinfo_problem(info: RunInfo) -> str | None:
     # Sizes first: generating the network of a config claiming millions of neurons is what must not happen.
     if net.n != (len(nc.ctrl) + len(nc.v1) + len(nc.v2) or sum(nc.module_sizes)):
         return "runinfo_mismatch"
-    if generate(cfg, int(info.seed)).fingerprint() != info.fingerprint:
+    if regenerate and generate(cfg, int(info.seed)).fingerprint() != info.fingerprint:
         return "runinfo_mismatch"
     return None
 

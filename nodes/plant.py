@@ -52,12 +52,12 @@ def solve_stats(ms) -> dict[str, float | int]:
     }
 
 
-def decodes(payload: bytes, encoding: str) -> bool:
+def is_plant(payload: bytes, encoding: str) -> bool:
     try:
-        decode(payload, RunInfo, encoding=encoding)
+        info = decode(payload, RunInfo, encoding=encoding)
     except DecodeError:
         return False
-    return True
+    return common.runinfo_problem(info, regenerate=False) is None
 
 
 def latency_stats(ms) -> dict[str, float | int]:
@@ -353,10 +353,11 @@ class PlantNode:
         cfg, n = self.cfg, self.net.n
         self.wait_for_peers()
         # A plant started beside this one, or one that was not reachable when
-        # this one started, answers here too (this one answers itself).  Only
-        # decoded, not fully checked: that regenerates the network (seconds at
-        # N = 10,000), and junk from a stranger does not decode.
-        plants = sum(1 for _, payload, enc in common.runinfo_replies(self.session, self.k) if decodes(payload, enc))
+        # this one started, answers here too (this one answers itself).  A
+        # stranger's junk must not stop the run, so a reply counts only when it
+        # holds a config and a network with its fingerprint; the network is not
+        # drawn again from the config (seconds at N = 10,000).
+        plants = sum(1 for _, payload, enc in common.runinfo_replies(self.session, self.k) if is_plant(payload, enc))
         if plants > 1:
             raise Failure(f"{plants - 1} other plant(s) answer on {self.k.runinfo}; refusing to step: one plant per --prefix")
         self.running = True
