@@ -18,11 +18,13 @@ COMMANDS = {
     "recover": ("spikeloop.nodes.recover", "rewrite a truncated recording into a valid MCAP"),
     "secure-config": ("spikeloop.nodes.secure_config", "generate the TLS + ACL secure profile"),
     "bench": ("spikeloop.nodes.bench", "speed benchmarks with same-run baselines"),
+    "view": ("spikeloop.nodes.view", "watch the live bus or a recording in Foxglove (WebSocket)"),
+    "layout": ("spikeloop.nodes.layout", "write the Foxglove layout that fits a run's network"),
 }
 
 
 def usage() -> str:
-    lines = ["usage: spikeloop <command> [options]", "", "commands:"]
+    lines = ["usage: spikeloop <command> [options]", "       spikeloop --version", "", "commands:"]
     for name, (mod, text) in COMMANDS.items():
         lines.append(f"  {name:<14} {text}")
     return "\n".join(lines)
@@ -33,6 +35,11 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(usage())
         return 0 if argv else 2
+    if argv[0] == "--version":
+        from .common import VERSION
+
+        print(f"spikeloop {VERSION}")
+        return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         print(f"spikeloop: unknown command {name!r}\n\n{usage()}", file=sys.stderr)

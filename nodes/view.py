@@ -1,0 +1,201 @@
+"""`spikeloop view [REC.mcap]`: watch the loop live in Foxglove, over its WebSocket protocol.
+
+Live (no file): a Zenoh subscriber to ``<prefix>/**`` like the recorder.  Every
+sample of one of our types is passed to a Foxglove WebSocket server
+(``foxglove-sdk``) on a channel named by its key, with the type's ``ros2msg``
+schema text and the CDR payload unchanged, so Foxglove decodes it as it
+decodes a recording.  Channels are advertised as their keys first appear;
+nodes may come and go.  The viewer never slows the loop: the subscriber's
+callback only hands the bytes to the server, whose per-client queue drops the
+oldest message when a client reads too slowly.
+
+With a recording: its messages are served the same way with their original
+spacing (``--rate`` scales it), starting when the first client subscribes.
+
+Needs the optional dependency: ``pip install 'spikeloop[view]'``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from pathlib import Path
+
+from spikeloop.messages import BY_SCHEMA_NAME, DEFAULT_PREFIX, Keys, schema_from_encoding, schema_record
+
+NODE = "view"
+INSTALL_HINT = "spikeloop view needs the foxglove-sdk package: pip install 'spikeloop[view]'"
+
+
+class Bridge:
+    """Foxglove channels keyed by topic, created on first sight of a topic."""
+
+    def __init__(self, foxglove, context) -> None:
+        self.fg, self.context = foxglove, context
+        self.channels: dict[str, object] = {}
+        self.lock = threading.Lock()
+        self.skipped: set[str] = set()
+        self.forwarded = 0
+
+    def channel(self, topic: str, schema_name: str | None):
+        ch = self.channels.get(topic)
+        if ch is not None:
+            return ch
+        cls = BY_SCHEMA_NAME.get(schema_name or "")
+        if cls is None:
+            return None
+        with self.lock:  # Zenoh may call back from several threads
+            ch = self.channels.get(topic)
+            if ch is None:
+                name, enc, data = schema_record(cls)
+                ch = self.fg.Channel(
+                    topic, schema=self.fg.Schema(name=name, encoding=enc, data=data),
+                    message_encoding="cdr", context=self.context,
+                )
+                self.channels[topic] = ch
+        return ch
+
+    def forward(self, topic: str, schema_name: str | None, data: bytes, log_ns: int) -> bool:
+        ch = self.channel(topic, schema_name)
+        if ch is None:
+            # Foxglove cannot decode a sample without one of our schemas: not shown.
+            self.skipped.add(topic)
+            return False
+        ch.log(data, log_time=log_ns)
+        self.forwarded += 1
+        return True
+
+
+class FirstSubscriber:
+    """Server listener: sets `event` once any client subscribes to any channel."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+
+    def on_subscribe(self, client, channel) -> None:  # noqa: ARG002
+        self.event.set()
+
+
+def parse(argv) -> argparse.Namespace:
+    from . import common
+
+    p = argparse.ArgumentParser(prog="spikeloop view", description=__doc__.split("\n\n")[0])
+    p.add_argument("recording", nargs="?", type=Path, default=None, help="serve this MCAP file instead of the live bus")
+    p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key-expression prefix (default {DEFAULT_PREFIX})")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to connect to")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to listen on (default {common.DEFAULT_LISTEN})")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file")
+    p.add_argument("--host", default="127.0.0.1", help="WebSocket address (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765; 0 picks a free one)")
+    p.add_argument("--rate", type=float, default=1.0, help="recording playback speed (default 1: as recorded)")
+    args = p.parse_args(argv)
+    if not 0 <= args.port <= 65535:
+        p.error(f"--port {args.port}: not a TCP port")
+    if not args.rate > 0:
+        p.error(f"--rate {args.rate:g}: must be > 0")
+    try:
+        Keys(args.prefix)
+    except ValueError as exc:
+        p.error(f"--prefix: {exc}")
+    return args
+
+
+def start_server(foxglove, args, listener=None):
+    context = foxglove.Context()
+    server = foxglove.start_server(
+        name="spikeloop", host=args.host, port=args.port, context=context, server_listener=listener,
+    )
+    return context, server
+
+
+def serve_live(foxglove, args, stop: threading.Event, log) -> int:
+    import zenoh
+
+    from . import common
+
+    k = Keys(args.prefix)
+    context, server = start_server(foxglove, args)
+    bridge = Bridge(foxglove, context)
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        bridge.forward(str(sample.key_expr), schema_from_encoding(sample.encoding), sample.payload.to_bytes(), time.time_ns())
+
+    session = common.open_session(args)
+    try:
+        sub = session.declare_subscriber(k.all, on_sample)  # noqa: F841  (kept while the session runs)
+        log(f"serving {k.all} on ws://{args.host}:{server.port} (Foxglove: Open connection -> Foxglove WebSocket)")
+        shown: set[str] = set()
+        while not stop.wait(0.5):
+            new = set(bridge.channels) - shown
+            for t in sorted(new):
+                log(f"channel {t}")
+            shown |= new
+        log(f"stopped: {bridge.forwarded} messages forwarded on {len(bridge.channels)} channels")
+        return 0
+    finally:
+        session.close()
+        server.stop()
+
+
+def serve_recording(foxglove, args, stop: threading.Event, log) -> int:
+    from .recording import RecordingError, open_recording
+
+    try:
+        rec = open_recording(args.recording)
+    except RecordingError as exc:
+        log(f"error: {exc}")
+        return 2
+    listener = FirstSubscriber()
+    context, server = start_server(foxglove, args, listener)
+    bridge = Bridge(foxglove, context)
+    try:
+        for r in rec.records:
+            bridge.channel(r.topic, r.schema_name)
+        log(f"serving {args.recording} ({len(rec.records)} messages) on ws://{args.host}:{server.port}; "
+            "playback starts when a client subscribes")
+        while not listener.event.wait(0.2):
+            if stop.is_set():
+                return 0
+        if not rec.records:
+            log("the recording holds no messages")
+        t0_rec, t0 = (rec.records[0].log_time if rec.records else 0), time.monotonic()
+        for r in rec.records:
+            due = t0 + (r.log_time - t0_rec) / 1e9 / args.rate
+            if stop.wait(max(0.0, due - time.monotonic())):
+                break
+            bridge.forward(r.topic, r.schema_name, r.data, r.log_time)
+        log(f"played {bridge.forwarded} messages; serving until Ctrl-C")
+        stop.wait()
+        return 0
+    finally:
+        server.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    from . import common
+
+    log = common.Log(NODE)
+    try:
+        import foxglove
+    except ImportError:
+        print(f"spikeloop view: {INSTALL_HINT}", file=sys.stderr)
+        return 2
+    stop = common.stop_on_signals()
+    try:
+        if args.recording is not None:
+            return serve_recording(foxglove, args, stop, log)
+        return serve_live(foxglove, args, stop, log)
+    except RuntimeError as exc:
+        # foxglove-sdk reports a port already in use (and the like) as RuntimeError
+        log(f"error: cannot serve on {args.host}:{args.port}: {exc}")
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
