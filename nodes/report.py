@@ -4,9 +4,12 @@ The fire counts are recomputed from the recorded potentials with the same
 function the plant and ``spikeloop evaluate`` use, not copied from the end
 event; the end event's own summary is only compared against them.
 
-``--plots DIR`` writes PNG figures in the manner of the paper's Figs. 2/3:
-the network, the control inputs, the membrane potentials per module, a spike
-raster and the distribution of the controller's solve times.
+``--plots DIR`` writes figures in the manner of the paper's Figs. 2/3 (PNG,
+SVG with ``--format``): the network with its excitatory and inhibitory
+synapses, the applied currents as steps, the membrane potentials per module
+clipped at v_peak with the spikes marked, a spike raster coloured by module
+with T_s marked, the controller's solve times and, for runs of several
+schedule periods, the success of each period.
 """
 
 from __future__ import annotations
@@ -25,13 +28,19 @@ from .recording import Recording, RecordingError, RunMeta, Trajectory, compact_r
 # (no tight bounding box) so callers can rely on it.
 DPI = 100
 FIGSIZE = {
-    "network.png": (6.0, 6.0),
-    "inputs.png": (8.0, 4.0),
-    "potentials.png": (8.0, 9.0),
-    "raster.png": (8.0, 5.0),
-    "solve_time.png": (6.0, 4.0),
+    "network": (6.0, 6.0),
+    "inputs": (8.0, 6.0),
+    "potentials": (8.0, 9.0),
+    "raster": (8.0, 5.0),
+    "solve_time": (6.0, 4.0),
+    # drawn only for runs of more than one schedule period (--t-end > 2 T_s)
+    "success": (8.0, 5.0),
 }
-PLOTS = {name: (int(w * DPI), int(h * DPI)) for name, (w, h) in FIGSIZE.items()}
+LONG_RUN_ONLY = ("success",)
+# PNG file name -> (width, height) in pixels of every run's figures; long runs add LONG_RUN_PLOTS.
+_PX = {f"{name}.png": (int(w * DPI), int(h * DPI)) for name, (w, h) in FIGSIZE.items()}
+PLOTS = {k: v for k, v in _PX.items() if k[:-4] not in LONG_RUN_ONLY}
+LONG_RUN_PLOTS = {k: v for k, v in _PX.items() if k[:-4] in LONG_RUN_ONLY}
 # The paper's colours: V_ctrl blue, V1 green, V2 red.
 MODULE_COLOURS = ("tab:blue", "tab:green", "tab:red")
 MODULE_NAMES = ("V_ctrl", "V1", "V2")
@@ -123,6 +132,19 @@ def render(a: dict[str, Any]) -> str:
 
 # --- figures --------------------------------------------------------------------
 
+FORMATS = ("png", "svg")
+# The paper's model is dimensionless (Izhikevich's v is "mV-like", the inputs
+# have no stated unit): axes say model units rather than pretend to mV and pA.
+V_UNIT = "v (model units)"
+I_UNIT = "I (model units)"
+
+
+def _phases(meta: RunMeta):
+    """(start, end, targeted module) of each schedule phase, in ms of control time."""
+    t_s, t_e = meta.config.task.t_s, meta.config.task.t_e
+    starts = np.arange(0.0, t_e, t_s)
+    return [(a, min(a + t_s, t_e), 1 + i % 2) for i, a in enumerate(starts)]
+
 
 def _figure(name: str):
     import matplotlib.pyplot as plt
@@ -130,13 +152,16 @@ def _figure(name: str):
     return plt.figure(figsize=FIGSIZE[name], dpi=DPI)
 
 
-def _save(fig, out: Path, name: str) -> str:
+def _save(fig, out: Path, name: str, formats: tuple[str, ...] = ("png",)) -> list[str]:
     import matplotlib.pyplot as plt
 
-    path = out / name
-    fig.savefig(path, dpi=DPI)
+    paths = []
+    for fmt in formats:
+        path = out / f"{name}.{fmt}"
+        fig.savefig(path, dpi=DPI, format=fmt)
+        paths.append(str(path))
     plt.close(fig)
-    return str(path)
+    return paths
 
 
 def _layout(meta: RunMeta) -> np.ndarray:
@@ -151,111 +176,164 @@ def _layout(meta: RunMeta) -> np.ndarray:
     return pos
 
 
-def plot_network(meta: RunMeta, out: Path) -> str:
+def plot_network(meta: RunMeta, out: Path, formats=("png",)) -> list[str]:
+    from matplotlib.lines import Line2D
+
     net = meta.network
-    fig = _figure("network.png")
+    fig = _figure("network")
     ax = fig.add_axes((0.02, 0.02, 0.96, 0.92))
     pos = _layout(meta)
+    labelled = net.n <= 60
+    shrink = 7 if labelled else 2
     for j, i in zip(net.src, net.dst):
         inh = net.inhibitory[j]
         ax.annotate(
             "", xy=pos[i], xytext=pos[j],
-            arrowprops=dict(arrowstyle="-|>", color="0.3" if not inh else "tab:purple", lw=0.6, alpha=0.5,
-                            linestyle="--" if inh else "-", shrinkA=7, shrinkB=7),
+            arrowprops=dict(arrowstyle="-|>", color="tab:purple" if inh else "0.35", lw=0.7 if inh else 0.6,
+                            alpha=0.75 if inh else 0.45, linestyle="--" if inh else "-", shrinkA=shrink, shrinkB=shrink),
         )
-    labelled = net.n <= 60
+    handles = []
     for m, idx in enumerate((net.ctrl, net.v1, net.v2)):
         exc = idx[~net.inhibitory[idx]]
         inh = idx[net.inhibitory[idx]]
         size = 220 if labelled else 20
-        ax.scatter(pos[exc, 0], pos[exc, 1], s=size, c=MODULE_COLOURS[m], edgecolors="k", zorder=3,
-                   label=f"{MODULE_NAMES[m]} ({compact_ranges(idx)})")
+        ax.scatter(pos[exc, 0], pos[exc, 1], s=size, c=MODULE_COLOURS[m], edgecolors="k", zorder=3)
         ax.scatter(pos[inh, 0], pos[inh, 1], s=size, c=MODULE_COLOURS[m], edgecolors="k", marker="s", zorder=3,
                    linewidths=1.8)
+        handles.append(Line2D([], [], ls="", marker="o", mfc=MODULE_COLOURS[m], mec="k",
+                              label=f"{MODULE_NAMES[m]} ({compact_ranges(idx)})"))
     if labelled:
         for i in range(net.n):
             ax.text(pos[i, 0], pos[i, 1], str(i), ha="center", va="center", fontsize=7, color="w", zorder=4)
-    ax.scatter([], [], marker="s", c="w", edgecolors="k", label="inhibitory")
-    ax.legend(loc="upper left", fontsize=7, frameon=False)
-    ax.set_title(f"network: N={net.n}, {net.n_edges} edges (dashed: inhibitory)", fontsize=9)
+    n_inh = int(net.inhibitory[net.src].sum())
+    handles += [
+        Line2D([], [], ls="", marker="o", mfc="w", mec="k", label="excitatory neuron"),
+        Line2D([], [], ls="", marker="s", mfc="w", mec="k", mew=1.8, label="inhibitory neuron"),
+        Line2D([], [], color="0.35", lw=1, label=f"excitatory synapse ({net.n_edges - n_inh}), I_ex = {net.i_ex:g}"),
+        Line2D([], [], color="tab:purple", lw=1, ls="--", label=f"inhibitory synapse ({n_inh}), I_in = {net.i_in:g}"),
+    ]
+    ax.legend(handles=handles, loc="upper left", fontsize=7, frameon=False)
+    ax.set_title(f"network: N={net.n}, {net.n_edges} directed edges j -> i", fontsize=9)
     ax.set_aspect("equal")
     ax.axis("off")
-    return _save(fig, out, "network.png")
+    return _save(fig, out, "network", formats)
 
 
-def _control_time(meta: RunMeta, rows: int) -> np.ndarray:
-    return np.arange(rows) * meta.config.neuron.dt
+def _mark_phases(ax, meta: RunMeta, shade: bool = True, label: bool = False) -> None:
+    """T_s (and its repeats) as dotted lines; the targeted module's colour behind each phase."""
+    for a, b, m in _phases(meta):
+        if shade:
+            ax.axvspan(a, b, color=MODULE_COLOURS[m], alpha=0.06, lw=0)
+        if a > 0:
+            ax.axvline(a, color="k", ls=":", lw=1)
+    if label:
+        ax.text(meta.config.task.t_s, 0.985, " T_s", transform=ax.get_xaxis_transform(), va="top", fontsize=8)
 
 
-def _mark_switch(ax, meta: RunMeta) -> None:
-    t_s, t_e = meta.config.task.t_s, meta.config.task.t_e
-    for t in np.arange(t_s, t_e, t_s):
-        ax.axvline(t, color="k", ls=":", lw=1)
-
-
-def plot_inputs(meta: RunMeta, traj: Trajectory, out: Path) -> str:
-    fig = _figure("inputs.png")
-    ax = fig.add_subplot(111)
-    t = _control_time(meta, traj.applied.shape[0])
-    import matplotlib
-
+def plot_inputs(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
+    fig = _figure("inputs")
+    dt = meta.config.neuron.dt
+    # One value per step, held for dt: the last step is drawn to its end.
+    t = np.arange(traj.applied.shape[0] + 1) * dt
     ctrl = meta.network.ctrl
-    cmap = matplotlib.colormaps["tab10"]
+    cc = meta.config.controller
+    # A row per neuron while they stay readable; overlaid beyond that.
+    rows = ctrl.size if ctrl.size <= 12 else 1
+    axes = np.atleast_1d(fig.subplots(rows, 1, sharex=True, sharey=True))
     for c, i in enumerate(ctrl):
-        ax.step(t, traj.applied[:, c], where="post", color=cmap(c % 10), lw=1.2,
-                label=f"neuron {i}" if ctrl.size <= 12 else None)
-    _mark_switch(ax, meta)
-    ax.set_xlabel("time (ms)")
-    ax.set_ylabel("I_ctrl")
-    ax.set_title("control inputs to neurons in V_ctrl (applied)", fontsize=10)
-    if ctrl.size <= 12:
-        ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    return _save(fig, out, "inputs.png")
+        ax = axes[c if rows > 1 else 0]
+        y = np.append(traj.applied[:, c], traj.applied[-1, c]) if traj.applied.shape[0] else np.zeros(1)
+        ax.step(t, y, where="post", color=MODULE_COLOURS[0], lw=1.0 if rows > 1 else 0.5, alpha=1.0 if rows > 1 else 0.4)
+        if rows > 1:
+            ax.fill_between(t, y, step="post", color=MODULE_COLOURS[0], alpha=0.25, lw=0)
+            ax.set_ylabel(f"{i}", rotation=0, ha="right", va="center", fontsize=8)
+    for r, ax in enumerate(axes):
+        _mark_phases(ax, meta, label=r == 0)
+        ax.set_ylim(min(cc.u_min, 0.0), cc.u_max * 1.08)
+        ax.set_yticks([cc.u_min, cc.u_max] if rows > 1 else ax.get_yticks())
+        ax.tick_params(labelsize=7)
+    axes[0].set_xlim(0, meta.config.task.t_e)
+    axes[-1].set_xlabel("time (ms)")
+    fig.supylabel(f"{I_UNIT}, per V_ctrl neuron" if rows > 1 else I_UNIT, fontsize=9)
+    fig.suptitle(f"currents applied to V_ctrl ({compact_ranges(ctrl)}), held for each {dt:g} ms step "
+                 f"(bounds [{cc.u_min:g}, {cc.u_max:g}])", fontsize=10)
+    fig.tight_layout(h_pad=0.2)
+    return _save(fig, out, "inputs", formats)
 
 
-def plot_potentials(meta: RunMeta, traj: Trajectory, out: Path) -> str:
-    fig = _figure("potentials.png")
-    net = meta.network
-    t = _control_time(meta, traj.v.shape[0])
+def plot_potentials(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
+    fig = _figure("potentials")
+    net, cfg = meta.network, meta.config
+    dt, v_peak = cfg.neuron.dt, cfg.neuron.v_peak
+    k0 = traj.v_init.shape[0]
+    # Initialisation included: its random current is what the control starts from.
+    v = np.concatenate([traj.v_init, traj.v]) if k0 else traj.v
+    t = (np.arange(v.shape[0]) - k0) * dt
+    with np.errstate(invalid="ignore"):
+        fired = v >= v_peak
+    # The Euler map overshoots far above v_peak on the step it fires (hundreds
+    # of units): the trace stops at v_peak and the spike is a mark above it.
+    clipped = np.minimum(v, v_peak)
+    dense = v.shape[0] > 80
     axes = fig.subplots(3, 1, sharex=True)
     for m, (ax, idx) in enumerate(zip(axes, (net.ctrl, net.v1, net.v2))):
         for i in idx:
-            ax.plot(t, traj.v[:, i], lw=0.9, alpha=0.8, color=MODULE_COLOURS[m])
-        ax.axhline(meta.config.neuron.v_peak, color="0.5", lw=0.6)
-        _mark_switch(ax, meta)
-        ax.set_ylabel("v (mV)")
+            ax.plot(t, clipped[:, i], lw=0.7, alpha=0.7, color=MODULE_COLOURS[m],
+                    marker=None if dense else ".", ms=2.5)
+        ks, cols = np.nonzero(fired[:, idx])
+        ax.plot(t[ks], np.full(ks.size, v_peak + 6), ls="", marker="v", ms=5, color=MODULE_COLOURS[m], mec="k",
+                mew=0.4, label=f"spike (v >= v_peak = {v_peak:g}): {ks.size}")
+        ax.axhline(v_peak, color="0.5", lw=0.6)
+        if k0:
+            ax.axvspan(t[0], 0, color="0.85", lw=0)
+        _mark_phases(ax, meta, label=m == 0)
+        ax.set_ylim(min(-90.0, np.nanmin(clipped[:, idx]) - 5) if idx.size else -90, v_peak + 14)
+        ax.set_ylabel(V_UNIT, fontsize=8)
         ax.set_title(f"membrane potentials of {MODULE_NAMES[m]} ({compact_ranges(idx)})", fontsize=9)
-    axes[-1].set_xlabel("time (ms)")
+        ax.legend(fontsize=7, loc="lower right")
+    if k0:
+        axes[0].text(t[0] + 0.3, 0.04, "initialisation\n(random current)", transform=axes[0].get_xaxis_transform(), fontsize=7)
+    axes[-1].set_xlim(t[0], t[-1] + dt)
+    axes[-1].set_xlabel(f"time (ms); samples every {dt:g} ms (the map is discrete)")
     fig.tight_layout()
-    return _save(fig, out, "potentials.png")
+    return _save(fig, out, "potentials", formats)
 
 
-def plot_raster(meta: RunMeta, traj: Trajectory, out: Path) -> str:
-    fig = _figure("raster.png")
+def plot_raster(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
+    fig = _figure("raster")
     ax = fig.add_subplot(111)
     net = meta.network
     with np.errstate(invalid="ignore"):
         fired = traj.v >= meta.config.neuron.v_peak
     k, i = np.nonzero(fired)
     mod = net.module_of[i]
+    size = max(8.0, min(80.0, 2400.0 / max(net.n, 1)))
     for m in range(3):
         sel = mod == m
-        ax.scatter(k[sel] * meta.config.neuron.dt, i[sel], marker="|", s=60, color=MODULE_COLOURS[m],
-                   label=MODULE_NAMES[m])
-    _mark_switch(ax, meta)
+        ax.scatter(k[sel] * meta.config.neuron.dt, i[sel], marker="|", s=size, lw=1.5, color=MODULE_COLOURS[m],
+                   label=f"{MODULE_NAMES[m]}: {int(sel.sum())} spikes")
+    _mark_phases(ax, meta, label=True)
+    # Module boundaries, and each module's name beside its rows.
+    ticks, names = [], []
+    for m, idx in enumerate((net.ctrl, net.v1, net.v2)):
+        if idx.size:
+            ax.axhline(idx.max() + 0.5, color="0.7", lw=0.5)
+            ticks.append(idx.mean())
+            names.append(MODULE_NAMES[m])
+    sec = ax.secondary_yaxis("right")
+    sec.set_yticks(ticks, names, fontsize=8, rotation=90, va="center")
     ax.set_xlim(-0.5, meta.config.task.t_e + 0.5)
     ax.set_ylim(-0.5, net.n - 0.5)
-    ax.set_xlabel("time (ms)  (dotted: switching time T_s)")
+    ax.set_xlabel("time (ms)  (dotted: switching time T_s; shading: targeted module)")
     ax.set_ylabel("neuron")
     ax.set_title("spike raster (v >= v_peak)", fontsize=10)
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, -0.14), ncol=3, frameon=False)
     fig.tight_layout()
-    return _save(fig, out, "raster.png")
+    return _save(fig, out, "raster", formats)
 
 
-def plot_solve_time(traj: Trajectory, out: Path) -> str:
-    fig = _figure("solve_time.png")
+def plot_solve_time(traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
+    fig = _figure("solve_time")
     ax = fig.add_subplot(111)
     x = traj.solve_ms[~np.isnan(traj.solve_ms)]
     if x.size:
@@ -267,36 +345,84 @@ def plot_solve_time(traj: Trajectory, out: Path) -> str:
     ax.set_xlabel("solve time per control step (ms)")
     ax.set_ylabel("steps")
     fig.tight_layout()
-    return _save(fig, out, "solve_time.png")
+    return _save(fig, out, "solve_time", formats)
 
 
-def plots(r: Recording, out: Path) -> list[str]:
+def period_fires(meta: RunMeta, traj: Trajectory) -> list[Any]:
+    """Table I's fire counts for each schedule period (V1 then V2 targeted, 2 T_s long)."""
+    from spikeloop.objective import Fires
+
+    cfg, net = meta.config, meta.network
+    ks, ne = cfg.switch_step, cfg.n_steps
+    with np.errstate(invalid="ignore"):
+        f = np.nan_to_num(traj.v, nan=-np.inf)[: ne + 1] >= cfg.neuron.v_peak
+    out = []
+    for a in range(0, ne, 2 * ks):
+        # The run's last potential v[n_steps] closes the last interval, as in fire_counts.
+        b = min(a + 2 * ks, ne)
+        i1 = f[a:min(a + ks, b)]
+        i2 = f[a + ks:b + 1 if b == ne else b]
+        out.append(Fires(int(i1[:, net.v1].sum()), int(i1[:, net.v2].sum()),
+                         int(i2[:, net.v1].sum()), int(i2[:, net.v2].sum())))
+    return out
+
+
+def plot_success(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
+    fig = _figure("success")
+    ax, ax2 = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    per = period_fires(meta, traj)
+    p = np.arange(len(per))
+    ok = np.array([x.success for x in per], dtype=bool)
+    obj = np.array([x.objective for x in per])
+    ax.bar(p, obj, color=np.where(ok, "tab:green", "tab:gray"), width=0.8)
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_ylabel("objective of the period")
+    ax.set_title(f"per-period result over {len(per)} periods of 2 T_s = {2 * meta.config.task.t_s:g} ms: "
+                 f"{int(ok.sum())} successful ({100 * ok.mean():.0f} %)", fontsize=10)
+    from matplotlib.patches import Patch
+
+    ax.legend(handles=[Patch(color="tab:green", label="success (Table I criterion)"), Patch(color="tab:gray", label="no success")],
+              fontsize=7, loc="upper right")
+    ax2.plot(p, np.cumsum(ok) / (p + 1) * 100, color="k", lw=1.2, marker="." if len(per) <= 60 else None)
+    ax2.set_ylim(-5, 105)
+    ax2.set_ylabel("success so far (%)")
+    ax2.set_xlabel("period")
+    fig.tight_layout()
+    return _save(fig, out, "success", formats)
+
+
+def plots(r: Recording, out: Path, formats: tuple[str, ...] = ("png",)) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
     out.mkdir(parents=True, exist_ok=True)
     meta = r.run()
     traj = r.trajectory(meta)
-    return [
-        plot_network(meta, out),
-        plot_inputs(meta, traj, out),
-        plot_potentials(meta, traj, out),
-        plot_raster(meta, traj, out),
-        plot_solve_time(traj, out),
+    paths = [
+        *plot_network(meta, out, formats),
+        *plot_inputs(meta, traj, out, formats),
+        *plot_potentials(meta, traj, out, formats),
+        *plot_raster(meta, traj, out, formats),
+        *plot_solve_time(traj, out, formats),
     ]
+    if len(_phases(meta)) > 2:
+        paths += plot_success(meta, traj, out, formats)
+    return paths
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="spikeloop report", description=__doc__.splitlines()[0])
     p.add_argument("recording", help="an MCAP file written by spikeloop recorder")
-    p.add_argument("--plots", metavar="DIR", default=None, help="write PNG figures into DIR")
+    p.add_argument("--plots", metavar="DIR", default=None, help="write the figures into DIR")
+    p.add_argument("--format", nargs="+", choices=FORMATS, default=["png"], metavar="FMT",
+                   help="figure formats: png, svg or both (default png)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     args = p.parse_args(argv)
     try:
         r = open_recording(args.recording)
         a = analyse(r)
         if args.plots:
-            a["plots"] = plots(r, Path(args.plots))
+            a["plots"] = plots(r, Path(args.plots), tuple(dict.fromkeys(args.format)))
     except RecordingError as exc:
         print(f"spikeloop report: {exc}", file=sys.stderr)
         return 2
