@@ -16,6 +16,9 @@ Parts (``--only`` picks some):
   ``random`` controller (60 s, 10 s with --quick): lost messages, late and
   missing inputs, each node's RSS at start and end (benchmarks/soak.py).
 * cuda: whether the controller could run with controller.device = cuda.
+* view: the real plant and ``none`` controller nodes' per-step time without
+  and with ``spikeloop view`` and a Foxglove WebSocket client reading every
+  channel, trials alternating in the same invocation (benchmarks/view_overhead.py).
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-PARTS = ("controller", "loop", "plant", "recorder", "soak", "cuda")
+PARTS = ("controller", "loop", "plant", "recorder", "soak", "cuda", "view")
 # Aizawa et al., Sec. IV: mean computation time of one control input (1 ms of plant time).
 PAPER_SOLVE_S = {"paper-n15": 106.0, "paper-n30": 353.0}
 
@@ -120,6 +123,12 @@ def part_cuda(quick: bool, log) -> dict:
     return {"available": True, "device": torch.cuda.get_device_name(0), "note": "run with --device cuda (spikeloop run / evaluate / controller)"}
 
 
+def part_view(quick: bool, log) -> dict:
+    from spikeloop.benchmarks import view_overhead
+
+    return view_overhead.bench("paper-n30", 1000.0 if quick else 2000.0, 1 if quick else 3, log=log)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="spikeloop bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object with every figure")
@@ -128,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     log = lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True)  # noqa: E731
     funcs = {"controller": part_controller, "loop": part_loop, "plant": part_plant,
-             "recorder": part_recorder, "soak": part_soak, "cuda": part_cuda}
+             "recorder": part_recorder, "soak": part_soak, "cuda": part_cuda, "view": part_view}
     result = {"machine": machine(), "quick": args.quick}
     t0 = time.monotonic()
     for name in args.only or PARTS:
@@ -206,6 +215,11 @@ def render(r: dict) -> str:
     if "cuda" in r:
         v = r["cuda"]
         lines.append("cuda: " + (f"skipped: {v['skipped']}" if "skipped" in v else json.dumps(v)))
+    if "view" in r:
+        from spikeloop.benchmarks import view_overhead
+
+        vw = r["view"]
+        lines.append(f"view: skipped: {vw['skipped']}" if "skipped" in vw else view_overhead.format_result(vw))
     lines.append(f"(bench took {r['wall_s']:.0f} s)")
     return "\n".join(lines)
 
