@@ -20,6 +20,8 @@ from spikeloop import config  # noqa: E402
 from spikeloop.messages import Keys  # noqa: E402
 from spikeloop.nodes.common import free_port  # noqa: E402
 
+from .test_recordings import write_recording  # noqa: E402
+
 # foxglove-sdk 0.30 accepts only the new name of the protocol; its messages are
 # those of ws-protocol's spec for foxglove.websocket.v1, which the client offers too.
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -27,45 +29,56 @@ OFFERED = [SUBPROTOCOL, "foxglove.websocket.v1"]
 MESSAGE_DATA = 0x01
 
 
-async def watch(url: str, topic: str, want: int, timeout: float) -> tuple[dict, list[tuple[int, bytes]]]:
-    """Subscribe to `topic` once it is advertised; returns its advertisement and `want` (timestamp, payload) frames."""
-    frames: list[tuple[int, bytes]] = []
-    async with websockets.connect(url, subprotocols=OFFERED, max_size=None) as ws:
-        assert ws.subprotocol == SUBPROTOCOL
-        channel = None
+class Client:
+    """A Foxglove WebSocket client subscribed to one topic once it is advertised."""
+
+    def __init__(self, ws, topic: str):
+        self.ws, self.topic, self.channel = ws, topic, None
+
+    async def frames(self, want: int, timeout: float) -> list[tuple[int, bytes]]:
+        """The next `want` (timestamp, payload) frames of the topic."""
+        out: list[tuple[int, bytes]] = []
         async with asyncio.timeout(timeout):
-            while len(frames) < want:
-                raw = await ws.recv()
+            while len(out) < want:
+                raw = await self.ws.recv()
                 if isinstance(raw, str):
                     msg = json.loads(raw)
-                    if msg["op"] == "advertise" and channel is None:
+                    if msg["op"] == "advertise" and self.channel is None:
                         for ch in msg["channels"]:
-                            if ch["topic"] == topic:
-                                channel = ch
-                                await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": ch["id"]}]}))
+                            if ch["topic"] == self.topic:
+                                self.channel = ch
+                                await self.ws.send(json.dumps(
+                                    {"op": "subscribe", "subscriptions": [{"id": 7, "channelId": ch["id"]}]}))
                     continue
                 assert raw[0] == MESSAGE_DATA
                 sub, ts = struct.unpack_from("<IQ", raw, 1)
                 assert sub == 7
-                frames.append((ts, bytes(raw[13:])))
-    return channel, frames
+                out.append((ts, bytes(raw[13:])))
+        return out
+
+    def decoder(self):
+        ch = self.channel
+        assert ch["encoding"] == "cdr" and ch["schemaEncoding"] == "ros2msg"
+        return DecoderFactory().decoder_for("cdr", Schema(id=1, name=ch["schemaName"], encoding="ros2msg",
+                                                          data=ch["schema"].encode()))
 
 
-def test_view_serves_the_live_loop_to_a_foxglove_client(spawn, port, prefix):
-    k = Keys(prefix)
-    ws_port = free_port()
-    # A long lock-step run with a cheap controller: it is still going while the client watches.
-    run = spawn.node("run", "paper-n15", "--controller", "random", "--t-end", "200000", "--port", str(port),
-                     "--prefix", prefix, "--out", str(spawn.logdir / "run.mcap"), "--progress", "0")
-    view = spawn.node("view", "--prefix", prefix, "--connect", f"tcp/127.0.0.1:{port}", "--port", str(ws_port))
-    view.wait_for_text("serving", timeout=60)
-    channel, frames = asyncio.run(watch(f"ws://127.0.0.1:{ws_port}", k.potentials, 50, timeout=120))
-    assert run.popen.poll() is None, "the run ended before the client saw it live"
-    assert channel["encoding"] == "cdr" and channel["schemaEncoding"] == "ros2msg"
-    assert channel["schemaName"] == "spikeloop_msgs/msg/Potentials"
-    decode = DecoderFactory().decoder_for(
-        "cdr", Schema(id=1, name=channel["schemaName"], encoding="ros2msg", data=channel["schema"].encode())
-    )
+def connect(url: str):
+    return websockets.connect(url, subprotocols=OFFERED, max_size=None)
+
+
+def start_loop(spawn, prefix: str, view_port: int, label: str):
+    """Plant and a cheap controller in a long lock-step run, the plant linked to the viewer's session."""
+    port = free_port()
+    ctl = spawn.node("controller", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--controller", "random",
+                     label=f"controller-{label}")
+    plant = spawn.node("plant", "--listen", f"tcp/127.0.0.1:{port}", "--connect", f"tcp/127.0.0.1:{view_port}",
+                       "--prefix", prefix, "--config", "paper-n15", "--no-recorder", "--t-end", "200000",
+                       "--progress", "0", label=f"plant-{label}")
+    return plant, ctl
+
+
+def check_potentials(decode, frames) -> list[int]:
     cfg = config.load("paper-n15")
     steps = []
     for ts, payload in frames:
@@ -76,11 +89,72 @@ def test_view_serves_the_live_loop_to_a_foxglove_client(spawn, port, prefix):
         steps.append(msg.step)
     # In order and without repeats; a slow client may drop frames, so gaps are allowed.
     assert all(b > a for a, b in zip(steps, steps[1:])), steps
-    run.interrupt()
-    assert run.wait(60) in (0, 130)
+    return steps
+
+
+def test_view_serves_the_live_loop_and_outlives_its_nodes(spawn, prefix):
+    k = Keys(prefix)
+    ws_port, bus_port = free_port(), free_port()
+    view = spawn.node("view", "--prefix", prefix, "--listen", f"tcp/127.0.0.1:{bus_port}", "--port", str(ws_port))
+    view.wait_for_text("serving", timeout=60)
+
+    async def session():
+        async with connect(f"ws://127.0.0.1:{ws_port}") as ws:
+            assert ws.subprotocol == SUBPROTOCOL
+            client = Client(ws, k.potentials)
+            plant, ctl = start_loop(spawn, prefix, bus_port, "first")
+            first = await client.frames(50, timeout=120)
+            assert plant.popen.poll() is None, "the run ended before the client saw it live"
+            assert client.channel["schemaName"] == "spikeloop_msgs/msg/Potentials"
+            check_potentials(client.decoder(), first)
+            # The plant and controller go away; a new run on the same prefix comes.
+            plant.interrupt()
+            ctl.interrupt()
+            await asyncio.to_thread(plant.wait, 60)
+            await asyncio.to_thread(ctl.wait, 60)
+            plant2, _ = start_loop(spawn, prefix, bus_port, "second")
+            decode = client.decoder()
+            last = int(decode(first[-1][1]).step)
+            # Frames of the first run may still be queued; the second run starts again from step 0.
+            while True:
+                (frame,) = await client.frames(1, timeout=180)
+                step = int(decode(frame[1]).step)
+                if step < last:
+                    break
+                last = step
+            second = [frame, *await client.frames(19, timeout=180)]
+            assert plant2.popen.poll() is None
+            return client, first, second
+
+    client, first, second = asyncio.run(session())
+    check_potentials(client.decoder(), second)
     view.interrupt()
     assert view.wait(30) == 0
     assert "messages forwarded" in view.err
+
+
+def test_view_serves_a_recording_with_its_bytes_and_times(spawn, tmp_path):
+    rec = tmp_path / "run.mcap"
+    made = write_recording(rec, prefix="lab/run7")
+    k = Keys("lab/run7")
+    recorded = [(t, d) for topic, _, d, t in made["written"] if topic == k.potentials]
+    ws_port = free_port()
+    view = spawn.node("view", str(rec), "--port", str(ws_port))
+    view.wait_for_text("serving", timeout=60)
+
+    async def session():
+        async with connect(f"ws://127.0.0.1:{ws_port}") as ws:
+            client = Client(ws, k.potentials)
+            return client, await client.frames(len(recorded), timeout=120)
+
+    client, frames = asyncio.run(session())
+    # Message Data frames carry the recorded log time and the recorded bytes, unchanged.
+    assert frames == recorded
+    decode = client.decoder()
+    assert [int(decode(p).step) for _, p in frames] == list(range(len(recorded)))
+    view.wait_for_text("played", timeout=60)
+    view.interrupt()
+    assert view.wait(30) == 0
 
 
 def test_view_without_the_sdk_names_the_extra(tmp_path):
