@@ -5,9 +5,9 @@ sample of one of our types is passed to a Foxglove WebSocket server
 (``foxglove-sdk``) on a channel named by its key, with the type's ``ros2msg``
 schema text and the CDR payload unchanged, so Foxglove decodes it as it
 decodes a recording.  Channels are advertised as their keys first appear;
-nodes may come and go.  The viewer never slows the loop: the subscriber's
-callback only hands the bytes to the server, whose per-client queue drops the
-oldest message when a client reads too slowly.
+nodes may come and go.  The viewer never makes the loop wait: samples land in
+a bounded ring (the oldest dropped when the forwarder lags) and the server's
+per-client queue drops the oldest message when a client reads too slowly.
 
 With a recording: its messages are served the same way with their original
 spacing (``--rate`` scales it), starting when the first client subscribes.
@@ -26,16 +26,17 @@ from pathlib import Path
 from spikeloop.messages import BY_SCHEMA_NAME, DEFAULT_PREFIX, Keys, schema_from_encoding, schema_record
 
 NODE = "view"
+# Samples the forwarder may lag behind before the oldest are dropped: about 0.3 s of a paper-n30 run.
+RING = 1024
 INSTALL_HINT = "spikeloop view needs the foxglove-sdk package: pip install 'spikeloop[view]'"
 
 
 class Bridge:
-    """Foxglove channels keyed by topic, created on first sight of a topic."""
+    """Foxglove channels keyed by topic, created on first sight of a topic (used from one thread)."""
 
     def __init__(self, foxglove, context) -> None:
         self.fg, self.context = foxglove, context
         self.channels: dict[str, object] = {}
-        self.lock = threading.Lock()
         self.skipped: set[str] = set()
         self.forwarded = 0
 
@@ -46,15 +47,10 @@ class Bridge:
         cls = BY_SCHEMA_NAME.get(schema_name or "")
         if cls is None:
             return None
-        with self.lock:  # Zenoh may call back from several threads
-            ch = self.channels.get(topic)
-            if ch is None:
-                name, enc, data = schema_record(cls)
-                ch = self.fg.Channel(
-                    topic, schema=self.fg.Schema(name=name, encoding=enc, data=data),
-                    message_encoding="cdr", context=self.context,
-                )
-                self.channels[topic] = ch
+        name, enc, data = schema_record(cls)
+        ch = self.channels[topic] = self.fg.Channel(
+            topic, schema=self.fg.Schema(name=name, encoding=enc, data=data), message_encoding="cdr", context=self.context,
+        )
         return ch
 
     def forward(self, topic: str, schema_name: str | None, data: bytes, log_ns: int) -> bool:
@@ -120,14 +116,25 @@ def serve_live(foxglove, args, stop: threading.Event, log) -> int:
     context, server = start_server(foxglove, args)
     bridge = Bridge(foxglove, context)
 
-    def on_sample(sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        bridge.forward(str(sample.key_expr), schema_from_encoding(sample.encoding), sample.payload.to_bytes(), time.time_ns())
-
     session = common.open_session(args)
+    # A ring buffer, not a Python callback: Zenoh's receive path never waits
+    # for this process, and when the forwarder falls behind the oldest samples
+    # are dropped here instead of pushing back on the publishers (BLOCK).
+    sub = session.declare_subscriber(k.all, zenoh.handlers.RingChannel(RING))
+
+    def forward() -> None:
+        try:
+            while True:
+                sample = sub.recv()
+                if sample.kind == zenoh.SampleKind.PUT:
+                    bridge.forward(str(sample.key_expr), schema_from_encoding(sample.encoding),
+                                   sample.payload.to_bytes(), time.time_ns())
+        except zenoh.ZError:  # the session closed: the channel ends
+            return
+
+    forwarder = threading.Thread(target=forward, name="forward", daemon=True)
+    forwarder.start()
     try:
-        sub = session.declare_subscriber(k.all, on_sample)  # noqa: F841  (kept while the session runs)
         log(f"serving {k.all} on ws://{args.host}:{server.port} (Foxglove: Open connection -> Foxglove WebSocket)")
         shown: set[str] = set()
         while not stop.wait(0.5):
@@ -139,6 +146,7 @@ def serve_live(foxglove, args, stop: threading.Event, log) -> int:
         return 0
     finally:
         session.close()
+        forwarder.join(5)
         server.stop()
 
 
