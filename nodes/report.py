@@ -227,7 +227,7 @@ def _mark_phases(ax, meta: RunMeta, shade: bool = True, label: bool = False) -> 
         if a > 0:
             ax.axvline(a, color="k", ls=":", lw=1)
     if label:
-        ax.text(meta.config.task.t_s, 0.985, " T_s", transform=ax.get_xaxis_transform(), va="top", fontsize=8)
+        ax.text(meta.config.task.t_s, 0.015, " T_s", transform=ax.get_xaxis_transform(), va="bottom", fontsize=8)
 
 
 def plot_inputs(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
@@ -246,7 +246,7 @@ def plot_inputs(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) ->
         ax.step(t, y, where="post", color=MODULE_COLOURS[0], lw=1.0 if rows > 1 else 0.5, alpha=1.0 if rows > 1 else 0.4)
         if rows > 1:
             ax.fill_between(t, y, step="post", color=MODULE_COLOURS[0], alpha=0.25, lw=0)
-            ax.set_ylabel(f"{i}", rotation=0, ha="right", va="center", fontsize=8)
+            ax.set_ylabel(f"neuron {i}", rotation=0, ha="right", va="center", fontsize=7)
     for r, ax in enumerate(axes):
         _mark_phases(ax, meta, label=r == 0)
         ax.set_ylim(min(cc.u_min, 0.0), cc.u_max * 1.08)
@@ -337,7 +337,16 @@ def plot_solve_time(traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
     ax = fig.add_subplot(111)
     x = traj.solve_ms[~np.isnan(traj.solve_ms)]
     if x.size:
-        ax.hist(x, bins=min(40, max(5, x.size // 2)), color="tab:blue", alpha=0.8)
+        from matplotlib.ticker import MaxNLocator
+
+        bins = min(40, max(5, x.size // 2))
+        # The first solve searches a whole period and takes 10-100x a later one:
+        # a log axis keeps both visible.
+        if x.min() > 0 and x.max() / x.min() > 20:
+            bins = np.geomspace(x.min(), x.max(), bins + 1)
+            ax.set_xscale("log")
+        ax.hist(x, bins=bins, color="tab:blue", alpha=0.8)
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
         ax.axvline(np.median(x), color="k", ls="--", lw=1, label=f"median {np.median(x):.3g} ms")
         ax.legend(fontsize=8)
     else:
