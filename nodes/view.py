@@ -32,23 +32,27 @@ INSTALL_HINT = "spikeloop view needs the foxglove-sdk package: pip install 'spik
 
 
 class Bridge:
-    """Foxglove channels keyed by topic, created on first sight of a topic (used from one thread)."""
+    """Foxglove channels, created on first sight of a topic and schema (used from one thread).
+
+    Keyed by both, as the recorder keys its MCAP channels: a stranger's sample of
+    another type on one of our keys must not reach clients under our schema.
+    """
 
     def __init__(self, foxglove, context) -> None:
         self.fg, self.context = foxglove, context
-        self.channels: dict[str, object] = {}
+        self.channels: dict[tuple[str, str], object] = {}
         self.skipped: set[str] = set()
         self.forwarded = 0
 
     def channel(self, topic: str, schema_name: str | None):
-        ch = self.channels.get(topic)
+        ch = self.channels.get((topic, schema_name))
         if ch is not None:
             return ch
         cls = BY_SCHEMA_NAME.get(schema_name or "")
         if cls is None:
             return None
         name, enc, data = schema_record(cls)
-        ch = self.channels[topic] = self.fg.Channel(
+        ch = self.channels[(topic, name)] = self.fg.Channel(
             topic, schema=self.fg.Schema(name=name, encoding=enc, data=data), message_encoding="cdr", context=self.context,
         )
         return ch
@@ -139,10 +143,11 @@ def serve_live(foxglove, args, stop: threading.Event, log) -> int:
         shown: set[str] = set()
         while not stop.wait(0.5):
             new = set(bridge.channels) - shown
-            for t in sorted(new):
-                log(f"channel {t}")
+            for topic, schema in sorted(new):
+                log(f"channel {topic} ({schema})")
             shown |= new
-        log(f"stopped: {bridge.forwarded} messages forwarded on {len(bridge.channels)} channels")
+        skipped = f"; not shown (no spikeloop schema): {', '.join(sorted(bridge.skipped))}" if bridge.skipped else ""
+        log(f"stopped: {bridge.forwarded} messages forwarded on {len(bridge.channels)} channels{skipped}")
         return 0
     finally:
         session.close()
@@ -177,7 +182,8 @@ def serve_recording(foxglove, args, stop: threading.Event, log) -> int:
             if stop.wait(max(0.0, due - time.monotonic())):
                 break
             bridge.forward(r.topic, r.schema_name, r.data, r.log_time)
-        log(f"played {bridge.forwarded} messages; serving until Ctrl-C")
+        skipped = f" ({', '.join(sorted(bridge.skipped))} not shown: no spikeloop schema)" if bridge.skipped else ""
+        log(f"played {bridge.forwarded} messages{skipped}; serving until Ctrl-C")
         stop.wait()
         return 0
     finally:
