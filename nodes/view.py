@@ -23,7 +23,8 @@ import threading
 import time
 from pathlib import Path
 
-from spikeloop.messages import BY_SCHEMA_NAME, DEFAULT_PREFIX, Keys, schema_from_encoding, schema_record
+from spikeloop.messages import BY_SCHEMA_NAME, DEFAULT_PREFIX, Currents, Diagnostics, Event, Keys, Potentials, RunInfo
+from spikeloop.messages import schema_from_encoding, schema_record
 
 NODE = "view"
 # Samples the forwarder may lag behind before the oldest are dropped: about 0.3 s of a paper-n30 run.
@@ -119,6 +120,13 @@ def serve_live(foxglove, args, stop: threading.Event, log) -> int:
     k = Keys(args.prefix)
     context, server = start_server(foxglove, args)
     bridge = Bridge(foxglove, context)
+    # The contract's own keys are advertised before any client connects: a
+    # channel created while a client is connected is advertised to it before
+    # the server accepts subscriptions to it ("Unknown channel ID"), and a
+    # client that subscribes at once would never receive it.
+    for key, cls in ((k.potentials, Potentials), (k.currents, Currents), (k.applied, Currents),
+                     (k.diagnostics, Diagnostics), (k.events, Event), (k.runinfo, RunInfo)):
+        bridge.channel(key, cls.SCHEMA_NAME)
 
     session = common.open_session(args)
     # A ring buffer, not a Python callback: Zenoh's receive path never waits

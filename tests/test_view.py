@@ -34,27 +34,36 @@ class Client:
 
     def __init__(self, ws, topic: str):
         self.ws, self.topic, self.channel = ws, topic, None
+        self.said: list[str] = []  # the server's text messages other than advertise, for a failure's message
 
     async def frames(self, want: int, timeout: float) -> list[tuple[int, bytes]]:
         """The next `want` (timestamp, payload) frames of the topic."""
         out: list[tuple[int, bytes]] = []
-        async with asyncio.timeout(timeout):
-            while len(out) < want:
-                raw = await self.ws.recv()
-                if isinstance(raw, str):
-                    msg = json.loads(raw)
-                    if msg["op"] == "advertise" and self.channel is None:
-                        for ch in msg["channels"]:
-                            if ch["topic"] == self.topic:
-                                self.channel = ch
-                                await self.ws.send(json.dumps(
-                                    {"op": "subscribe", "subscriptions": [{"id": 7, "channelId": ch["id"]}]}))
-                    continue
-                assert raw[0] == MESSAGE_DATA
-                sub, ts = struct.unpack_from("<IQ", raw, 1)
-                assert sub == 7
-                out.append((ts, bytes(raw[13:])))
+        try:
+            await asyncio.wait_for(self._read(out, want), timeout)
+        except TimeoutError:
+            raise AssertionError(f"{len(out)} of {want} frames of {self.topic} within {timeout} s; "
+                                 f"channel {self.channel}; server said {self.said[-5:]}") from None
         return out
+
+    async def _read(self, out: list, want: int) -> None:
+        while len(out) < want:
+            raw = await self.ws.recv()
+            if isinstance(raw, str):
+                msg = json.loads(raw)
+                if msg["op"] != "advertise":
+                    self.said.append(raw[:300])
+                if msg["op"] == "advertise" and self.channel is None:
+                    for ch in msg["channels"]:
+                        if ch["topic"] == self.topic:
+                            self.channel = ch
+                            await self.ws.send(json.dumps(
+                                {"op": "subscribe", "subscriptions": [{"id": 7, "channelId": ch["id"]}]}))
+                continue
+            assert raw[0] == MESSAGE_DATA
+            sub, ts = struct.unpack_from("<IQ", raw, 1)
+            assert sub == 7
+            out.append((ts, bytes(raw[13:])))
 
     def decoder(self):
         ch = self.channel
