@@ -155,3 +155,12 @@ def test_long_runs_add_per_period_success(tmp_path, monkeypatch, capsys):
     assert total == a["fires"]
     bars = figs["success"].axes[0].patches
     assert [b.get_height() for b in bars] == [p.objective for p in per]
+
+
+def test_version_is_the_installed_one(capsys):
+    import importlib.metadata
+
+    from spikeloop.nodes import cli
+
+    assert cli.main(["--version"]) == 0
+    assert capsys.readouterr().out == f"spikeloop {importlib.metadata.version('spikeloop')}\n"
