@@ -22,6 +22,9 @@ Parts (``--only`` picks some):
   answer latency, plan ages, period success beside the lock-step baseline of
   the same controller and seed (benchmarks/realtime.py).  Not part of the
   default set (10 runs of a minute): ``--only realtime``.
+* view: the real plant and ``none`` controller nodes' per-step time without
+  and with ``spikeloop view`` and a Foxglove WebSocket client reading every
+  channel, trials alternating in the same invocation (benchmarks/view_overhead.py).
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-PARTS = ("controller", "loop", "plant", "recorder", "soak", "cuda", "realtime")
+PARTS = ("controller", "loop", "plant", "recorder", "soak", "cuda", "view", "realtime")
 DEFAULT_PARTS = PARTS[:-1]
 # Aizawa et al., Sec. IV: mean computation time of one control input (1 ms of plant time).
 PAPER_SOLVE_S = {"paper-n15": 106.0, "paper-n30": 353.0}
@@ -133,6 +136,12 @@ def part_realtime(quick: bool, log, seeds: range, seconds: float | None) -> dict
     return realtime.bench(seeds, seconds if seconds is not None else (10.0 if quick else 60.0), log=log)
 
 
+def part_view(quick: bool, log) -> dict:
+    from spikeloop.benchmarks import view_overhead
+
+    return view_overhead.bench("paper-n30", 1000.0 if quick else 2000.0, 1 if quick else 3, log=log)
+
+
 def main(argv: list[str] | None = None) -> int:
     from spikeloop.benchmarks.realtime import parse_seeds
 
@@ -147,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--seconds must be > 0, got {args.seconds:g}")
     log = lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True)  # noqa: E731
     funcs = {"controller": part_controller, "loop": part_loop, "plant": part_plant,
-             "recorder": part_recorder, "soak": part_soak, "cuda": part_cuda,
+             "recorder": part_recorder, "soak": part_soak, "cuda": part_cuda, "view": part_view,
              "realtime": lambda quick, log: part_realtime(quick, log, args.seeds, args.seconds)}
     result = {"machine": machine(), "quick": args.quick}
     t0 = time.monotonic()
@@ -235,6 +244,11 @@ def render(r: dict) -> str:
         else:
             lines.append("real-time closed loop, default policy (baseline: lock-step, same controller and seed):")
             lines += ["  " + x for x in realtime.format_rows(v)]
+    if "view" in r:
+        from spikeloop.benchmarks import view_overhead
+
+        vw = r["view"]
+        lines.append(f"view: skipped: {vw['skipped']}" if "skipped" in vw else view_overhead.format_result(vw))
     lines.append(f"(bench took {r['wall_s']:.0f} s)")
     return "\n".join(lines)
 
