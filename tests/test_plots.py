@@ -28,9 +28,9 @@ def drawn(tmp_path_factory):
     figures = {}
     real_save = report_cmd._save
 
-    def save(fig, out, name):
+    def save(fig, out, name, *formats):
         figures[name] = fig
-        return real_save(fig, out, name)
+        return real_save(fig, out, name, *formats)
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(report_cmd, "_save", save)
@@ -56,7 +56,7 @@ def data_lines(ax, length):
 
 
 def test_every_figure_is_written_at_its_size(drawn):
-    assert set(drawn["figures"]) == set(report_cmd.PLOTS)
+    assert {f"{name}.png" for name in drawn["figures"]} == set(report_cmd.PLOTS)
     for name, (w, h) in report_cmd.PLOTS.items():
         img = imread(drawn["dir"] / name)
         assert img.shape[:2] == (h, w)
@@ -66,29 +66,31 @@ def test_every_figure_is_written_at_its_size(drawn):
 def test_potentials_figure_plots_each_module_s_recorded_potentials(drawn):
     v, net, cfg = drawn["v"], drawn["net"], drawn["cfg"]
     assert v.shape == (cfg.n_steps + 1, net.n)
-    axes = drawn["figures"]["potentials.png"].axes
+    axes = drawn["figures"]["potentials"].axes
     assert len(axes) == 3
     for m, (ax, idx) in enumerate(zip(axes, (net.ctrl, net.v1, net.v2))):
-        lines = data_lines(ax, v.shape[0])
-        got = sorted(tuple(ln.get_ydata()) for ln in lines)
-        assert got == sorted(tuple(v[:, i]) for i in idx), f"module {report_cmd.MODULE_NAMES[m]}"
-        assert all(np.allclose(ln.get_xdata(), np.arange(v.shape[0]) * cfg.neuron.dt) for ln in lines)
+        # the traces, clipped at v_peak (spikes are marks of their own), over the control steps
+        lines = [ln for ln in ax.lines if ln.get_marker() != "v" and len(ln.get_xdata()) >= v.shape[0]]
+        got = sorted(tuple(np.asarray(ln.get_ydata(), dtype=float)[-v.shape[0]:]) for ln in lines)
+        want = sorted(tuple(np.minimum(v[:, i], cfg.neuron.v_peak)) for i in idx)
+        assert np.allclose(got, want), f"module {report_cmd.MODULE_NAMES[m]}"
         assert all(to_rgba(ln.get_color()) == to_rgba(report_cmd.MODULE_COLOURS[m]) for ln in lines)
 
 
 def test_inputs_figure_plots_the_applied_currents(drawn):
     applied, net = drawn["applied"], drawn["net"]
-    (ax,) = drawn["figures"]["inputs.png"].axes
-    lines = data_lines(ax, applied.shape[0])
+    fig = drawn["figures"]["inputs"]
+    lines = [ln for ax in fig.axes for ln in ax.get_lines() if ln.get_drawstyle() == "steps-post"]
     assert len(lines) == net.ctrl.size
     for c, ln in enumerate(lines):
-        np.testing.assert_array_equal(ln.get_ydata(), applied[:, c])
+        # a step trace holds each 1 ms input until the next step: one more point than inputs
+        np.testing.assert_array_equal(np.asarray(ln.get_ydata())[: applied.shape[0]], applied[:, c])
     assert applied.any(), "a recording with some input, so the check above means something"
 
 
 def test_raster_marks_exactly_the_recorded_fires_in_module_colours(drawn):
     v, net, cfg = drawn["v"], drawn["net"], drawn["cfg"]
-    (ax,) = drawn["figures"]["raster.png"].axes
+    (ax,) = drawn["figures"]["raster"].axes
     fires = {(k * cfg.neuron.dt, i) for k, i in zip(*np.nonzero(v >= cfg.neuron.v_peak))}
     assert fires, "a recording where something fires"
     marked = set()
@@ -102,7 +104,7 @@ def test_raster_marks_exactly_the_recorded_fires_in_module_colours(drawn):
 
 def test_solve_time_histogram_counts_every_control_step(drawn):
     solve = drawn["solve_ms"]
-    (ax,) = drawn["figures"]["solve_time.png"].axes
+    (ax,) = drawn["figures"]["solve_time"].axes
     assert sum(p.get_height() for p in ax.patches) == solve.size == drawn["cfg"].n_steps
     (median,) = [ln for ln in ax.lines if ln.get_linestyle() == "--"]
     assert np.allclose(median.get_xdata(), np.median(solve))
@@ -110,7 +112,7 @@ def test_solve_time_histogram_counts_every_control_step(drawn):
 
 def test_network_figure_draws_each_edge_once(drawn):
     net = drawn["net"]
-    (ax,) = drawn["figures"]["network.png"].axes
+    (ax,) = drawn["figures"]["network"].axes
     arrows = [t for t in ax.texts if isinstance(t, Annotation)]
     pos = report_cmd._layout(type("M", (), {"network": net})())
     at = {tuple(np.round(p, 9)): i for i, p in enumerate(pos)}
