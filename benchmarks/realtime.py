@@ -17,6 +17,8 @@ period success within 10 points of lock-step.
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -43,9 +45,21 @@ def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None) ->
     cmd = [sys.executable, "-m", "spikeloop.nodes.run", preset, "--clock", "realtime", "--t-end", f"{seconds * 1e3:g}",
            "--seed", str(seed), "--out", str(out), "--progress", "0"]
     t0 = time.monotonic()
-    p = subprocess.run(cmd, capture_output=True, text=True)
-    row: dict = {"preset": preset, "seed": seed, "exit": p.returncode, "wall_s": time.monotonic() - t0,
-                 "command": " ".join(["spikeloop run", *cmd[3:]])}
+    row: dict = {"preset": preset, "seed": seed, "command": " ".join(["spikeloop run", *cmd[3:]])}
+    # A run that hangs must cost one row, not the whole benchmark: the launcher
+    # leads its own process group, so the nodes go with it.
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=3 * seconds + 180)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+        row.update(exit=None, wall_s=time.monotonic() - t0, error=f"no end within {3 * seconds + 180:g} s: killed")
+        if log:
+            log(f"realtime: {preset} seed {seed}: {row['error']}")
+        return row
+    p = subprocess.CompletedProcess(cmd, proc.returncode, stdout, stderr)
+    row.update(exit=p.returncode, wall_s=time.monotonic() - t0)
     if p.returncode != 0 and log:
         log(f"realtime: {preset} seed {seed} exit {p.returncode}: {p.stderr.strip().splitlines()[-1:]}")
     try:
