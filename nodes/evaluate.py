@@ -16,18 +16,11 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from spikeloop import config, episode
+from spikeloop import config, episode, objective
 from spikeloop.config import ConfigError
 from spikeloop.network import reachability
 
-# Aizawa et al., Table I and the per-step computation times in Sec. IV.
-PAPER = {
-    "paper-n15": {"fires": {"v1_i1": 8, "v2_i1": 2, "v1_i2": 4, "v2_i2": 16}, "objective": 18, "solve_s": 106.0},
-    "paper-n30": {"fires": {"v1_i1": 12, "v2_i1": 6, "v1_i2": 2, "v2_i2": 23}, "objective": 27, "solve_s": 353.0},
-}
-for _p in PAPER.values():
-    _f = _p["fires"]
-    _p["margins"] = {"i1": _f["v1_i1"] - _f["v2_i1"], "i2": _f["v2_i2"] - _f["v1_i2"]}
+PAPER = objective.PAPER
 
 
 def parse_seeds(text: str) -> range:

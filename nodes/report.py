@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from spikeloop.anytime import plan_age_stats, render_plan_age
-from spikeloop.objective import period_success
+from spikeloop.objective import margins_text, period_success
 
 from .outputs import Output, OutputError, check
 from .recording import Recording, RecordingError, RunMeta, Trajectory, compact_ranges, open_recording
@@ -74,6 +74,7 @@ def analyse(r: Recording) -> dict[str, Any]:
         "t_e_ms": cfg.task.t_e,
         "fires": fires.as_dict(),
         "objective": fires.objective,
+        "margins": dict(zip(("i1", "i2"), fires.margins)),
         "success": fires.success,
         "solve_ms": _stats(solve),
         # the fraction of schedule periods meeting Table I's criterion, from the potentials
@@ -140,6 +141,7 @@ def render(a: dict[str, Any]) -> str:
         f"{mods['v2']:<{w0}}|{f['v2_i1']:^{w1}}|{f['v2_i2']:^{w2}}",
         "",
         f"objective {a['objective']}, success {'yes' if a['success'] else 'no'}",
+        margins_text(f, a["preset"]),
     ]
     s = a["solve_ms"]
     if s["count"]:

@@ -36,6 +36,7 @@ from pathlib import Path
 
 from spikeloop.messages import DEFAULT_PREFIX
 from spikeloop import config as cfgmod
+from spikeloop.objective import margins_text
 from spikeloop import controllers
 
 from . import common, outputs
@@ -169,6 +170,7 @@ def table(summary: dict, spec_name: str) -> str:
         f"  {'V1 fires':<10}{f['v1_i1']:>22}{f['v1_i2']:>22}",
         f"  {'V2 fires':<10}{f['v2_i1']:>22}{f['v2_i2']:>22}",
         f"  objective {summary['objective']}   success {'yes' if summary['success'] else 'no'}",
+        "  " + margins_text(f, spec_name),
     ]
     if s.get("n"):
         lines.append(

@@ -161,3 +161,23 @@ def period_success(v_traj: np.ndarray, cfg: Config, v1, v2) -> dict:
     for k, v in enumerate(np.asarray(v_traj)[: cfg.n_steps + 1]):
         pc.add(k, v)
     return pc.summary()
+
+
+# Aizawa et al., Table I and the per-step computation times in Sec. IV.
+PAPER = {
+    "paper-n15": {"fires": {"v1_i1": 8, "v2_i1": 2, "v1_i2": 4, "v2_i2": 16}, "objective": 18, "solve_s": 106.0},
+    "paper-n30": {"fires": {"v1_i1": 12, "v2_i1": 6, "v1_i2": 2, "v2_i2": 23}, "objective": 27, "solve_s": 353.0},
+}
+for _p in PAPER.values():
+    _f = _p["fires"]
+    _p["margins"] = {"i1": _f["v1_i1"] - _f["v2_i1"], "i2": _f["v2_i2"] - _f["v1_i2"]}
+
+
+def margins_text(fires: dict, preset: str | None = None) -> str:
+    """The per-phase margins of a run's fire counts, beside the paper's for its preset."""
+    m1, m2 = fires["v1_i1"] - fires["v2_i1"], fires["v2_i2"] - fires["v1_i2"]
+    text = f"margins: I1 (V1 - V2) {m1:g}, I2 (V2 - V1) {m2:g}"
+    ref = PAPER.get(preset or "")
+    if ref:
+        text += f"  (the paper's: {ref['margins']['i1']}, {ref['margins']['i2']})"
+    return text

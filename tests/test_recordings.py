@@ -176,6 +176,11 @@ def test_real_run_report_equals_what_the_run_printed_and_the_in_process_run(real
     assert out["objective"] == ep.objective and out["success"] == ep.success
     assert out["complete"] and out["end_event_agrees"] is True
     assert out["solve_ms"]["count"] == cfg.n_steps
+    m1, m2 = ep.fires.margins
+    assert out["margins"] == {"i1": m1, "i2": m2}
+    line = f"margins: I1 (V1 - V2) {m1}, I2 (V2 - V1) {m2}  (the paper's: 6, 12)"
+    assert line in ran["output"]
+    assert report_cmd.main([str(path)]) == 0 and line in capsys.readouterr().out
 
 
 def test_real_run_info_counts_and_ros2_decoding(real, capsys):

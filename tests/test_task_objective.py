@@ -50,3 +50,11 @@ def test_the_default_controller_scores_with_it():
 def test_bad_values_are_refused_naming_the_field(field):
     with pytest.raises(ConfigError, match=field.split("=")[0].replace(".", r"\.")):
         config.load("paper-n15", [field])
+
+
+def test_margins_text_names_both_phases_beside_the_papers():
+    from spikeloop.objective import margins_text
+
+    f = {"v1_i1": 3, "v2_i1": 1, "v1_i2": 2, "v2_i2": 20}
+    assert margins_text(f, "paper-n30") == "margins: I1 (V1 - V2) 2, I2 (V2 - V1) 18  (the paper's: 6, 21)"
+    assert margins_text(f, "my-net") == "margins: I1 (V1 - V2) 2, I2 (V2 - V1) 18"
