@@ -21,6 +21,8 @@ import sys
 import threading
 import time
 
+from spikeloop.benchmarks.zenoh_loop import plant_summary
+
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 
 
@@ -108,10 +110,9 @@ def trial(config: str, t_end_ms: float, viewer: bool) -> dict:
                 p.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 p.kill()
-    line = [x for x in pl.stdout.splitlines() if x.startswith("SPIKELOOP_SUMMARY ")]
-    if pl.returncode != 0 or not line:
-        return {"skipped": f"plant exited {pl.returncode}: {pl.stderr.strip()[-300:]}"}
-    summ = json.loads(line[-1].split(" ", 1)[1])
+    summ = plant_summary(pl)
+    if "skipped" in summ:
+        return summ
     steps = summ["n_steps"] + summ["init_steps"]
     out = {"steps": steps, "mean_step_us": summ["wall_s"] / steps * 1e6}
     if client is not None:

@@ -27,7 +27,6 @@ import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -142,6 +141,14 @@ def _wait(sub, timeout_s: float) -> bool:
     return False
 
 
+def plant_summary(pl: subprocess.CompletedProcess) -> dict:
+    """The summary line a finished plant printed, or {"skipped": why} when it did not finish."""
+    line = [x for x in pl.stdout.splitlines() if x.startswith("SPIKELOOP_SUMMARY ")]
+    if pl.returncode != 0 or not line:
+        return {"skipped": f"plant exited {pl.returncode}: {pl.stderr.strip()[-300:]}"}
+    return json.loads(line[-1].split(" ", 1)[1])
+
+
 def real_nodes(config: str = "paper-n30", t_end_ms: float = 2000.0) -> dict:
     """Plant + `none` controller nodes in lock step: the plant's wall time per step."""
     from spikeloop.nodes.common import free_port
@@ -165,10 +172,9 @@ def real_nodes(config: str = "paper-n30", t_end_ms: float = 2000.0) -> dict:
             ctl.wait(timeout=10)
         except subprocess.TimeoutExpired:
             ctl.kill()
-    line = [x for x in pl.stdout.splitlines() if x.startswith("SPIKELOOP_SUMMARY ")]
-    if pl.returncode != 0 or not line:
-        return {"skipped": f"plant exited {pl.returncode}: {pl.stderr.strip()[-300:]}"}
-    summ = json.loads(line[-1].split(" ", 1)[1])
+    summ = plant_summary(pl)
+    if "skipped" in summ:
+        return summ
     steps = summ["n_steps"] + summ["init_steps"]
     return {
         "config": config, "steps": steps, "mean_step_us": summ["wall_s"] / steps * 1e6,

@@ -109,7 +109,7 @@ class PlanSearch:
 
     def solve(self, req: Request) -> Plan:
         t0 = time.perf_counter()
-        m, c = self.model, self.cfg.controller
+        m = self.model
         pv, pu = self.start_state(req)
         v0, u0 = (pv[-1], pu[-1]) if pv.shape[0] else (req.v, req.u)
         score = PeriodScore(self.cfg, self.net, req, pv)

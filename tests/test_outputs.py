@@ -9,7 +9,6 @@ error and a non-zero exit, never a traceback.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
