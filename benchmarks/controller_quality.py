@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from spikeloop import config, episode
-from spikeloop.nodes.evaluate import parse_seeds
+from spikeloop.tools.evaluate import parse_seeds
 
 
 def run_variant(preset: str, seeds: range, overrides: list[str], controller: str | None) -> dict:

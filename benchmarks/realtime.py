@@ -40,9 +40,9 @@ def lockstep_baseline(preset: str, seed: int, t_end_ms: float) -> dict:
 
 def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None) -> dict:
     from spikeloop.anytime import plan_age_stats
-    from spikeloop.nodes.recording import open_recording
+    from spikeloop.tools.recording import open_recording
 
-    cmd = [sys.executable, "-m", "spikeloop.nodes.run", preset, "--clock", "realtime", "--t-end", f"{seconds * 1e3:g}",
+    cmd = [sys.executable, "-m", "spikeloop", "run", preset, "--clock", "realtime", "--t-end", f"{seconds * 1e3:g}",
            "--seed", str(seed), "--out", str(out), "--progress", "0"]
     t0 = time.monotonic()
     row: dict = {"preset": preset, "seed": seed, "command": " ".join(["spikeloop run", *cmd[3:]])}

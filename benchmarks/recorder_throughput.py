@@ -27,7 +27,8 @@ import numpy as np
 
 
 from spikeloop.messages import Event, Keys, Potentials, RunInfo, encode, zenoh_encoding
-from spikeloop.nodes import common
+from spikeloop import __version__
+from spikeloop.nodes import runtime
 from spikeloop import config
 from spikeloop.network import generate
 
@@ -40,9 +41,9 @@ def trial(n: int, rate: float, seconds: float, workdir: Path) -> dict:
 
     cfg = config.load(PRESET[n])
     net = generate(cfg, 0)
-    info = RunInfo(cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), 0, common.VERSION)
+    info = RunInfo(cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), 0, __version__)
     k = Keys(f"bench/rec-{secrets.token_hex(4)}")
-    port = common.free_port()
+    port = runtime.free_port()
     out = workdir / f"n{n}-r{int(rate)}.mcap"
     err_path = workdir / f"n{n}-r{int(rate)}.err"
     steps = max(1, int(rate * seconds))
@@ -52,15 +53,15 @@ def trial(n: int, rate: float, seconds: float, workdir: Path) -> dict:
              "--wait-for", "none", "--out", str(out), "--grace", "1.0"],
             stdout=subprocess.DEVNULL, stderr=err, env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
-    ses = zenoh.open(common.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
+    ses = zenoh.open(runtime.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
     try:
         data = encode(info)
         q = ses.declare_queryable(k.runinfo, lambda qq: qq.reply(k.runinfo, data, encoding=zenoh_encoding(RunInfo)))
         token = ses.liveliness().declare_token(k.alive("plant"))
-        if common.wait_for_tokens(ses, k, ["recorder"], 60):
+        if runtime.wait_for_tokens(ses, k, ["recorder"], 60):
             raise RuntimeError(f"the recorder did not come up: {err_path.read_text()[-500:]}")
-        pot = common.Out(ses, k.potentials, Potentials)
-        events = common.Out(ses, k.events, Event)
+        pot = runtime.Out(ses, k.potentials, Potentials)
+        events = runtime.Out(ses, k.events, Event)
         deadline = time.monotonic() + 10
         while not pot.matched and time.monotonic() < deadline:
             time.sleep(0.01)

@@ -53,12 +53,12 @@ def node_pids(launcher: int) -> dict[str, int]:
 
 
 def soak(seconds: float, preset: str = "paper-n30", controller: str = "random", log=print) -> dict:
-    from spikeloop.nodes.recording import open_recording
+    from spikeloop.tools.recording import open_recording
 
     with tempfile.TemporaryDirectory(prefix="spikeloop-soak-") as d:
         path = Path(d) / "soak.mcap"
         err_path = Path(d) / "run.err"
-        cmd = [sys.executable, "-m", "spikeloop.nodes.run", preset, "--clock", "realtime", "--t-end", f"{seconds * 1000:g}",
+        cmd = [sys.executable, "-m", "spikeloop", "run", preset, "--clock", "realtime", "--t-end", f"{seconds * 1000:g}",
                "--controller", controller, "--progress", "0", "--prefix", f"soak/{secrets.token_hex(4)}",
                "--out", str(path)]
         log("soak: " + " ".join(["spikeloop run", *cmd[3:]]))

@@ -72,10 +72,10 @@ class Client(threading.Thread):
 
 
 def trial(config: str, t_end_ms: float, viewer: bool) -> dict:
-    from spikeloop.nodes.common import free_port
+    from spikeloop.nodes.runtime import free_port
 
     port, prefix = free_port(), f"bench/view-{os.getpid()}-{int(viewer)}-{time.monotonic_ns()}"
-    cli = [sys.executable, "-m", "spikeloop.nodes.cli"]
+    cli = [sys.executable, "-m", "spikeloop"]
     bus = ["--prefix", prefix]
     procs, client, links = [], None, []
     try:

@@ -34,7 +34,7 @@ N_CURRENTS = 5
 
 
 def _session(listen=None, connect=None):
-    from spikeloop.nodes.common import zenoh_config
+    from spikeloop.nodes.runtime import zenoh_config
     import zenoh
 
     return zenoh.open(zenoh_config(listen=listen, connect=connect))
@@ -78,7 +78,7 @@ def pong(port: int, n: int, prefix: str) -> None:
 
 def ping_pong(n: int = 30, trips: int = 2000, block: int = 100) -> dict:
     from spikeloop.messages import Currents, Potentials, decode, encode
-    from spikeloop.nodes.common import free_port
+    from spikeloop.nodes.runtime import free_port
 
     port, prefix = free_port(), f"bench/{os.getpid()}"
     proc = subprocess.Popen(
@@ -151,10 +151,10 @@ def plant_summary(pl: subprocess.CompletedProcess) -> dict:
 
 def real_nodes(config: str = "paper-n30", t_end_ms: float = 2000.0) -> dict:
     """Plant + `none` controller nodes in lock step: the plant's wall time per step."""
-    from spikeloop.nodes.common import free_port
+    from spikeloop.nodes.runtime import free_port
 
     port, prefix = free_port(), f"bench/real-{os.getpid()}"
-    cli = [sys.executable, "-m", "spikeloop.nodes.cli"]
+    cli = [sys.executable, "-m", "spikeloop"]
     bus = ["--prefix", prefix]
     ctl = subprocess.Popen(
         cli + ["controller", "--connect", f"tcp/127.0.0.1:{port}", *bus, "--controller", "none"],

@@ -1,1 +1,1 @@
-"""spikeloop processes: one module per node, each with a short main()."""
+"""spikeloop processes on the bus: one module per node, each a short loop on the node runtime."""

@@ -40,7 +40,7 @@ from spikeloop.network import Network
 from spikeloop.observer import UObserver
 from spikeloop.plant import neuron_params
 
-from . import common
+from . import options, runinfo, runtime
 
 NODE = "controller"
 # Config sections this node applies itself (--set controller.name=random):
@@ -48,35 +48,32 @@ NODE = "controller"
 OWN = ("controller",)
 
 
-def parse(argv) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="spikeloop controller", description=__doc__.split("\n\n")[0])
-    common.add_common_args(p, explicit=True)
-    common.add_wait_timeout(p)
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    options.add_common_args(p, explicit=True)
+    options.add_wait_timeout(p)
     p.add_argument("--controller", default=None, metavar="NAME", help="policy (default: the config's controller.name)")
     p.add_argument("--device", default=None, metavar="DEV", help="cpu or cuda (falls back to cpu); a local choice, not part of the run")
-    return p.parse_args(argv)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse(argv)
-    log, stop = common.Log(NODE), common.stop_on_signals()
+def main(args: argparse.Namespace) -> int:
+    log, stop = runtime.Log(NODE), runtime.stop_on_signals()
     k = Keys(args.prefix)
-    session = common.open_session(args, node=NODE)
+    session = runtime.open_session(args, node=NODE)
     closers: list = []
     try:
-        counters = common.Counters(NODE, common.Out(session, f"{args.prefix}/{NODE}/diagnostics", Diagnostics))
-        rejections = common.RejectLog(log)
+        counters = runtime.Counters(NODE, runtime.Out(session, f"{args.prefix}/{NODE}/diagnostics", Diagnostics))
+        rejections = runtime.RejectLog(log)
         last_step = -1  # the newest potentials observed
 
         def reject(key: str, reason: str, msg_step: int | None = None) -> None:
             counters.count(f"rejected.{reason}")
             rejections.note(key, reason, None if last_step < 0 else last_step, msg_step)
 
-        info = common.plant_runinfo(session, k, args, stop, reject, log, own=OWN)
+        info = runinfo.plant_runinfo(session, k, args, stop, reject, log, own=OWN)
         if isinstance(info, int):
             return info
         try:
-            cfg = common.local_config(args, info, OWN)
+            cfg = runinfo.local_config(args, info, OWN)
             if args.device:
                 cfg = cfg.replace(controller=dataclasses.replace(cfg.controller, device=args.device))
             net = Network.from_dict(json.loads(info.network_json))
@@ -107,14 +104,14 @@ def main(argv: list[str] | None = None) -> int:
         lo, hi = cfg.controller.u_min, cfg.controller.u_max
         ctrl = np.asarray(net.ctrl, dtype=np.uint32)
 
-        inbox = common.Inbox()
+        inbox = runtime.Inbox()
         subs = [
             inbox.subscribe(session, k.potentials, "potentials"),
             inbox.subscribe(session, k.events, "events"),
             inbox.watch(session, k.alive("plant"), "plant"),
         ]
-        out = common.Out(session, k.currents, Currents, express=True)
-        events = common.Out(session, k.events, Event)
+        out = runtime.Out(session, k.currents, Currents, express=True)
+        events = runtime.Out(session, k.events, Event)
         # Only now: the plant starts stepping when it sees this token, and the
         # subscriber above must already exist so that no potentials are missed.
         token = session.liveliness().declare_token(k.alive(NODE))  # noqa: F841  (alive while held)
@@ -199,4 +196,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(options.script(__name__, "controller"))

@@ -22,13 +22,14 @@ import numpy as np
 import zenoh
 
 from spikeloop.messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials, RunInfo, decode, encode, zenoh_encoding
+from spikeloop import __version__
 from spikeloop import config as cfgmod
 from spikeloop import safety
 from spikeloop.network import generate
 from spikeloop.objective import FireCounter, PeriodCounter
 from spikeloop.plant import Plant
 
-from . import common
+from . import options, runinfo, runtime
 
 NODE = "plant"
 SUMMARY_TAG = "SPIKELOOP_SUMMARY"
@@ -57,7 +58,7 @@ def is_plant(payload: bytes, encoding: str) -> bool:
         info = decode(payload, RunInfo, encoding=encoding)
     except DecodeError:
         return False
-    return common.runinfo_problem(info, regenerate=False) is None
+    return runinfo.runinfo_problem(info, regenerate=False) is None
 
 
 def latency_stats(ms) -> dict[str, float | int]:
@@ -73,7 +74,7 @@ STOP_GRACE_S = 0.3
 
 
 class PlantNode:
-    def __init__(self, cfg, net, args, session: zenoh.Session, log: common.Log, stop):
+    def __init__(self, cfg, net, args, session: zenoh.Session, log: runtime.Log, stop):
         self.cfg, self.net, self.args, self.session, self.log, self.stop = cfg, net, args, session, log, stop
         self.k = Keys(args.prefix)
         self.sim = Plant(cfg, net)
@@ -86,7 +87,7 @@ class PlantNode:
         self.counters: dict[str, int] = dict.fromkeys(("late", "missing", "held", "zeroed", "overrun"), 0) if (
             cfg.clock.mode == "realtime") else {}
         self.dirty = False
-        self.rejections = common.RejectLog(log)
+        self.rejections = runtime.RejectLog(log)
         self.alive: set[str] = set()
         self.faults = cfg.faults
         self.running = False  # from the first step on, a node that goes away is a fault
@@ -106,12 +107,12 @@ class PlantNode:
         self.last: tuple[int, np.ndarray, float] | None = None  # the latest accepted input (realtime hold)
         self.step = 0
         info = RunInfo(
-            cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), int(args.seed), common.VERSION
+            cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), int(args.seed), __version__
         )
         self.runinfo = info
         self.runinfo_bytes = encode(info)
 
-        self.inbox = common.Inbox()
+        self.inbox = runtime.Inbox()
         self.subs = [
             self.inbox.subscribe(session, self.k.currents, "currents"),
             self.inbox.watch(session, self.k.alive_all, "alive"),
@@ -119,11 +120,11 @@ class PlantNode:
         # The answer never changes, so replying inside Zenoh's callback keeps
         # the queryable working while the loop blocks waiting for a step.
         self.queryable = session.declare_queryable(self.k.runinfo, self._answer)
-        self.out_pot = common.Out(session, self.k.potentials, Potentials, express=True)
-        self.out_applied = common.Out(session, self.k.applied, Currents)
-        self.out_diag = common.Out(session, self.k.diagnostics, Diagnostics)
-        self.out_event = common.Out(session, self.k.events, Event)
-        self.out_info = common.Out(session, self.k.runinfo, RunInfo)
+        self.out_pot = runtime.Out(session, self.k.potentials, Potentials, express=True)
+        self.out_applied = runtime.Out(session, self.k.applied, Currents)
+        self.out_diag = runtime.Out(session, self.k.diagnostics, Diagnostics)
+        self.out_event = runtime.Out(session, self.k.events, Event)
+        self.out_info = runtime.Out(session, self.k.runinfo, RunInfo)
         self.token = session.liveliness().declare_token(self.k.alive(NODE))
 
     def _answer(self, query: zenoh.Query) -> None:
@@ -199,7 +200,7 @@ class PlantNode:
 
     # -- the inbox -----------------------------------------------------------
 
-    def handle(self, m: common.Received) -> None:
+    def handle(self, m: runtime.Received) -> None:
         if m.tag == "alive":
             node = m.key.rsplit("/", 1)[-1]
             if m.kind == zenoh.SampleKind.PUT:
@@ -357,7 +358,7 @@ class PlantNode:
         # stranger's junk must not stop the run, so a reply counts only when it
         # holds a config and a network with its fingerprint; the network is not
         # drawn again from the config (seconds at N = 10,000).
-        plants = sum(1 for _, payload, enc in common.runinfo_replies(self.session, self.k) if is_plant(payload, enc))
+        plants = sum(1 for _, payload, enc in runinfo.runinfo_replies(self.session, self.k) if is_plant(payload, enc))
         if plants > 1:
             raise Failure(f"{plants - 1} other plant(s) answer on {self.k.runinfo}; refusing to step: one plant per --prefix")
         self.running = True
@@ -442,29 +443,26 @@ class PlantNode:
                 self.handle(m)
 
 
-def parse(argv) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="spikeloop plant", description=__doc__.split("\n\n")[0])
-    common.add_common_args(p)
-    common.add_wait_timeout(p)
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    options.add_common_args(p)
+    options.add_wait_timeout(p)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="overrides clock.mode")
     p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
     p.add_argument("--open-loop", action="store_true", help="no controller: lockstep applies zero input")
     p.add_argument("--progress", type=int, default=None, metavar="N", help="log progress every N control steps (0: never)")
-    return p.parse_args(argv)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse(argv)
-    log, stop = common.Log(NODE), common.stop_on_signals()
+def main(args: argparse.Namespace) -> int:
+    log, stop = runtime.Log(NODE), runtime.stop_on_signals()
     try:
-        sets = common.overrides(args) + ([f"clock.mode={args.clock}"] if args.clock else [])
+        sets = options.overrides(args) + ([f"clock.mode={args.clock}"] if args.clock else [])
         cfg = cfgmod.load(args.config, sets)
     except cfgmod.ConfigError as exc:
         log(f"error: {exc}")
         return 1
-    session = common.open_session(args, node=NODE)
+    session = runtime.open_session(args, node=NODE)
     try:
-        other = common.other_plant(session, Keys(args.prefix))
+        other = runinfo.other_plant(session, Keys(args.prefix))
         if other:
             log(f"error: a plant is already running on prefix {args.prefix} (its liveliness token {other} is there); "
                 "refusing to start a second one")
@@ -496,4 +494,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(options.script(__name__, "plant"))

@@ -38,10 +38,11 @@ import zenoh
 from mcap.writer import CompressionType, Writer
 
 from spikeloop.messages import BY_SCHEMA_NAME, DecodeError, Diagnostics, Event, Keys, Potentials, decode, encode, schema_from_encoding
+from spikeloop import __version__
 from spikeloop.messages import MCAP_CHANNEL_METADATA, MCAP_PROFILE, schema_record, zenoh_encoding
 
-from . import common
-from .outputs import OVERWRITE_HELP, Output, OutputError
+from . import options, runinfo, runtime
+from spikeloop.tools.outputs import OVERWRITE_HELP, Output, OutputError
 
 NODE = "recorder"
 METADATA_NAME = "spikeloop.run"
@@ -88,7 +89,7 @@ class Recording:
         self.output = Output(path, overwrite, fixed_part=True)
         self.stream = self.output.open()
         self.writer = Writer(self.stream, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
-        self.writer.start(profile=MCAP_PROFILE, library=f"spikeloop {common.VERSION}")
+        self.writer.start(profile=MCAP_PROFILE, library=f"spikeloop {__version__}")
         self.schemas: dict[str, int] = {}
         self.channels: dict[tuple[str, str], int] = {}
         self.sequence: dict[int, int] = {}
@@ -189,10 +190,9 @@ class Recording:
 SIGNAL_WAIT_S = 3.0
 
 
-def parse(argv) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="spikeloop recorder", description=__doc__.split("\n\n")[0])
-    common.add_common_args(p, explicit=True)
-    common.add_wait_timeout(p)
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    options.add_common_args(p, explicit=True)
+    options.add_wait_timeout(p)
     p.add_argument(
         "--out", required=True, type=Path, metavar="FILE.mcap",
         help="recording to write; until it is finished the data is in FILE.mcap.part",
@@ -207,12 +207,10 @@ def parse(argv) -> argparse.Namespace:
         "--grace", type=float, default=0.5, metavar="S",
         help="keep recording this long after the plant's end, for samples still in flight (default 0.5)",
     )
-    return p.parse_args(argv)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse(argv)
-    log, stop = common.Log(NODE), common.stop_on_signals()
+def main(args: argparse.Namespace) -> int:
+    log, stop = runtime.Log(NODE), runtime.stop_on_signals()
     try:
         rec = Recording(args.out, args.overwrite)
     except OutputError as exc:
@@ -230,27 +228,27 @@ def main(argv: list[str] | None = None) -> int:
 def record_run(args: argparse.Namespace, rec: Recording, log, stop) -> int:
     """Record until the plant ends the run; returns the exit status."""
     k = Keys(args.prefix)
-    session = common.open_session(args)
+    session = runtime.open_session(args)
     try:
-        inbox = common.Inbox()
+        inbox = runtime.Inbox()
         subs = [inbox.subscribe(session, k.all, "data"), inbox.watch(session, k.alive("plant"), "plant")]
         diag_key = f"{args.prefix}/{NODE}/diagnostics"
-        counters = common.Counters(NODE, common.Out(session, diag_key, Diagnostics))
-        rejections = common.RejectLog(log)
+        counters = runtime.Counters(NODE, runtime.Out(session, diag_key, Diagnostics))
+        rejections = runtime.RejectLog(log)
         last = (0, 0.0)  # (step, time_ms) of the latest plant message seen, to stamp the recorder's own
 
         def reject(key: str, reason: str, msg_step: int | None = None) -> None:
             counters.count(f"rejected.{reason}")
             rejections.note(key, reason, last[0], msg_step)
 
-        def record(m: common.Received):
+        def record(m: runtime.Received):
             msg, bad = rec.add(m.key, m.encoding, m.payload, m.recv_ns, m.sent_ns)
             if bad:
                 reject(m.key, bad)
             return msg
 
         log(f"recording {k.all} to {args.out}")
-        info = common.plant_runinfo(session, k, args, stop, reject, log)
+        info = runinfo.plant_runinfo(session, k, args, stop, reject, log)
         if isinstance(info, int):
             return info
         rec.run_info(info, args.prefix)
@@ -260,7 +258,7 @@ def record_run(args: argparse.Namespace, rec: Recording, log, stop) -> int:
         need = [n for n in (args.wait_for or ["controller"]) if n != "none"]
         if need:
             log(f"waiting for {', '.join(need)} (up to {args.wait_timeout:g} s)")
-            missing = common.wait_for_tokens(session, k, need, args.wait_timeout, stop)
+            missing = runtime.wait_for_tokens(session, k, need, args.wait_timeout, stop)
             if stop.is_set():
                 log("stopped by signal before the run started; the recording holds no steps")
                 return 0
@@ -314,4 +312,4 @@ def record_run(args: argparse.Namespace, rec: Recording, log, stop) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(options.script(__name__, "recorder"))

@@ -34,14 +34,13 @@ from spikeloop import messages
 from spikeloop.messages import BY_SCHEMA_NAME, Currents, DecodeError, Event, Keys, Potentials, RunInfo, decode, encode
 from spikeloop import config as sl_config
 
-from . import common
-from .recording import Record, Recording, RecordingError, open_recording
+from . import options, runtime
+from spikeloop.tools.recording import Record, Recording, RecordingError, open_recording
 
 NODE = "replay"
 
 
-def parse(argv) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="spikeloop replay", description=__doc__.split("\n\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", help="an MCAP file written by spikeloop recorder")
     speed = p.add_mutually_exclusive_group()
     speed.add_argument("--rate", type=float, default=1.0, metavar="R", help="speed factor (default 1: as recorded)")
@@ -66,16 +65,18 @@ def parse(argv) -> argparse.Namespace:
                    help="--replace plant: how long to wait for the currents of one step (default 120)")
     p.add_argument("--strict", action="store_true", help="--replace plant: exit 1 when any currents differ")
     p.add_argument("--json", action="store_true", help="--replace plant: print the comparison as JSON")
-    common.add_common_args(p, config=False)
-    common.add_wait_timeout(p, default=10.0)
+    options.add_common_args(p, config=False)
+    options.add_wait_timeout(p, default=10.0)
     # None: the recorded prefix
     p.set_defaults(prefix=None)
-    args = p.parse_args(argv)
+
+
+def check_args(args: argparse.Namespace) -> str | None:
     if args.rate <= 0:
-        p.error("--rate must be > 0")
+        return "--rate must be > 0"
     if args.replace is None and (args.controller or args.overrides or args.spawn_controller or args.strict):
-        p.error("--controller, --set, --spawn-controller and --strict need --replace plant")
-    return args
+        return "--controller, --set, --spawn-controller and --strict need --replace plant"
+    return None
 
 
 def rewrite_prefix(topic: str, old: str, new: str) -> str:
@@ -165,7 +166,7 @@ def wait_for_subscribers(session, pubs: Publishers, k: Keys, args, log, stop) ->
     if args.no_wait:
         return
     if args.wait_for:
-        missing = common.wait_for_tokens(session, k, args.wait_for, args.wait_timeout, stop)
+        missing = runtime.wait_for_tokens(session, k, args.wait_for, args.wait_timeout, stop)
         if missing:
             log(f"warning: no liveliness token of {', '.join(missing)} after {args.wait_timeout:g} s; replaying anyway")
         return
@@ -192,7 +193,7 @@ def replay(rec: Recording, args: argparse.Namespace, log, stop: threading.Event)
             "no empty chunk, no '*', '$', '?' or '#'); choose others with --topics")
         return 2
     encodings = [zenoh_encoding_of(r) for r in plan]
-    session = common.open_session(args)
+    session = runtime.open_session(args)
     try:
         pubs = Publishers(session)
         pub_of = [pubs.get(key) for key in out_keys]
@@ -312,13 +313,13 @@ def replace_plant(rec: Recording, args: argparse.Namespace, log, stop: threading
     control_steps = list(range(k0, k0 + n_steps))
     listen = list(args.listen)
     if args.spawn_controller and not listen and not args.zenoh_config:
-        listen = [f"tcp/127.0.0.1:{common.free_port()}"]
+        listen = [f"tcp/127.0.0.1:{runtime.free_port()}"]
         args.listen = listen
-    session = common.open_session(args)
+    session = runtime.open_session(args)
     child = None
     live: dict[int, Currents] = {}
     try:
-        inbox = common.Inbox()
+        inbox = runtime.Inbox()
         subs = [inbox.subscribe(session, k.currents, "currents"), inbox.watch(session, k.alive("controller"), "controller")]  # noqa: F841
         queryable = session.declare_queryable(  # noqa: F841  (serving while held)
             k.runinfo, lambda q: q.reply(k.runinfo, info_bytes, encoding=messages.zenoh_encoding(RunInfo))
@@ -337,7 +338,7 @@ def replace_plant(rec: Recording, args: argparse.Namespace, log, stop: threading
             child = subprocess.Popen(cmd)
         else:
             log(f"waiting for a controller on {k.alive('controller')} (up to {args.wait_timeout:g} s)")
-        missing = common.wait_for_tokens(session, k, ["controller"], args.wait_timeout, stop)
+        missing = runtime.wait_for_tokens(session, k, ["controller"], args.wait_timeout, stop)
         pot_pub = pubs.get(k.potentials)
         deadline = time.monotonic() + args.wait_timeout
         while not pot_pub.matching_status.matching and time.monotonic() < deadline and not stop.is_set():
@@ -388,7 +389,7 @@ def replace_plant(rec: Recording, args: argparse.Namespace, log, stop: threading
     return 1 if args.strict and (result["differing"] or result["missing_steps"]) else 0
 
 
-def _await_currents(inbox: common.Inbox, live: dict[int, Currents], step: int, timeout: float, stop) -> str | None:
+def _await_currents(inbox: runtime.Inbox, live: dict[int, Currents], step: int, timeout: float, stop) -> str | None:
     deadline = time.monotonic() + timeout
     while step not in live:
         left = deadline - time.monotonic()
@@ -427,9 +428,8 @@ def render_comparison(r: dict[str, Any], n_steps: int) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse(argv)
-    log, stop = common.Log(NODE), common.stop_on_signals()
+def main(args: argparse.Namespace) -> int:
+    log, stop = runtime.Log(NODE), runtime.stop_on_signals()
     try:
         rec = open_recording(args.recording)
         if args.replace == "plant":
@@ -441,4 +441,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(options.script(__name__, "replay"))

@@ -12,24 +12,25 @@ import sys
 
 import zenoh
 
-from . import common
+from . import options, runtime
 
 NODE = "router"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="spikeloop router", description=__doc__.split("\n\n")[0])
-    p.add_argument("--listen", action="append", type=common.endpoint, default=[], metavar="ENDPOINT", help=f"(repeatable; default {DEFAULT_LISTEN})")
-    p.add_argument("--connect", action="append", type=common.endpoint, default=[], metavar="ENDPOINT", help="another router to join")
-    p.add_argument("--zenoh-config", type=common.existing_file, default=None, metavar="FILE", help="a Zenoh JSON5 config file (secure profile)")
-    args = p.parse_args(argv)
-    log, stop = common.Log(NODE), common.stop_on_signals()
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--listen", action="append", type=options.endpoint, default=[], metavar="ENDPOINT", help=f"(repeatable; default {DEFAULT_LISTEN})")
+    p.add_argument("--connect", action="append", type=options.endpoint, default=[], metavar="ENDPOINT", help="another router to join")
+    p.add_argument("--zenoh-config", type=options.existing_file, default=None, metavar="FILE", help="a Zenoh JSON5 config file (secure profile)")
+
+
+def main(args: argparse.Namespace) -> int:
+    log, stop = runtime.Log(NODE), runtime.stop_on_signals()
     listen = args.listen or ([] if args.zenoh_config else [DEFAULT_LISTEN])
     try:
-        session = zenoh.open(common.zenoh_config(listen, args.connect, mode="router", file=args.zenoh_config))
+        session = zenoh.open(runtime.zenoh_config(listen, args.connect, mode="router", file=args.zenoh_config))
     except Exception as exc:  # zenoh raises its own ZError, e.g. for a port in use
-        log(f"error: cannot start the router on {', '.join(listen) or 'the configured endpoints'}: {common.zenoh_reason(exc)}")
+        log(f"error: cannot start the router on {', '.join(listen) or 'the configured endpoints'}: {runtime.zenoh_reason(exc)}")
         return 1
     try:
         log(f"routing on {', '.join(listen) or 'the configured endpoints'} (zenoh id {session.info.zid()}); Ctrl-C to stop")
@@ -42,4 +43,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(options.script(__name__, "router"))

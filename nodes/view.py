@@ -26,6 +26,8 @@ from pathlib import Path
 from spikeloop.messages import BY_SCHEMA_NAME, DEFAULT_PREFIX, Currents, Diagnostics, Event, Keys, Potentials, RunInfo
 from spikeloop.messages import schema_from_encoding, schema_record
 
+from . import options, runtime
+
 NODE = "view"
 # Samples the forwarder may lag behind before the oldest are dropped: about 0.3 s of a paper-n30 run.
 RING = 1024
@@ -79,29 +81,28 @@ class FirstSubscriber:
         self.event.set()
 
 
-def parse(argv) -> argparse.Namespace:
-    from . import common
-
-    p = argparse.ArgumentParser(prog="spikeloop view", description=__doc__.split("\n\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", nargs="?", type=Path, default=None, help="serve this MCAP file instead of the live bus")
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key-expression prefix (default {DEFAULT_PREFIX})")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to connect to")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help=f"Zenoh endpoint to listen on (default {common.DEFAULT_LISTEN})")
+                   help=f"Zenoh endpoint to listen on (default {options.DEFAULT_LISTEN})")
     p.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file")
     p.add_argument("--host", default="127.0.0.1", help="WebSocket address (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765; 0 picks a free one)")
     p.add_argument("--rate", type=float, default=1.0, help="recording playback speed (default 1: as recorded)")
-    args = p.parse_args(argv)
+
+
+def check_args(args: argparse.Namespace) -> str | None:
     if not 0 <= args.port <= 65535:
-        p.error(f"--port {args.port}: not a TCP port")
+        return f"--port {args.port}: not a TCP port"
     if not args.rate > 0:
-        p.error(f"--rate {args.rate:g}: must be > 0")
+        return f"--rate {args.rate:g}: must be > 0"
     try:
         Keys(args.prefix)
     except ValueError as exc:
-        p.error(f"--prefix: {exc}")
-    return args
+        return f"--prefix: {exc}"
+    return None
 
 
 def start_server(foxglove, args, listener=None):
@@ -115,7 +116,6 @@ def start_server(foxglove, args, listener=None):
 def serve_live(foxglove, args, stop: threading.Event, log) -> int:
     import zenoh
 
-    from . import common
 
     k = Keys(args.prefix)
     context, server = start_server(foxglove, args)
@@ -128,7 +128,7 @@ def serve_live(foxglove, args, stop: threading.Event, log) -> int:
                      (k.diagnostics, Diagnostics), (k.events, Event), (k.runinfo, RunInfo)):
         bridge.channel(key, cls.SCHEMA_NAME)
 
-    session = common.open_session(args)
+    session = runtime.open_session(args)
     # A ring buffer, not a Python callback: Zenoh's receive path never waits
     # for this process, and when the forwarder falls behind the oldest samples
     # are dropped here instead of pushing back on the publishers (BLOCK).
@@ -164,7 +164,7 @@ def serve_live(foxglove, args, stop: threading.Event, log) -> int:
 
 
 def serve_recording(foxglove, args, stop: threading.Event, log) -> int:
-    from .recording import RecordingError, open_recording
+    from spikeloop.tools.recording import RecordingError, open_recording
 
     try:
         rec = open_recording(args.recording)
@@ -198,17 +198,14 @@ def serve_recording(foxglove, args, stop: threading.Event, log) -> int:
         server.stop()
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse(argv)
-    from . import common
-
-    log = common.Log(NODE)
+def main(args: argparse.Namespace) -> int:
+    log = runtime.Log(NODE)
     try:
         import foxglove
     except ImportError:
         print(f"spikeloop view: {INSTALL_HINT}", file=sys.stderr)
         return 2
-    stop = common.stop_on_signals()
+    stop = runtime.stop_on_signals()
     try:
         if args.recording is not None:
             return serve_recording(foxglove, args, stop, log)
@@ -220,4 +217,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(options.script(__name__, "view"))

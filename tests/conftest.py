@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from spikeloop.nodes.common import free_port
+from spikeloop.nodes.runtime import free_port
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -105,13 +105,13 @@ def spawn(tmp_path):
 
 
 def launch(args: list[str], timeout: float, logdir: Path) -> tuple[int, str, str]:
-    """`python -m spikeloop.nodes.run args...`; on timeout its whole process group (the nodes too) is killed."""
+    """`python -m spikeloop.tools.run args...`; on timeout its whole process group (the nodes too) is killed."""
     if "--prefix" not in args:
         args = [*args, "--prefix", f"test/run-{secrets.token_hex(4)}"]
     out, err = logdir / "run.out", logdir / "run.err"
     with open(out, "w") as fo, open(err, "w") as fe:
         p = subprocess.Popen(
-            [sys.executable, "-m", "spikeloop.nodes.run", *args], stdout=fo, stderr=fe, cwd=REPO, start_new_session=True
+            [sys.executable, "-m", "spikeloop", "run", *args], stdout=fo, stderr=fe, cwd=REPO, start_new_session=True
         )
         try:
             rc = p.wait(timeout=timeout)

@@ -8,14 +8,14 @@ import sys
 
 import pytest
 
-from spikeloop.nodes import bench
+from spikeloop.tools import bench
 
 from .conftest import REPO
 
 
 @pytest.fixture(scope="module")
 def controller_part():
-    out = subprocess.run([sys.executable, "-m", "spikeloop.nodes.cli", "bench", "--only", "controller", "--quick", "--json"],
+    out = subprocess.run([sys.executable, "-m", "spikeloop", "bench", "--only", "controller", "--quick", "--json"],
                          capture_output=True, text=True, timeout=300, cwd=REPO)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout)

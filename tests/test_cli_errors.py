@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 import json
 import socket
 import subprocess
@@ -11,6 +10,7 @@ import time
 
 import pytest
 
+from spikeloop.tools import cli as spikeloop_cli
 from spikeloop import config, episode
 from spikeloop.nodes.plant import SUMMARY_TAG
 
@@ -21,7 +21,7 @@ CLI_S = 120
 
 
 def cli(*args: str, timeout: float = CLI_S) -> tuple[int, str]:
-    p = subprocess.run([sys.executable, "-m", "spikeloop.nodes.cli", *args], capture_output=True, text=True, cwd=REPO,
+    p = subprocess.run([sys.executable, "-m", "spikeloop", *args], capture_output=True, text=True, cwd=REPO,
                        timeout=timeout)
     return p.returncode, p.stdout + p.stderr
 
@@ -48,9 +48,9 @@ def busy_port():
 
 def parse_error(capsys, node: str, *argv: str) -> str:
     """The option checks themselves, in-process: argparse exits 2 with a `prog: error: ...` line."""
-    mod = importlib.import_module(f"spikeloop.nodes.{node}")
+    parser, _ = spikeloop_cli.parser(node)
     with pytest.raises(SystemExit) as exc:
-        mod.parse([*argv, *out_arg(node)])
+        parser.parse_args([*argv, *out_arg(node)])
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert err.strip().splitlines()[-1].startswith(f"spikeloop {node}: error: "), err
@@ -169,18 +169,14 @@ def test_controller_applies_its_own_overrides_and_refuses_the_plants(spawn, port
 
 @pytest.mark.parametrize("argv", [["--listen", "foo"], ["--connect", "tcp/127.0.0.1:notaport"], ["--zenoh-config", "/nowhere.json5"]])
 def test_router_checks_its_options(capsys, argv):
-    from spikeloop.nodes import router
-
     with pytest.raises(SystemExit) as exc:
-        router.main(argv)
+        spikeloop_cli.main(["router", *argv])
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert err.strip().splitlines()[-1].startswith("spikeloop router: error: argument " + argv[0]), err
 
 
 def test_router_on_a_port_in_use(capsys, busy_port):
-    from spikeloop.nodes import router
-
-    assert router.main(["--listen", f"tcp/127.0.0.1:{busy_port}"]) == 1
+    assert spikeloop_cli.main(["router", "--listen", f"tcp/127.0.0.1:{busy_port}"]) == 1
     err = capsys.readouterr().err
     assert err.strip() == f"[router] error: cannot start the router on tcp/127.0.0.1:{busy_port}: address already in use", err

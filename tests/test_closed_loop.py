@@ -177,7 +177,7 @@ def test_sigint_mid_run_leaves_a_finished_recording(tmp_path, prefix, group):
     log = tmp_path / "run.err"
     with open(tmp_path / "run.out", "w") as fo, open(log, "w") as fe:
         p = subprocess.Popen(
-            [sys.executable, "-m", "spikeloop.nodes.run", "paper-n15", "--clock", "realtime", "--t-end", "600000",
+            [sys.executable, "-m", "spikeloop", "run", "paper-n15", "--clock", "realtime", "--t-end", "600000",
              "--controller", "constant", "--progress", "0", "--prefix", prefix, "--out", str(path)],
             stdout=fo, stderr=fe, cwd=REPO, start_new_session=True,
         )

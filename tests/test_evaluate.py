@@ -7,14 +7,15 @@ import json
 import numpy as np
 import pytest
 
-from spikeloop.nodes import evaluate
+from spikeloop.tools import cli
+from spikeloop.tools import evaluate
 from spikeloop import config, episode
 
 SETS = ["controller.candidates=24", "controller.search_rounds=2", "controller.refine_iterations=0"]
 
 
 def run_json(capsys, argv):
-    assert evaluate.main(argv) == 0
+    assert cli.main(["evaluate", *argv]) == 0
     return json.loads(capsys.readouterr().out)
 
 
@@ -68,7 +69,7 @@ def test_summary_pools_solve_times_over_seeds():
 
 
 def test_table_output(capsys):
-    assert evaluate.main(["paper-n30", "--seeds", "0:1", "--controller", "none", "--no-progress"]) == 0
+    assert cli.main(["evaluate", "paper-n30", "--seeds", "0:1", "--controller", "none", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "paper (Table I)" in out and "none (baseline)" in out and "seed      0" in out
     assert "of reachable" in out and "margins" in out
@@ -76,7 +77,7 @@ def test_table_output(capsys):
 
 def test_json_marks_reachability_and_margins(capsys):
     # paper-n15 seed 7: no excitatory edge from V_ctrl into V2 (README, Results)
-    assert evaluate.main(["paper-n15", "--seeds", "6:8", "--controller", "none", "--no-progress", "--json"]) == 0
+    assert cli.main(["evaluate", "paper-n15", "--seeds", "6:8", "--controller", "none", "--no-progress", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     by_seed = {r["seed"]: r for r in res["per_seed"]}
     assert by_seed[6]["reachable"] and not by_seed[7]["reachable"]
@@ -98,5 +99,5 @@ def test_json_marks_reachability_and_margins(capsys):
     ],
 )
 def test_bad_arguments_exit_2(argv, capsys):
-    assert evaluate.main(argv) == 2
+    assert cli.main(["evaluate", *argv]) == 2
     assert "spikeloop evaluate" in capsys.readouterr().err

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spikeloop.nodes import layout as layout_cmd
-from spikeloop.nodes import report as report_cmd
-from spikeloop.nodes.recording import open_recording
+from spikeloop.tools import cli
+from spikeloop.tools import report as report_cmd
+from spikeloop.tools.recording import open_recording
 
 from .test_recordings import _png_size, write_recording
 
@@ -24,7 +24,7 @@ def _indices(text: str) -> set[int]:
 
 def test_layout_for_paper_n30_covers_every_neuron_on_simulation_time(tmp_path, capsys):
     out = tmp_path / "n30.json"
-    assert layout_cmd.main(["--config", "paper-n30", "--out", str(out)]) == 0
+    assert cli.main(["layout", "--config", "paper-n30", "--out", str(out)]) == 0
     text = out.read_text()
     lay = json.loads(text)
     assert _indices(text) == set(range(30))
@@ -47,20 +47,20 @@ def test_layout_follows_a_recording_prefix_and_refuses_to_replace(tmp_path, caps
     rec = tmp_path / "lab.mcap"
     write_recording(rec, prefix="lab/run7")
     out = tmp_path / "lab.json"
-    assert layout_cmd.main(["--config", str(rec), "--out", str(out)]) == 0
+    assert cli.main(["layout", "--config", str(rec), "--out", str(out)]) == 0
     values = [s["value"] for c in json.loads(out.read_text())["configById"].values() for s in c.get("paths", [])]
     assert '"lab/run7/plant/potentials".v[14]' in values
     assert values and all(v.startswith('"lab/run7/') for v in values)
     out.write_text("mine")
-    assert layout_cmd.main(["--config", "paper-n15", "--out", str(out)]) == 2
+    assert cli.main(["layout", "--config", "paper-n15", "--out", str(out)]) == 2
     assert out.read_text() == "mine"
     assert "exists" in capsys.readouterr().err
-    assert layout_cmd.main(["--config", "no-such-preset", "--out", str(tmp_path / "x.json")]) == 2
+    assert cli.main(["layout", "--config", "no-such-preset", "--out", str(tmp_path / "x.json")]) == 2
 
 
 def test_shipped_layout_is_the_generated_one(tmp_path):
     out = tmp_path / "n15.json"
-    assert layout_cmd.main(["--config", "paper-n15", "--out", str(out)]) == 0
+    assert cli.main(["layout", "--config", "paper-n15", "--out", str(out)]) == 0
     assert json.loads(out.read_text()) == json.loads((REPO / "recordings" / "foxglove-layout.json").read_text())
 
 
@@ -86,7 +86,7 @@ def _capture(monkeypatch) -> dict:
 def test_every_figure_in_png_and_svg_and_what_they_draw(run, tmp_path, monkeypatch, capsys):
     figs = _capture(monkeypatch)
     out = tmp_path / "plots"
-    assert report_cmd.main([str(run), "--plots", str(out), "--format", "png", "svg", "--json"]) == 0
+    assert cli.main(["report", str(run), "--plots", str(out), "--format", "png", "svg", "--json"]) == 0
     paths = [Path(p) for p in json.loads(capsys.readouterr().out)["plots"]]
     stems = {n[:-4] for n in report_cmd.PLOTS}
     assert {p.name for p in paths} == {f"{s}.{f}" for s in stems for f in ("png", "svg")}
@@ -142,7 +142,7 @@ def test_long_runs_add_per_period_success(tmp_path, monkeypatch, capsys):
     rec = tmp_path / "long.mcap"
     write_recording(rec, preset="paper-n15", seed=1, controller="random", overrides=("task.t_e=100",))
     figs = _capture(monkeypatch)
-    assert report_cmd.main([str(rec), "--plots", str(tmp_path / "p"), "--json"]) == 0
+    assert cli.main(["report", str(rec), "--plots", str(tmp_path / "p"), "--json"]) == 0
     a = json.loads(capsys.readouterr().out)
     names = {Path(p).name for p in a["plots"]}
     assert names == set(report_cmd.PLOTS) | set(report_cmd.LONG_RUN_PLOTS)
@@ -159,8 +159,6 @@ def test_long_runs_add_per_period_success(tmp_path, monkeypatch, capsys):
 
 def test_version_is_the_installed_one(capsys):
     import importlib.metadata
-
-    from spikeloop.nodes import cli
 
     assert cli.main(["--version"]) == 0
     assert capsys.readouterr().out == f"spikeloop {importlib.metadata.version('spikeloop')}\n"

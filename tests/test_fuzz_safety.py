@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from spikeloop.messages import ALL_TYPES, Currents, DecodeError, Potentials, RunInfo, decode, decode_any, encode, zenoh_encoding
-from spikeloop.nodes import common
+from spikeloop.nodes import runinfo
 from spikeloop import config, safety
 from spikeloop.network import generate
 
@@ -218,7 +218,7 @@ def test_a_runinfo_reply_is_checked_beyond_its_bytes(cfg_json, net_json, fp, dat
     n = real[1] if data.draw(st.booleans()) else net_json
     fp = NET.fingerprint() if data.draw(st.booleans()) else fp
     info = RunInfo(json.dumps(c), json.dumps(n), fp, 0, "x")
-    problem = common.runinfo_problem(info)
+    problem = runinfo.runinfo_problem(info)
     genuine = c == real[0] and n == real[1] and fp == NET.fingerprint()
     if genuine:
         assert problem is None
@@ -229,7 +229,7 @@ def test_a_runinfo_reply_is_checked_beyond_its_bytes(cfg_json, net_json, fp, dat
 def test_a_runinfo_whose_config_does_not_give_its_network_is_refused():
     other = config.load("paper-n30")
     info = RunInfo(other.to_json(), json.dumps(NET.to_dict()), NET.fingerprint(), 0, "x")
-    assert common.runinfo_problem(info) == "runinfo_mismatch"
+    assert runinfo.runinfo_problem(info) == "runinfo_mismatch"
     info = RunInfo(CFG.to_json(), json.dumps(NET.to_dict()), NET.fingerprint(), 1, "x")  # another seed
-    assert common.runinfo_problem(info) == "runinfo_mismatch"
-    assert common.runinfo_problem(RunInfo(CFG.to_json(), json.dumps(NET.to_dict()), NET.fingerprint(), 0, "x")) is None
+    assert runinfo.runinfo_problem(info) == "runinfo_mismatch"
+    assert runinfo.runinfo_problem(RunInfo(CFG.to_json(), json.dumps(NET.to_dict()), NET.fingerprint(), 0, "x")) is None

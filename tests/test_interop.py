@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from spikeloop.tools import cli
 from spikeloop import messages
 from spikeloop.messages import BY_SCHEMA_NAME, RunInfo
 from spikeloop.nodes import recorder
-from spikeloop.nodes import recover as recover_cmd
 
 from .test_recordings import UNKNOWN_ENCODING, write_recording
 
@@ -75,7 +75,7 @@ def test_rosbags_reads_a_recovered_recording(tmp_path, capsys):
     broken = tmp_path / "broken.mcap"
     broken.write_bytes(whole[: len(whole) - 200])
     fixed = tmp_path / "fixed.mcap"
-    assert recover_cmd.main([str(broken), str(fixed)]) == 0
+    assert cli.main(["recover", str(broken), str(fixed)]) == 0
     got = read_with_rosbags(fixed)
     assert 0 < len(got) <= len(written)
     assert_same(written[: len(got)], got)

@@ -12,7 +12,8 @@ import zenoh
 from mcap.reader import make_reader
 
 from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo, decode, encode, zenoh_encoding
-from spikeloop.nodes import common
+from spikeloop import __version__
+from spikeloop.nodes import runtime
 from spikeloop import config, safety
 from spikeloop.network import generate
 
@@ -77,12 +78,12 @@ def test_spec_from_config_and_network():
 
 
 def session_on(port: int) -> zenoh.Session:
-    return zenoh.open(common.zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]))
+    return zenoh.open(runtime.zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]))
 
 
 def runinfo(cfg, seed: int) -> RunInfo:
     net = generate(cfg, seed)
-    return RunInfo(cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), seed, common.VERSION)
+    return RunInfo(cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), seed, __version__)
 
 
 def serve_runinfo(session: zenoh.Session, k: Keys, info: RunInfo):
@@ -97,10 +98,10 @@ def test_plant_rejects_bad_input_and_gives_up_when_no_valid_input_comes(spawn, p
     init = cfg.init.steps
     ses = session_on(port)
     try:
-        inbox = common.Inbox()
+        inbox = runtime.Inbox()
         subs = [inbox.subscribe(ses, k.potentials, "pot"), inbox.subscribe(ses, k.applied, "applied"),
                 inbox.subscribe(ses, k.diagnostics, "diag")]
-        out = common.Out(ses, k.currents, Currents)
+        out = runtime.Out(ses, k.currents, Currents)
         plant = spawn.node(
             "plant", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder",
             "--set", "clock.step_timeout_s=2", "--wait-timeout", "60",
@@ -166,8 +167,8 @@ def test_recorder_keeps_every_sample_unchanged(spawn, port, prefix, tmp_path):
         plant_token = ses.liveliness().declare_token(k.alive("plant"))
         rec = spawn.node("recorder", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--out", str(path),
                          "--wait-for", "none")
-        assert not common.wait_for_tokens(ses, k, ["recorder"], 60)
-        pot = common.Out(ses, k.potentials, Potentials)
+        assert not runtime.wait_for_tokens(ses, k, ["recorder"], 60)
+        pot = runtime.Out(ses, k.potentials, Potentials)
         stamp = ses.new_timestamp()
         for s in (0, 1, 3):  # step 2 never sent: the recorder must count it lost
             pot.pub.put(encode(Potentials(s, s - 10.0, np.arange(15.0) + s)), timestamp=stamp)
@@ -175,7 +176,7 @@ def test_recorder_keeps_every_sample_unchanged(spawn, port, prefix, tmp_path):
         ses.put(f"{prefix}/elsewhere", b"hello", encoding="text/plain;odd")
         ses.put(f"{prefix}/raw", b"\xff\xfe")
         stamp_ns = int(stamp.get_time().timestamp() * 1e9)
-        common.Out(ses, k.events, Event).put(Event(31, 20.0, "plant", "end", "{}"))
+        runtime.Out(ses, k.events, Event).put(Event(31, 20.0, "plant", "end", "{}"))
         assert rec.wait(30) == 0
     finally:
         ses.close()
@@ -183,7 +184,7 @@ def test_recorder_keeps_every_sample_unchanged(spawn, port, prefix, tmp_path):
         r = make_reader(f)
         summary = r.get_summary()
         assert summary is not None  # finished, with its footer
-        assert r.get_header().library == f"spikeloop {common.VERSION}" and r.get_header().profile == "ros2"
+        assert r.get_header().library == f"spikeloop {__version__}" and r.get_header().profile == "ros2"
         meta = {m.name: m.metadata for m in r.iter_metadata()}
         assert meta["spikeloop.run"]["fingerprint"] == info.fingerprint
         assert meta["spikeloop.run"]["seed"] == "4" and meta["spikeloop.run"]["prefix"] == prefix
@@ -256,11 +257,11 @@ def test_recorder_counts_steps_lost_before_its_first_sample_and_late_ones_apart(
         plant_token = ses.liveliness().declare_token(k.alive("plant"))  # noqa: F841
         rec = spawn.node("recorder", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--out", str(path),
                          "--wait-for", "none")
-        assert not common.wait_for_tokens(ses, k, ["recorder"], 60)
-        pot = common.Out(ses, k.potentials, Potentials)
+        assert not runtime.wait_for_tokens(ses, k, ["recorder"], 60)
+        pot = runtime.Out(ses, k.potentials, Potentials)
         for s in (2, 3, 5, 4, 6):
             pot.put(Potentials(s, s - 10.0, np.zeros(15)))
-        common.Out(ses, k.events, Event).put(Event(7, -3.0, "plant", "end", "{}"))
+        runtime.Out(ses, k.events, Event).put(Event(7, -3.0, "plant", "end", "{}"))
         assert rec.wait(30) == 0, rec.err[-2000:]
     finally:
         ses.close()
@@ -290,10 +291,10 @@ def test_realtime_hold_stops_at_staleness_and_the_counters_add_up(spawn, port, p
     ses = session_on(port)
     on_time, late = set(), 0
     try:
-        inbox = common.Inbox()
+        inbox = runtime.Inbox()
         subs = [inbox.subscribe(ses, k.potentials, "pot"), inbox.subscribe(ses, k.applied, "applied"),  # noqa: F841
                 inbox.subscribe(ses, k.events, "events")]
-        out = common.Out(ses, k.currents, Currents)
+        out = runtime.Out(ses, k.currents, Currents)
         plant = spawn.node(
             "plant", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder", "--progress", "0",
             *(a for s in ("clock.mode=realtime", "clock.speed=0.05", "task.t_e=96") for a in ("--set", s)),

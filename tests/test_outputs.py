@@ -17,8 +17,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from spikeloop.nodes import recover as recover_cmd
-from spikeloop.nodes import report as report_cmd
+from spikeloop.tools import cli
+from spikeloop.tools import report as report_cmd
 
 from .conftest import REPO, launch
 from .test_recordings import write_recording
@@ -27,7 +27,7 @@ PRECIOUS = b"a user's file, not to be lost\n"
 
 
 def spikeloop(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "spikeloop.nodes.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "spikeloop", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=REPO)
 
 
@@ -158,13 +158,13 @@ def broken_copy(recording: Path, path: Path) -> Path:
 def test_recover_refuses_an_existing_output(recording, tmp_path, capsys):
     broken = broken_copy(recording, tmp_path / "b.mcap")
     out = precious(tmp_path / "e.mcap")
-    assert recover_cmd.main([str(broken), str(out)]) == 2
+    assert cli.main(["recover", str(broken), str(out)]) == 2
     one_line_error(capsys.readouterr().err, str(out), "exists", "--overwrite")
     assert out.read_bytes() == PRECIOUS
     # a 100-byte input recovers to nothing: still no reason to lose the file
     tiny = tmp_path / "tiny.mcap"
     tiny.write_bytes(recording.read_bytes()[:100])
-    assert recover_cmd.main([str(tiny), str(out)]) == 2
+    assert cli.main(["recover", str(tiny), str(out)]) == 2
     assert out.read_bytes() == PRECIOUS
     assert leftovers(tmp_path) == []
 
@@ -172,7 +172,7 @@ def test_recover_refuses_an_existing_output(recording, tmp_path, capsys):
 def test_recover_with_overwrite_replaces_the_output(recording, tmp_path, capsys):
     broken = broken_copy(recording, tmp_path / "b.mcap")
     out = precious(tmp_path / "e.mcap")
-    assert recover_cmd.main([str(broken), str(out), "--overwrite"]) == 0
+    assert cli.main(["recover", str(broken), str(out), "--overwrite"]) == 0
     with open(out, "rb") as f:
         assert make_reader(f).get_summary().statistics.message_count > 0
     assert leftovers(tmp_path) == []
@@ -182,18 +182,18 @@ def test_recover_reads_the_unfinished_file_a_killed_recorder_left(recording, tmp
     name = tmp_path / "k.mcap"
     broken_copy(recording, tmp_path / "k.mcap.part")
     fixed = tmp_path / "fixed.mcap"
-    assert recover_cmd.main([str(name), str(fixed)]) == 0
+    assert cli.main(["recover", str(name), str(fixed)]) == 0
     assert "k.mcap.part" in capsys.readouterr().out
     with open(fixed, "rb") as f:
         assert make_reader(f).get_summary().statistics.message_count > 0
     # the natural next step: recover it under the name the recorder would have given it
-    assert recover_cmd.main([str(name), str(name)]) == 0
+    assert cli.main(["recover", str(name), str(name)]) == 0
     assert name.read_bytes() == fixed.read_bytes()
 
 
 def test_recover_into_a_missing_folder_creates_it(recording, tmp_path, capsys):
     out = tmp_path / "new" / "folder" / "f.mcap"
-    assert recover_cmd.main([str(recording), str(out)]) == 0
+    assert cli.main(["recover", str(recording), str(out)]) == 0
     with open(out, "rb") as f:
         assert make_reader(f).get_summary() is not None
 
@@ -232,7 +232,7 @@ def test_recover_keeps_each_attachments_own_times(tmp_path, capsys):
         w.add_attachment(create_time=333_000, log_time=44, name="b.txt", media_type="text/plain", data=b"b")
     # no finish(): a truncated file, as a killed recorder leaves it
     fixed = tmp_path / "fixed.mcap"
-    assert recover_cmd.main([str(src), str(fixed)]) == 0
+    assert cli.main(["recover", str(src), str(fixed)]) == 0
     with open(fixed, "rb") as f:
         got = {a.name: (a.create_time, a.log_time, bytes(a.data)) for a in make_reader(f).iter_attachments()}
     assert got == {"a.txt": (111, 222_000, b"a"), "b.txt": (333_000, 44, b"b")}
@@ -245,11 +245,11 @@ def test_report_plots_refuse_to_replace_existing_figures(recording, tmp_path, ca
     plots = tmp_path / "plots"
     plots.mkdir()
     kept = precious(plots / "raster.png")
-    assert report_cmd.main([str(recording), "--plots", str(plots)]) == 2
+    assert cli.main(["report", str(recording), "--plots", str(plots)]) == 2
     one_line_error(capsys.readouterr().err, str(kept), "exists", "--overwrite")
     assert kept.read_bytes() == PRECIOUS
     assert sorted(p.name for p in plots.iterdir()) == ["raster.png"], "nothing written beside a refused figure"
-    assert report_cmd.main([str(recording), "--plots", str(plots), "--overwrite", "--json"]) == 0
+    assert cli.main(["report", str(recording), "--plots", str(plots), "--overwrite", "--json"]) == 0
     written = json.loads(capsys.readouterr().out)["plots"]
     assert sorted(Path(p).name for p in written) == sorted(report_cmd.PLOTS)
     assert kept.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -304,7 +304,7 @@ def test_replay_of_a_foreign_recording_names_the_topic_zenoh_refuses(tmp_path):
 
 
 def test_a_file_that_appears_while_an_output_is_written_is_not_replaced(tmp_path):
-    from spikeloop.nodes.outputs import Output, OutputError
+    from spikeloop.tools.outputs import Output, OutputError
 
     target = tmp_path / "o.mcap"
     out = Output(target)
@@ -317,7 +317,7 @@ def test_a_file_that_appears_while_an_output_is_written_is_not_replaced(tmp_path
 
 
 def test_an_output_that_fails_while_written_leaves_nothing(tmp_path):
-    from spikeloop.nodes.outputs import Output
+    from spikeloop.tools.outputs import Output
 
     target = tmp_path / "o.mcap"
     with pytest.raises(RuntimeError):

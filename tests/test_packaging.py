@@ -14,7 +14,7 @@ def test_only_spikeloop_is_importable_at_top_level(tmp_path):
     for name in ("messages", "nodes", "benchmarks"):
         r = _py(f"import {name}", tmp_path)
         assert r.returncode != 0 and "ModuleNotFoundError" in r.stderr, (name, r.stdout, r.stderr)
-    r = _py("import spikeloop.nodes.cli, spikeloop.messages, spikeloop.benchmarks.soak", tmp_path)
+    r = _py("import spikeloop.tools.cli, spikeloop.messages, spikeloop.benchmarks.soak", tmp_path)
     assert r.returncode == 0, r.stderr
 
 
@@ -25,6 +25,6 @@ def test_a_users_messages_py_does_not_shadow_the_contract(tmp_path):
     r = subprocess.run([sys.executable, "-m", "spikeloop.nodes.plant", "--help"], cwd=tmp_path,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "shadowed" not in r.stderr + r.stdout, r.stderr
-    r = subprocess.run([sys.executable, "-m", "spikeloop.nodes.cli", "bench", "--help"], cwd=tmp_path,
+    r = subprocess.run([sys.executable, "-m", "spikeloop.tools.cli", "bench", "--help"], cwd=tmp_path,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr

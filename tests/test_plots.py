@@ -14,9 +14,10 @@ from matplotlib.image import imread
 from matplotlib.text import Annotation
 from mcap.reader import make_reader
 
+from spikeloop.tools import cli
 from spikeloop.messages import Currents, Keys, Potentials, decode
-from spikeloop.nodes import report as report_cmd
-from spikeloop.nodes.recording import open_recording
+from spikeloop.tools import report as report_cmd
+from spikeloop.tools.recording import open_recording
 from tests.test_recordings import write_recording
 
 
@@ -34,7 +35,7 @@ def drawn(tmp_path_factory):
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(report_cmd, "_save", save)
-        assert report_cmd.main([str(path), "--plots", str(d / "out"), "--json"]) == 0
+        assert cli.main(["report", str(path), "--plots", str(d / "out"), "--json"]) == 0
     cfg = made["cfg"]
     k, init = Keys("spikeloop"), cfg.init.steps
     with open(path, "rb") as f:

@@ -10,7 +10,7 @@ import numpy as np
 from spikeloop import config
 from spikeloop.anytime import plan_age_stats
 from spikeloop.network import generate
-from spikeloop.nodes.recording import open_recording
+from spikeloop.tools.recording import open_recording
 from spikeloop.objective import fire_counts, period_success
 
 from .conftest import REPO
@@ -46,7 +46,7 @@ def test_realtime_run_with_the_default_policy_plans_and_measures(tmp_path):
     out = tmp_path / "rt.mcap"
     # open_loop: on a loaded machine the watchdog must not turn this into a test of the machine
     p = subprocess.run(
-        [sys.executable, "-m", "spikeloop.nodes.run", "paper-n15", "--clock", "realtime", "--t-end", "3000",
+        [sys.executable, "-m", "spikeloop", "run", "paper-n15", "--clock", "realtime", "--t-end", "3000",
          "--seed", "1", "--out", str(out), "--progress", "0", "--set", "faults.on_controller_lost=open_loop"],
         cwd=REPO, capture_output=True, text=True, timeout=300,
     )
@@ -61,10 +61,10 @@ def test_realtime_run_with_the_default_policy_plans_and_measures(tmp_path):
     assert ctl.get("plans_installed", 0) >= 1
     age = plan_age_stats(ctl)
     assert age["n"] > 0 and age["p50"] >= 1  # real time: every plan is made ahead of the steps it answers
-    rep = subprocess.run([sys.executable, "-m", "spikeloop.nodes.report", str(out)], cwd=REPO, capture_output=True,
+    rep = subprocess.run([sys.executable, "-m", "spikeloop", "report", str(out)], cwd=REPO, capture_output=True,
                          text=True, timeout=120)
     assert rep.returncode == 0 and "plan age [steps]" in rep.stdout and "period success:" in rep.stdout
-    info = subprocess.run([sys.executable, "-m", "spikeloop.nodes.info", str(out)], cwd=REPO, capture_output=True,
+    info = subprocess.run([sys.executable, "-m", "spikeloop", "info", str(out)], cwd=REPO, capture_output=True,
                           text=True, timeout=120)
     assert info.returncode == 0 and "answer latency [ms]" in info.stdout and "plan_age.1" not in info.stdout
 
@@ -74,7 +74,7 @@ def test_lockstep_anytime_over_the_bus_is_the_in_process_run(tmp_path):
 
     out = tmp_path / "ls.mcap"
     p = subprocess.run(
-        [sys.executable, "-m", "spikeloop.nodes.run", "paper-n15", "--controller", "anytime", "--t-end", "100",
+        [sys.executable, "-m", "spikeloop", "run", "paper-n15", "--controller", "anytime", "--t-end", "100",
          "--seed", "1", "--out", str(out), "--progress", "0"],
         cwd=REPO, capture_output=True, text=True, timeout=300,
     )

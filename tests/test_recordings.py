@@ -25,12 +25,11 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_ros2.decoder import DecoderFactory
 
+from spikeloop.tools import cli
 from spikeloop import messages
 from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo
-from spikeloop.nodes import info as info_cmd
-from spikeloop.nodes import recover as recover_cmd
-from spikeloop.nodes import report as report_cmd
-from spikeloop.nodes.recording import RUN_METADATA, open_recording, scan
+from spikeloop.tools import report as report_cmd
+from spikeloop.tools.recording import RUN_METADATA, open_recording, scan
 from spikeloop import config, controllers, episode
 from spikeloop.network import generate
 from spikeloop.observer import UObserver
@@ -143,7 +142,7 @@ def spikeloop_run(out: Path, seed: int = 3, controller: str = "default", timeout
     Returns the fires of the Table I the run printed and the recorder's message count.
     """
     proc = subprocess.run(
-        [sys.executable, "-m", "spikeloop.nodes.cli", "run", "paper-n15", "--seed", str(seed), "--controller", controller,
+        [sys.executable, "-m", "spikeloop", "run", "paper-n15", "--seed", str(seed), "--controller", controller,
          "--out", str(out)],
         capture_output=True, text=True, timeout=timeout, cwd=Path(__file__).resolve().parent.parent,
     )
@@ -168,7 +167,7 @@ def real(tmp_path_factory):
 
 def test_real_run_report_equals_what_the_run_printed_and_the_in_process_run(real, capsys):
     path, ran = real
-    assert report_cmd.main([str(path), "--json"]) == 0
+    assert cli.main(["report", str(path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     cfg = config.load("paper-n15")
     ep = episode.run(cfg, 3, "default")
@@ -180,12 +179,12 @@ def test_real_run_report_equals_what_the_run_printed_and_the_in_process_run(real
     assert out["margins"] == {"i1": m1, "i2": m2}
     line = f"margins: I1 (V1 - V2) {m1}, I2 (V2 - V1) {m2}  (the paper's: 6, 12)"
     assert line in ran["output"]
-    assert report_cmd.main([str(path)]) == 0 and line in capsys.readouterr().out
+    assert cli.main(["report", str(path)]) == 0 and line in capsys.readouterr().out
 
 
 def test_real_run_info_counts_and_ros2_decoding(real, capsys):
     path, ran = real
-    assert info_cmd.main([str(path), "--json"]) == 0
+    assert cli.main(["info", str(path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["finished"] and out["messages"] == ran["messages"]
     k = Keys(out["run"]["prefix"])
@@ -254,7 +253,7 @@ def test_run_metadata_and_trajectory_match_the_in_process_run(rec):
 
 def test_info_counts_equal_the_messages_written(rec, capsys):
     path, made = rec
-    assert info_cmd.main([str(path), "--json"]) == 0
+    assert cli.main(["info", str(path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert {t: v["count"] for t, v in out["topics"].items()} == made["counts"]
     assert out["messages"] == sum(made["counts"].values())
@@ -263,7 +262,7 @@ def test_info_counts_equal_the_messages_written(rec, capsys):
     assert out["topics"]["spikeloop/notes"]["encoding"] == UNKNOWN_ENCODING
     assert out["run"]["n"] == 15 and out["run"]["seed"] == 0 and out["run"]["preset"] == "paper-n15"
     assert out["steps"]["control"] == made["cfg"].n_steps
-    assert info_cmd.main([str(path)]) == 0
+    assert cli.main(["info", str(path)]) == 0
     text = capsys.readouterr().out
     assert "spikeloop/plant/potentials" in text and "finished" in text
 
@@ -277,7 +276,7 @@ def _png_size(path: Path) -> tuple[int, int]:
 def test_report_table_and_plots(rec, tmp_path, capsys):
     path, made = rec
     plots = tmp_path / "plots"
-    assert report_cmd.main([str(path), "--plots", str(plots), "--json"]) == 0
+    assert cli.main(["report", str(path), "--plots", str(plots), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     ep = made["episode"]
     assert out["fires"] == ep.fires.as_dict()
@@ -290,7 +289,7 @@ def test_report_table_and_plots(rec, tmp_path, capsys):
     for p in files:
         assert p.stat().st_size > 1000
         assert _png_size(p) == report_cmd.PLOTS[p.name]
-    assert report_cmd.main([str(path)]) == 0
+    assert cli.main(["report", str(path)]) == 0
     text = capsys.readouterr().out
     assert "5-9" in text and "10-14" in text and f"objective {ep.objective}" in text
 
@@ -302,7 +301,7 @@ def test_report_of_a_different_controller_differs(tmp_path, capsys):
     mb = write_recording(b, controller="constant")
     assert ma["episode"].fires != mb["episode"].fires
     for path, made in ((a, ma), (b, mb)):
-        assert report_cmd.main([str(path), "--json"]) == 0
+        assert cli.main(["report", str(path), "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["fires"] == made["episode"].fires.as_dict()
 
 
@@ -326,7 +325,7 @@ def test_recover_yields_a_readable_prefix_at_any_cut(tmp_path, capsys):
         broken, fixed = tmp_path / f"cut{i}.mcap", tmp_path / f"fixed{i}.mcap"
         broken.write_bytes(whole[:cut])
         assert open_recording(broken).finished is False
-        assert recover_cmd.main([str(broken), str(fixed)]) == 0
+        assert cli.main(["recover", str(broken), str(fixed)]) == 0
         with open(fixed, "rb") as f:
             reader = make_reader(f)
             assert reader.get_summary() is not None
@@ -345,7 +344,7 @@ def test_recover_yields_a_readable_prefix_at_any_cut(tmp_path, capsys):
 def test_recover_of_a_finished_file_keeps_everything(rec, tmp_path, capsys):
     path, made = rec
     fixed = tmp_path / "same.mcap"
-    assert recover_cmd.main([str(path), str(fixed)]) == 0
+    assert cli.main(["recover", str(path), str(fixed)]) == 0
     a, b = open_recording(path), open_recording(fixed)
     assert [(r.topic, r.data, r.log_time, r.publish_time, r.sequence, r.encoding) for r in a.records] == [
         (r.topic, r.data, r.log_time, r.publish_time, r.sequence, r.encoding) for r in b.records
@@ -366,24 +365,24 @@ def test_truncated_recording_reads_as_far_as_it_goes(rec, tmp_path, capsys):
     assert r.run().config == made["cfg"]
     traj = r.trajectory()
     assert not traj.complete
-    assert info_cmd.main([str(broken), "--json"]) == 0
+    assert cli.main(["info", str(broken), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["finished"] is False and out["lost_bytes"] == s.lost_bytes
-    assert report_cmd.main([str(broken), "--json"]) == 0
+    assert cli.main(["report", str(broken), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["complete"] is False
 
 
 def test_not_an_mcap_file_is_an_error(tmp_path, capsys):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"hello world" * 10)
-    assert info_cmd.main([str(bad)]) == 2
-    assert recover_cmd.main([str(bad), str(tmp_path / "out.mcap")]) == 2
+    assert cli.main(["info", str(bad)]) == 2
+    assert cli.main(["recover", str(bad), str(tmp_path / "out.mcap")]) == 2
     assert "not an MCAP file" in capsys.readouterr().err
 
 
 def test_cli_dispatch_runs_info(rec):
     path, _ = rec
-    out = subprocess.run([sys.executable, "-m", "spikeloop.nodes.cli", "info", str(path)], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-m", "spikeloop", "info", str(path)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert "paper-n15" in out.stdout
 

@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 import zenoh
 
+from spikeloop.tools import cli
 from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo, encode, zenoh_encoding
-from spikeloop.nodes import common
+from spikeloop.nodes import runtime
 from spikeloop.nodes import recorder
-from spikeloop.nodes import recover as recover_cmd
 from spikeloop import config
 
 from .conftest import REPO
@@ -35,11 +35,11 @@ RNG = random.Random(20240611)
 
 
 def test_default_session_listens_on_loopback_only_without_multicast():
-    conf = common.zenoh_config()
+    conf = runtime.zenoh_config()
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     # --connect adds a peer but never widens what a node listens on
-    conf = common.zenoh_config(connect=["tcp/127.0.0.1:1"])
+    conf = runtime.zenoh_config(connect=["tcp/127.0.0.1:1"])
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
 
 
@@ -53,7 +53,7 @@ class Launch:
         self.err_path, self.out_path = tmp / "run.err", tmp / "run.out"
         self._o, self._e = open(self.out_path, "w"), open(self.err_path, "w")
         self.p = subprocess.Popen(
-            [sys.executable, "-m", "spikeloop.nodes.run", *args], stdout=self._o, stderr=self._e, cwd=REPO, start_new_session=True
+            [sys.executable, "-m", "spikeloop", "run", *args], stdout=self._o, stderr=self._e, cwd=REPO, start_new_session=True
         )
 
     @property
@@ -188,7 +188,7 @@ def test_garbage_from_an_independent_session_is_counted_recorded_and_never_appli
             i += 1
             time.sleep(0.002)
 
-    ses = zenoh.open(common.zenoh_config(listen=[ep]))
+    ses = zenoh.open(runtime.zenoh_config(listen=[ep]))
     t = threading.Thread(target=inject, daemon=True)
     junk_q = ses.declare_queryable(k.runinfo, lambda q: q.reply(k.runinfo, pick.choice(junk), encoding=zenoh_encoding(RunInfo)))
     # The plant answers the query as well, and its potentials tell which step it awaits.
@@ -330,7 +330,7 @@ def test_recorder_killed_leaves_a_file_recoverable_up_to_its_last_chunk(run, tmp
     assert not path.exists() and (tmp_path / "k.mcap.part").is_file()
     assert f"unfinished in {path}.part" in la.out
     fixed = tmp_path / "fixed.mcap"
-    assert recover_cmd.main([str(path), str(fixed)]) == 0
+    assert cli.main(["recover", str(path), str(fixed)]) == 0
     summary, meta, topics = read(fixed)
     assert "spikeloop.run" in meta
     last = max(m.log_time for msgs in topics.values() for _, m in msgs)

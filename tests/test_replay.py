@@ -28,8 +28,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from spikeloop.nodes.common import free_port, zenoh_config
-from spikeloop.nodes.recording import open_recording
+from spikeloop.nodes.runtime import free_port, zenoh_config
+from spikeloop.tools.recording import open_recording
 from tests.test_recordings import spikeloop_run, write_recording
 
 MEDIAN_JITTER_MS = 25.0
@@ -79,7 +79,7 @@ def listener():
 
 def spikeloop(*argv: str, timeout: float = 90) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "spikeloop.nodes.cli", *argv], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "spikeloop", *argv], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT, env=env)
 
 
@@ -168,7 +168,7 @@ def test_loop_starts_over_until_interrupted(tmp_path, listener):
     write_recording(path, overrides=("task.t_e=10", "task.t_s=5"))
     want = [(r.topic, r.data) for r in open_recording(path).records]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.Popen([sys.executable, "-m", "spikeloop.nodes.cli", "replay", str(path), "--as-fast-as-possible",
+    p = subprocess.Popen([sys.executable, "-m", "spikeloop", "replay", str(path), "--as-fast-as-possible",
                           "--loop", "--connect", listener.endpoint], cwd=ROOT, env=env,
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:

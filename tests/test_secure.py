@@ -11,7 +11,8 @@ import numpy as np
 import zenoh
 
 from spikeloop.messages import Currents, Keys, Potentials, encode, zenoh_encoding
-from spikeloop.nodes import common, secure_config
+from spikeloop.nodes import runtime
+from spikeloop.tools import secure_config
 from spikeloop import config
 
 from .test_closed_loop import by_suffix, decoded, read
@@ -23,7 +24,7 @@ FAKE_V = -12.5  # a potential no plant of this run publishes
 
 
 def session(path, **replace) -> zenoh.Session:
-    conf = common.zenoh_config(file=str(path))
+    conf = runtime.zenoh_config(file=str(path))
     for key, value in replace.items():
         conf.insert_json5(key, json.dumps(value))
     return zenoh.open(conf)
@@ -34,7 +35,7 @@ def test_generated_files_are_private_and_every_config_loads(tmp_path):
     assert stat.S_IMODE((tmp_path / "sec").stat().st_mode) == 0o700
     assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in (tmp_path / "sec").iterdir())
     for node, path in paths.items():
-        conf = common.zenoh_config(file=str(path))
+        conf = runtime.zenoh_config(file=str(path))
         listen = json.loads(conf.get_json("listen/endpoints"))
         assert all(e.startswith("tls/127.0.0.1:") for e in listen)
         assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
@@ -56,7 +57,7 @@ def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_pat
     # A node of this CA, but not the controller: it links up, and its puts on currents are denied.
     intruder = session(paths["recorder"])
     # No certificate at all, and the wrong password: neither gets a link.
-    plain = zenoh.open(common.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
+    plain = zenoh.open(runtime.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
     wrong = session(paths["recorder"], **{"transport/auth/usrpwd/password": "guess"})
     # A second controller identity: it may put currents, but nothing under plant/.
     posing = session(paths["controller"])

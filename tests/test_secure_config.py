@@ -8,7 +8,8 @@ import stat
 
 import pytest
 
-from spikeloop.nodes import secure_config
+from spikeloop.tools import cli
+from spikeloop.tools import secure_config
 
 
 def snapshot(folder):
@@ -20,7 +21,7 @@ def mode(path) -> int:
 
 
 def run(capsys, *argv: str) -> tuple[int, str]:
-    rc = secure_config.main(list(argv))
+    rc = cli.main(["secure-config", *argv])
     cap = capsys.readouterr()
     return rc, cap.out + cap.err
 

@@ -8,8 +8,9 @@ import zenoh
 
 from spikeloop import config
 from spikeloop.messages import Keys, RunInfo, encode, zenoh_encoding
+from spikeloop import __version__
 from spikeloop.network import generate
-from spikeloop.nodes import common
+from spikeloop.nodes import runtime
 
 # Generous: other people's load on the machine slows start-up, never the verdict.
 START_S = 90
@@ -38,10 +39,10 @@ def test_a_plant_refuses_to_step_when_another_answers_beside_it(spawn, port, pre
     k = Keys(prefix)
     cfg = config.load("paper-n15")
     net = generate(cfg, 1)
-    other = encode(RunInfo(cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), 1, common.VERSION))
+    other = encode(RunInfo(cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), 1, __version__))
     p = plant(spawn, prefix, 0, "--listen", f"tcp/127.0.0.1:{port}")
     p.wait_for_text("waiting for controller", START_S)
-    ses = zenoh.open(common.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
+    ses = zenoh.open(runtime.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
     try:
         q = ses.declare_queryable(k.runinfo, lambda qq: qq.reply(k.runinfo, other, encoding=zenoh_encoding(RunInfo)))  # noqa: F841
         sub = ses.declare_subscriber(k.potentials, lambda s: None)  # noqa: F841
@@ -55,7 +56,7 @@ def test_a_plant_refuses_to_step_when_another_answers_beside_it(spawn, port, pre
 
 def test_controller_and_recorder_refuse_two_plants(spawn, tmp_path, prefix):
     """Two plants that cannot see each other (own ports), both reached by the controller and the recorder."""
-    ports = [common.free_port(), common.free_port()]
+    ports = [runtime.free_port(), runtime.free_port()]
     plants = [plant(spawn, prefix, s, "--listen", f"tcp/127.0.0.1:{p}", label=f"plant-{s}") for s, p in enumerate(ports)]
     for pl in plants:
         pl.wait_for_text("waiting for controller", START_S)

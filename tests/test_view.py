@@ -18,7 +18,7 @@ from mcap_ros2.decoder import DecoderFactory  # noqa: E402
 
 from spikeloop import config  # noqa: E402
 from spikeloop.messages import Keys  # noqa: E402
-from spikeloop.nodes.common import free_port  # noqa: E402
+from spikeloop.nodes.runtime import free_port  # noqa: E402
 
 from .test_recordings import write_recording  # noqa: E402
 
@@ -174,7 +174,7 @@ def test_view_without_the_sdk_names_the_extra(tmp_path):
             "    if name == 'foxglove': raise ImportError(name)\n"
             "    return real(name, *a, **k)\n"
             "builtins.__import__ = imp\n"
-            "from spikeloop.nodes import view; sys.exit(view.main([]))")
+            "from spikeloop.tools import cli; sys.exit(cli.main(['view']))")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2
     assert p.stderr.strip() == "spikeloop view: spikeloop view needs the foxglove-sdk package: pip install 'spikeloop[view]'"

@@ -63,12 +63,13 @@ def source(path: Path) -> Path:
     return part_path(path)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="spikeloop recover", description=__doc__.splitlines()[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("broken", help="a truncated (or any) MCAP recording")
     p.add_argument("fixed", help="where to write the rewritten, indexed file")
     p.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
-    args = p.parse_args(argv)
+
+
+def main(args: argparse.Namespace) -> int:
     given, dst = Path(args.broken), Path(args.fixed)
     src = source(given)
     if src.resolve() == dst.resolve():
@@ -117,4 +118,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from spikeloop.tools.cli import main as cli_main
+
+    sys.exit(cli_main(["recover", *sys.argv[1:]]))

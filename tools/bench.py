@@ -66,7 +66,7 @@ def machine() -> dict:
 
 def part_controller(quick: bool, log) -> dict:
     from spikeloop import config, episode
-    from spikeloop.nodes import evaluate
+    from spikeloop.tools import evaluate
 
     seeds = range(1) if quick else range(3)
     out = {"seeds": list(seeds), "baseline": "paper's published mean solve time per step (constant, not re-measured)"}
@@ -142,18 +142,23 @@ def part_view(quick: bool, log) -> dict:
     return view_overhead.bench("paper-n30", 1000.0 if quick else 2000.0, 1 if quick else 3, log=log)
 
 
-def main(argv: list[str] | None = None) -> int:
+def add_arguments(ap: argparse.ArgumentParser) -> None:
     from spikeloop.benchmarks.realtime import parse_seeds
 
-    ap = argparse.ArgumentParser(prog="spikeloop bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object with every figure")
     ap.add_argument("--quick", action="store_true", help="fewer seeds and steps: about a minute")
     ap.add_argument("--only", nargs="+", choices=PARTS, default=None, metavar="NAME", help=f"parts: {', '.join(PARTS)}")
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 5), metavar="A:B", help="realtime part (default 0:5)")
     ap.add_argument("--seconds", type=float, default=None, metavar="S", help="realtime part: real time per run (60; 10 with --quick)")
-    args = ap.parse_args(argv)
+
+
+def check_args(args: argparse.Namespace) -> str | None:
     if args.seconds is not None and not args.seconds > 0:
-        ap.error(f"--seconds must be > 0, got {args.seconds:g}")
+        return f"--seconds must be > 0, got {args.seconds:g}"
+    return None
+
+
+def main(args: argparse.Namespace) -> int:
     log = lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True)  # noqa: E731
     funcs = {"controller": part_controller, "loop": part_loop, "plant": part_plant,
              "recorder": part_recorder, "soak": part_soak, "cuda": part_cuda, "view": part_view,
@@ -254,4 +259,6 @@ def render(r: dict) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from spikeloop.tools.cli import main as cli_main
+
+    sys.exit(cli_main(["bench", *sys.argv[1:]]))

@@ -157,8 +157,7 @@ def render(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="spikeloop evaluate", description=__doc__.splitlines()[0])
+def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("config", help="preset name (e.g. paper-n15) or TOML file")
     ap.add_argument("--seeds", default="0:20", help="seed range A:B (B exclusive), default 0:20")
     ap.add_argument("--controller", default=None, help="controller name (default: controller.name)")
@@ -166,7 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default=None, help="controller device: cpu or cuda (falls back to cpu)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    args = ap.parse_args(argv)
+
+
+def main(args: argparse.Namespace) -> int:
     try:
         cfg = config.load(args.config, args.overrides + ([f"controller.device={args.device}"] if args.device else []))
         seeds = parse_seeds(args.seeds)
@@ -184,4 +185,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from spikeloop.tools.cli import main as cli_main
+
+    sys.exit(cli_main(["evaluate", *sys.argv[1:]]))

@@ -143,15 +143,16 @@ def run_of(spec: str, seed: int, overrides: list[str], prefix: str | None):
     return cfg, generate(cfg, seed), prefix or DEFAULT_PREFIX
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="spikeloop layout", description=__doc__.split("\n\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, metavar="PRESET_OR_REC", help="preset name, TOML file or .mcap recording")
     p.add_argument("--out", required=True, type=Path, metavar="F.json", help="layout file to write")
     p.add_argument("--seed", type=int, default=0, help="network seed for a preset (default 0)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--prefix", default=None, help=f"key prefix (default: the recording's, else {DEFAULT_PREFIX})")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
-    args = p.parse_args(argv)
+
+
+def main(args: argparse.Namespace) -> int:
     from spikeloop.config import ConfigError
 
     from .recording import RecordingError
@@ -175,4 +176,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from spikeloop.tools.cli import main as cli_main
+
+    sys.exit(cli_main(["layout", *sys.argv[1:]]))

@@ -459,15 +459,16 @@ def plots(r: Recording, out: Path, formats: tuple[str, ...] = ("png",), overwrit
     return paths
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="spikeloop report", description=__doc__.splitlines()[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", help="an MCAP file written by spikeloop recorder")
     p.add_argument("--plots", metavar="DIR", default=None, help="write the figures into DIR")
     p.add_argument("--format", nargs="+", choices=FORMATS, default=["png"], metavar="FMT",
                    help="figure formats: png, svg or both (default png)")
     p.add_argument("--overwrite", action="store_true", help="replace figures already in DIR (default: refuse)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
-    args = p.parse_args(argv)
+
+
+def main(args: argparse.Namespace) -> int:
     try:
         r = open_recording(args.recording)
         a = analyse(r)
@@ -481,4 +482,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from spikeloop.tools.cli import main as cli_main
+
+    sys.exit(cli_main(["report", *sys.argv[1:]]))

@@ -39,8 +39,9 @@ from spikeloop import config as cfgmod
 from spikeloop.objective import margins_text
 from spikeloop import controllers
 
-from . import common, outputs
-from .plant import SUMMARY_TAG
+from . import outputs
+from spikeloop.nodes import options, runtime
+from spikeloop.nodes.plant import SUMMARY_TAG
 
 ORDER = ("plant", "recorder", "controller")
 # How long the others may take to wind down once the plant has finished.
@@ -67,22 +68,20 @@ def port_in_use(port: int) -> str | None:
     return None
 
 
-def parse(argv) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="spikeloop run", description=__doc__.split("\n\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", metavar="PRESET_OR_TOML", help=f"preset ({', '.join(cfgmod.preset_names())}) or TOML file")
     p.add_argument("--out", type=Path, default=None, help="recording (default recordings/<preset>-s<seed>-<time>.mcap)")
     p.add_argument("--overwrite", action="store_true", help=outputs.OVERWRITE_HELP)
-    p.add_argument("--seed", type=common.seed_arg, default=0)
+    p.add_argument("--seed", type=options.seed_arg, default=0)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="overrides clock.mode")
     p.add_argument("--controller", default=None, metavar="NAME", help="policy (default: the config's)")
     p.add_argument("--device", default=None, metavar="DEV", help="controller device: cpu or cuda (falls back to cpu)")
     p.add_argument("--t-end", type=float, default=None, metavar="MS", help="run length (task.t_e) in ms")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
-    p.add_argument("--prefix", type=common.prefix_arg, default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})")
+    p.add_argument("--prefix", type=options.prefix_arg, default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})")
     p.add_argument("--port", type=port_arg, default=None, help="loopback port of the plant (default: a free one)")
     p.add_argument("--wait-timeout", type=float, default=60.0, metavar="S")
     p.add_argument("--progress", type=int, default=None, metavar="N", help="plant progress every N control steps")
-    return p.parse_args(argv)
 
 
 def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> bool:
@@ -194,10 +193,9 @@ def table(summary: dict, spec_name: str) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse(argv)
+def main(args: argparse.Namespace) -> int:
     try:
-        sets = common.overrides(args) + ([f"clock.mode={args.clock}"] if args.clock else [])
+        sets = options.overrides(args) + ([f"clock.mode={args.clock}"] if args.clock else [])
         # the plant's resolved config names the policy, so the recording does too
         sets += [f"controller.name={args.controller}"] if args.controller else []
         cfg = cfgmod.load(args.spec, sets)
@@ -219,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"spikeloop run: {exc}", file=sys.stderr)
         return 2
     before = outputs.identity(out)
-    port = args.port or common.free_port()
+    port = args.port or runtime.free_port()
     prefix = args.prefix
     bus = ["--prefix", prefix, "--wait-timeout", str(args.wait_timeout)]
     here = ["--connect", f"tcp/127.0.0.1:{port}"]
@@ -230,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         "recorder": [*here, "--out", str(out), *bus] + (["--overwrite"] if args.overwrite else []),
         "controller": [*here, *bus] + (["--device", args.device] if args.device else []),
     }
-    stop = common.stop_on_signals()
+    stop = runtime.stop_on_signals()
     print(f"run {name} seed {args.seed}, clock {cfg.clock.mode}, prefix {prefix}, port {port}, recording {out}")
     summary: dict = {}
     nodes: dict[str, Node] = {}
@@ -301,4 +299,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from spikeloop.tools.cli import main as cli_main
+
+    sys.exit(cli_main(["run", *sys.argv[1:]]))

@@ -135,11 +135,12 @@ def _short(values: list[int]) -> str:
     return ",".join(map(str, values[:10])) + (f",... ({len(values)})" if len(values) > 10 else "")
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="spikeloop info", description=__doc__.splitlines()[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", help="an MCAP file written by spikeloop recorder")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
-    args = p.parse_args(argv)
+
+
+def main(args: argparse.Namespace) -> int:
     try:
         s = summarize(args.recording)
     except RecordingError as exc:
@@ -150,4 +151,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from spikeloop.tools.cli import main as cli_main
+
+    sys.exit(cli_main(["info", *sys.argv[1:]]))

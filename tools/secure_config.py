@@ -215,14 +215,15 @@ def generate(
     return paths
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="spikeloop secure-config", description=__doc__.split("\n\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("outdir", type=Path, help="folder for the CA, certificates, users and node configs")
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key prefix the access rules cover (default {DEFAULT_PREFIX})")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"the plant's TLS port on 127.0.0.1 (default {DEFAULT_PORT})")
     p.add_argument("--days", type=int, default=365, help="certificate validity (default 365)")
     p.add_argument("--force", action="store_true", help="replace credentials already in OUTDIR (new CA, keys, passwords)")
-    args = p.parse_args(argv)
+
+
+def main(args: argparse.Namespace) -> int:
     try:
         paths = generate(args.outdir, args.prefix, args.port, args.days, args.force)
     except (OSError, ValueError) as exc:
@@ -235,4 +236,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from spikeloop.tools.cli import main as cli_main
+
+    sys.exit(cli_main(["secure-config", *sys.argv[1:]]))

@@ -1,0 +1,139 @@
+"""Command-line options shared by the nodes and the tools: argparse types and option groups.
+
+Nodes are Zenoh peers listening on loopback only, with multicast scouting off,
+unless told otherwise (``--listen`` / ``--connect`` / ``--zenoh-config``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+from spikeloop.messages import DEFAULT_PREFIX, Keys
+
+
+# Loopback, ephemeral port: a node reachable only from this machine.
+DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+
+
+# Zenoh accepts `tcp/127.0.0.1:notaport` as a connect endpoint and then only
+# retries it forever, so endpoints with a port are checked here.
+_PORTED = ("tcp", "udp", "tls", "quic", "ws")
+
+
+_ENDPOINT = re.compile(r"^(?P<proto>[A-Za-z0-9_-]+)/(?P<addr>[^?#]+)(?:[?#].*)?$")
+
+
+def endpoint(text: str) -> str:
+    """argparse type of --listen / --connect: `<protocol>/<address>`, a port 0..65535 where there is one."""
+    m = _ENDPOINT.match(text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"invalid endpoint {text!r}: expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+    if m["proto"] in _PORTED:
+        host, sep, port = m["addr"].rpartition(":")
+        if not sep or not host or not port.isdigit() or int(port) > 65535:
+            raise argparse.ArgumentTypeError(
+                f"invalid endpoint {text!r}: {m['proto']}/ needs HOST:PORT with a port in 0..65535"
+            )
+    return text
+
+
+def existing_file(text: str) -> str:
+    """argparse type of an input file that must be there (--zenoh-config)."""
+    if not Path(text).is_file():
+        raise argparse.ArgumentTypeError(f"no such file: {text}")
+    return text
+
+
+def seed_arg(text: str) -> int:
+    """argparse type of --seed: numpy seeds are integers >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def prefix_arg(text: str) -> str:
+    """argparse type of --prefix: a key expression spikeloop can put its keys under."""
+    try:
+        Keys(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True, explicit: bool = False) -> None:
+    """Options every node takes; `config=False` for nodes that take no config at all.
+
+    `explicit=True` is for nodes that take the run from the plant: --config and
+    --seed then default to None, so that only values the user actually gave
+    are checked against the plant's.
+    """
+    if config:
+        parser.add_argument(
+            "--config", default=None if explicit else "paper-n15",
+            help="preset name or TOML file" + (" (checked against the plant's)" if explicit else " (default paper-n15)"),
+        )
+        parser.add_argument(
+            "--seed", type=seed_arg, default=None if explicit else 0,
+            help="network and initial-current seed" + (" (checked against the plant's)" if explicit else " (default 0)"),
+        )
+        parser.add_argument(
+            "--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+            help="override a TOML field, e.g. --set synapse.model=hard (repeatable)",
+        )
+        parser.add_argument("--t-end", type=float, default=None, metavar="MS", help="run length (task.t_e) in ms")
+    parser.add_argument("--prefix", type=prefix_arg, default=DEFAULT_PREFIX, help=f"key-expression prefix (default {DEFAULT_PREFIX})")
+    parser.add_argument(
+        "--listen", action="append", type=endpoint, default=[], metavar="ENDPOINT",
+        help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_LISTEN})",
+    )
+    parser.add_argument(
+        "--connect", action="append", type=endpoint, default=[], metavar="ENDPOINT", help="Zenoh endpoint to connect to"
+    )
+    parser.add_argument(
+        "--zenoh-config", type=existing_file, default=None, metavar="FILE", help="a Zenoh JSON5 config file (secure profile)"
+    )
+
+
+def add_wait_timeout(parser: argparse.ArgumentParser, default: float = 60.0) -> None:
+    parser.add_argument(
+        "--wait-timeout", type=float, default=default, metavar="S",
+        help=f"how long to wait for the other nodes at start-up (default {default:g} s)",
+    )
+
+
+def overrides(args: argparse.Namespace) -> list[str]:
+    """The --set list with --t-end folded in."""
+    out = list(getattr(args, "overrides", []) or [])
+    if getattr(args, "t_end", None) is not None:
+        out.append(f"task.t_e={float(args.t_end)}")
+    return out
+
+
+def first_paragraph(doc: str | None) -> str:
+    return (doc or "").strip().split("\n\n")[0].strip()
+
+
+def run_verb(module, parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    """Parse `argv` with a parser `module.add_arguments` filled, check, and run `module.main`."""
+    args = parser.parse_args(argv)
+    check = getattr(module, "check_args", None)
+    problem = check(args) if check else None
+    if problem:
+        parser.error(problem)
+    return int(module.main(args) or 0)
+
+
+def script(module_name: str, command: str) -> int:
+    """`python -m spikeloop.nodes.<name>`: the command, without the rest of the tree (how `run` starts nodes)."""
+    import sys
+
+    module = sys.modules[module_name]
+    parser = argparse.ArgumentParser(prog=f"spikeloop {command}", description=first_paragraph(module.__doc__))
+    module.add_arguments(parser)
+    return run_verb(module, parser, sys.argv[1:])
