@@ -9,6 +9,7 @@ Channels (see :class:`Keys`, prefix ``spikeloop`` by default)::
     <prefix>/controller/currents  Currents     controller -> plant
     <prefix>/plant/applied        Currents     what the plant applied
     <prefix>/plant/diagnostics    Diagnostics  plant counters
+    <prefix>/<node>/diagnostics   Diagnostics  any other node's counters
     <prefix>/events               Event        any node
     <prefix>/plant/runinfo        RunInfo      once at start, and a queryable
     <prefix>/alive/<node>                      liveliness tokens
@@ -32,6 +33,9 @@ name. Decoded arrays are writeable copies owned by the receiver. The codec
 checks structure only; whether values are finite or in range is for the
 receiver to judge (NaN and Inf decode fine).
 
+Node names, event kinds, the recording's metadata name and the encodings are
+in :mod:`.names` (:class:`NodeName`, :class:`EventKind`, :data:`RUN_METADATA`).
+
 Importing this package does not import zenoh; only :func:`zenoh_encoding` does.
 """
 
@@ -51,6 +55,7 @@ from .codec import (
     zenoh_encoding,
 )
 from .keys import DEFAULT_PREFIX, Keys
+from .names import MESSAGE_ENCODING, RUN_METADATA, RUN_OVER, SUMMARY_TAG, EventKind, NodeName
 from .types import ALL_TYPES, BY_SCHEMA_NAME, Currents, Diagnostics, Event, Potentials, RunInfo
 
 __all__ = [
@@ -61,6 +66,12 @@ __all__ = [
     "MAX_ELEMENTS",
     "MCAP_CHANNEL_METADATA",
     "MCAP_PROFILE",
+    "MESSAGE_ENCODING",
+    "RUN_METADATA",
+    "RUN_OVER",
+    "SUMMARY_TAG",
+    "EventKind",
+    "NodeName",
     "SCHEMA_ENCODING",
     "Currents",
     "DecodeError",

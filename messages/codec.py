@@ -26,20 +26,18 @@ from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 
 import numpy as np
 
+from .names import MCAP_PROFILE, SCHEMA_ENCODING
+from .names import MESSAGE_ENCODING as ENCODING
 from .types import ALL_TYPES, BY_SCHEMA_NAME
 
 if TYPE_CHECKING:
     import zenoh
 
-ENCODING = "cdr"
-SCHEMA_ENCODING = "ros2msg"
 ZENOH_ENCODING_PREFIX = "application/cdr"
 MAX_ELEMENTS = 10_000_000
 
-# The MCAP ROS 2 profile: readers such as rosbags refuse a file without it,
-# and take each channel's QoS from its "offered_qos_profiles" metadata.
-MCAP_PROFILE = "ros2"
-# What a spikeloop publisher offers, in rosbag2's integer form: reliable
+# Under the MCAP ROS 2 profile (MCAP_PROFILE) readers such as rosbags take
+# each channel's QoS from its "offered_qos_profiles" metadata.  What a spikeloop publisher offers, in rosbag2's integer form: reliable
 # (BLOCK, nothing dropped, hence keep-all), volatile, automatic liveliness,
 # no deadline or lifespan (0 = unspecified).
 OFFERED_QOS_PROFILES = """\

@@ -31,7 +31,7 @@ class Keys:
     potentials   plant -> controller: Potentials, every step
     currents     controller -> plant: Currents requested for a step
     applied      plant: Currents actually applied at a step
-    diagnostics  plant: Diagnostics counters
+    diagnostics  plant: Diagnostics counters (diagnostics_of(node) for any node's)
     events       any node: Event (the node name is inside the message)
     runinfo      plant: RunInfo, published once at start and served by a queryable
     alive(node)  liveliness token of a node
@@ -71,6 +71,21 @@ class Keys:
         if "/" in node:
             raise ValueError(f"node name {node!r} must be a single chunk, without '/'")
         return f"{self.prefix}/alive/{node}"
+
+    def diagnostics_of(self, node: str) -> str:
+        """Diagnostics key of ``node``: ``<prefix>/<node>/diagnostics`` (the plant's is ``diagnostics``)."""
+        _check_chunks(node, "node name")
+        return f"{self.prefix}/{node}/diagnostics"
+
+    def node_all(self, node: str) -> str:
+        """Every key a node publishes under its own name (access rules)."""
+        _check_chunks(node, "node name")
+        return f"{self.prefix}/{node}/**"
+
+    def under(self, relative: str) -> str:
+        """A key given relative to the prefix (e.g. ``plant/potentials``) as a full key."""
+        _check_chunks(relative, "relative key")
+        return f"{self.prefix}/{relative}"
 
     def __repr__(self) -> str:
         return f"Keys(prefix={self.prefix!r})"

@@ -32,7 +32,7 @@ import time
 import numpy as np
 import zenoh
 
-from spikeloop.messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials, decode
+from spikeloop.messages import RUN_OVER, Currents, DecodeError, Event, EventKind, NodeName, Potentials, decode
 from spikeloop import config as cfgmod
 from spikeloop import controllers
 from spikeloop.anytime import AnytimeController, PlannerFailed, ProcessPlanner, plan_age_stats, render_plan_age
@@ -42,7 +42,7 @@ from spikeloop.plant import neuron_params
 
 from . import options, runinfo, runtime
 
-NODE = "controller"
+NODE = NodeName.CONTROLLER
 # Config sections this node applies itself (--set controller.name=random):
 # the policy is the controller's business, everything else the plant's.
 OWN = ("controller",)
@@ -55,144 +55,150 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default=None, metavar="DEV", help="cpu or cuda (falls back to cpu); a local choice, not part of the run")
 
 
-def main(args: argparse.Namespace) -> int:
-    log, stop = runtime.Log(NODE), runtime.stop_on_signals()
-    k = Keys(args.prefix)
-    session = runtime.open_session(args, node=NODE)
-    closers: list = []
-    try:
-        counters = runtime.Counters(NODE, runtime.Out(session, f"{args.prefix}/{NODE}/diagnostics", Diagnostics))
-        rejections = runtime.RejectLog(log)
-        last_step = -1  # the newest potentials observed
+def make_policy(node: runtime.Node, cfg, net: Network, seed: int, closers: list):
+    """The policy the run asks for; on a real-time plant the default search runs in a planner process."""
+    name = node.args.controller or cfg.controller.name
+    if cfg.clock.mode == "realtime" and name in ("default", "anytime"):
+        # A plant that does not wait: the anytime executor answers every step.
+        ctl = AnytimeController(cfg, net, seed, planner=ProcessPlanner(cfg, net, seed))
+        closers.append(ctl.close)
+        took = ctl.calibrate()
+        node.log(f"planner process ready; a first plan takes {took * 1e3:.0f} ms here, so it is made for "
+                 f"{ctl.first_delay} steps ahead")
+        ctl.on_count = node.count  # plan ages and plan swaps go out with the node's diagnostics
+        return ctl
+    return controllers.make(cfg, net, seed, name)
 
-        def reject(key: str, reason: str, msg_step: int | None = None) -> None:
-            counters.count(f"rejected.{reason}")
-            rejections.note(key, reason, None if last_step < 0 else last_step, msg_step)
 
-        info = runinfo.plant_runinfo(session, k, args, stop, reject, log, own=OWN)
-        if isinstance(info, int):
-            return info
+class Loop:
+    """Observe every step's potentials, answer each control step with Currents."""
+
+    def __init__(self, node: runtime.Node, cfg, net: Network, ctl):
+        self.node, self.cfg, self.net, self.ctl = node, cfg, net, ctl
+        self.anytime = hasattr(ctl, "answer")
+        self.obs = UObserver(net.n, neuron_params(cfg))
+        self.init_steps, self.n_steps = cfg.init.steps, cfg.n_steps
+        self.ctrl = np.asarray(net.ctrl, dtype=np.uint32)
+        self.out = node.publisher(node.keys.currents, Currents, express=True)
+        self.events = node.publisher(node.keys.events, Event)
+        self.last_step = -1  # the newest potentials observed
+        self.acted = 0
+        self.planner_failed = False
+
+    def potentials(self, m: runtime.Received, latest):
+        """Observe one Potentials sample; returns the newest control step waiting to be answered."""
         try:
-            cfg = runinfo.local_config(args, info, OWN)
-            if args.device:
-                cfg = cfg.replace(controller=dataclasses.replace(cfg.controller, device=args.device))
-            net = Network.from_dict(json.loads(info.network_json))
-            name = args.controller or cfg.controller.name
-            if cfg.clock.mode == "realtime" and name in ("default", "anytime"):
-                # A plant that does not wait: the default's search runs in a
-                # planner process, the anytime executor answers every step.
-                ctl = AnytimeController(cfg, net, int(info.seed), planner=ProcessPlanner(cfg, net, int(info.seed)))
-                closers.append(ctl.close)
-                took = ctl.calibrate()
-                log(f"planner process ready; a first plan takes {took * 1e3:.0f} ms here, so it is made for "
-                    f"{ctl.first_delay} steps ahead")
-            else:
-                ctl = controllers.make(cfg, net, int(info.seed), name)
-        except (cfgmod.ConfigError, KeyError) as exc:
-            log(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}")  # KeyError's str() adds quotes
-            return 1
-        except PlannerFailed as exc:
-            log(f"error: {exc}")
-            return 1
-        ctl.reset()
-        anytime = hasattr(ctl, "answer")
-        if anytime:  # plan ages and plan swaps go out with the node's diagnostics
-            ctl.on_count = counters.count
-        planner_failed = False
-        obs = UObserver(net.n, neuron_params(cfg))
-        init_steps, n_steps = cfg.init.steps, cfg.n_steps
-        lo, hi = cfg.controller.u_min, cfg.controller.u_max
-        ctrl = np.asarray(net.ctrl, dtype=np.uint32)
+            pot = decode(m.payload, Potentials, encoding=m.encoding)
+        except DecodeError as exc:
+            self.node.reject(m.key, f"decode_{exc.reason}")
+            return latest
+        step = int(pot.step)
+        why = (
+            "wrong_size" if pot.v.shape != (self.net.n,) else
+            "non_finite" if not np.isfinite(pot.v).all() else
+            "duplicate_step" if step == self.last_step else
+            "past_step" if step < self.last_step else
+            # The observer bridges a gap step by step: a huge step would stall it.
+            "future_step" if step > self.init_steps + self.n_steps else None
+        )
+        if why:
+            self.node.reject(m.key, why, step)
+            return latest
+        self.last_step = self.node.step = step
+        self.node.time_ms = (step - self.init_steps) * self.cfg.neuron.dt
+        u_hat = self.obs.observe(step, pot.v)
+        if not 0 <= step - self.init_steps < self.n_steps:
+            return latest
+        if self.anytime and latest is not None:
+            self.ctl.observe(latest[0] - self.init_steps, latest[1], latest[2])
+        return step, pot.v, u_hat
 
-        inbox = runtime.Inbox()
-        subs = [
-            inbox.subscribe(session, k.potentials, "potentials"),
-            inbox.subscribe(session, k.events, "events"),
-            inbox.watch(session, k.alive("plant"), "plant"),
-        ]
-        out = runtime.Out(session, k.currents, Currents, express=True)
-        events = runtime.Out(session, k.events, Event)
-        # Only now: the plant starts stepping when it sees this token, and the
-        # subscriber above must already exist so that no potentials are missed.
-        token = session.liveliness().declare_token(k.alive(NODE))  # noqa: F841  (alive while held)
-        log(f"controlling network {info.fingerprint} (seed {info.seed}) with {getattr(ctl, 'name', args.controller)}")
+    def answer(self, step: int, v, u_hat) -> None:
+        kc = step - self.init_steps
+        t0 = time.perf_counter()
+        i_ctrl = np.asarray((self.ctl.answer if self.anytime else self.ctl.act)(kc, v, u_hat), dtype=np.float64)
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        lo, hi = self.cfg.controller.u_min, self.cfg.controller.u_max
+        # Clipped exactly as spikeloop.episode.run does, so lock-step runs agree.
+        self.out.put(Currents(step, self.ctrl, np.clip(i_ctrl, lo, hi), solve_ms))
+        self.acted += 1
+        if not self.anytime:
+            return
+        self.ctl.after(kc)  # the next plan is asked for only once this step's answer is out
+        if self.ctl.failed is not None and not self.planner_failed:
+            self.planner_failed = True
+            self.node.log(f"error: planner failed at step {step}: {self.ctl.failed}; answering zero current from now on")
+            self.events.put(Event(step, kc * self.cfg.neuron.dt, NODE, EventKind.PLANNER_FAILED, self.ctl.failed))
 
-        acted = 0
-        final = init_steps + n_steps
-        while not stop.is_set():
-            m = inbox.get(0.2)
-            counters.maybe_publish(max(last_step, 0), (max(last_step, 0) - init_steps) * cfg.neuron.dt)
-            if m is None:
-                continue
+    def plant_over(self, m: runtime.Received) -> int | None:
+        """The exit status if this event ends the run, else None."""
+        try:
+            ev = decode(m.payload, Event, encoding=m.encoding)
+        except DecodeError as exc:
+            self.node.reject(m.key, f"decode_{exc.reason}")
+            return None
+        if ev.node != NodeName.PLANT or ev.kind not in RUN_OVER:
+            return None
+        self.node.log(f"plant {ev.kind} at step {ev.step}; answered {self.acted} control steps")
+        if self.anytime:
+            self.node.log(render_plan_age(plan_age_stats(self.ctl.counts)))
+        self.node.step, self.node.time_ms = int(ev.step), float(ev.time_ms)
+        self.node.publish_counters(force=True)
+        return 1 if ev.kind == EventKind.ERROR or self.planner_failed else 0
+
+    def run(self) -> int:
+        node = self.node
+        for m in node:
             # Observe every step that is waiting but answer only the newest: a
             # controller slower than a real-time plant must not fall further
             # behind by answering steps that are already gone.
             latest = None
-            for m in [m, *inbox.drain()]:
-                if m.tag == "plant":
-                    if m.kind == zenoh.SampleKind.DELETE:
-                        log(f"error: the plant went away after {acted} control steps, before its end event")
-                        return 1
-                elif m.tag == "events":
-                    try:
-                        ev = decode(m.payload, Event, encoding=m.encoding)
-                    except DecodeError as exc:
-                        reject(m.key, f"decode_{exc.reason}")
-                        continue
-                    if ev.node == "plant" and ev.kind in ("end", "stopped", "error"):
-                        log(f"plant {ev.kind} at step {ev.step}; answered {acted} control steps")
-                        if anytime:
-                            log(render_plan_age(plan_age_stats(ctl.counts)))
-                        counters.maybe_publish(int(ev.step), float(ev.time_ms), force=True)
-                        return 1 if ev.kind == "error" or planner_failed else 0
-                else:
-                    try:
-                        pot = decode(m.payload, Potentials, encoding=m.encoding)
-                    except DecodeError as exc:
-                        reject(m.key, f"decode_{exc.reason}")
-                        continue
-                    step = int(pot.step)
-                    why = (
-                        "wrong_size" if pot.v.shape != (net.n,) else
-                        "non_finite" if not np.isfinite(pot.v).all() else
-                        "duplicate_step" if step == last_step else
-                        "past_step" if step < last_step else
-                        # The observer bridges a gap step by step: a huge step would stall it.
-                        "future_step" if step > final else None
-                    )
-                    if why:
-                        reject(m.key, why, step)
-                        continue
-                    last_step = step
-                    u_hat = obs.observe(step, pot.v)
-                    if 0 <= step - init_steps < n_steps:
-                        if anytime and latest is not None:
-                            ctl.observe(latest[0] - init_steps, latest[1], latest[2])
-                        latest = (step, pot.v, u_hat)
-            if latest is None:
-                continue
-            step, v, u_hat = latest
-            t0 = time.perf_counter()
-            kc = step - init_steps
-            i_ctrl = np.asarray((ctl.answer if anytime else ctl.act)(kc, v, u_hat), dtype=np.float64)
-            solve_ms = (time.perf_counter() - t0) * 1e3
-            # Clipped exactly as spikeloop.episode.run does, so lock-step runs agree.
-            out.put(Currents(step, ctrl, np.clip(i_ctrl, lo, hi), solve_ms))
-            acted += 1
-            if anytime:
-                # the next plan is asked for only once this step's answer is out
-                ctl.after(kc)
-                if ctl.failed is not None and not planner_failed:
-                    planner_failed = True
-                    log(f"error: planner failed at step {step}: {ctl.failed}; answering zero current from now on")
-                    events.put(Event(step, kc * cfg.neuron.dt, NODE, "planner_failed", ctl.failed))
-        log(f"stopped by signal after {acted} control steps")
-        counters.maybe_publish(max(last_step, 0), (max(last_step, 0) - init_steps) * cfg.neuron.dt, force=True)
-        return 1 if planner_failed else 0
-    finally:
-        for close in closers:
-            close()
-        session.close()
+            for m in [m, *node.drain()]:
+                if m.tag == runtime.STOP:
+                    node.log(f"stopped by signal after {self.acted} control steps")
+                    node.publish_counters(force=True)
+                    return 1 if self.planner_failed else 0
+                if m.tag == "plant" and m.kind == zenoh.SampleKind.DELETE:
+                    node.log(f"error: the plant went away after {self.acted} control steps, before its end event")
+                    return 1
+                if m.tag == "events" and (status := self.plant_over(m)) is not None:
+                    return status
+                if m.tag == "potentials":
+                    latest = self.potentials(m, latest)
+            if latest is not None:
+                self.answer(*latest)
+        return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    closers: list = []
+    with runtime.Node(NODE, args) as node:
+        try:
+            info = runinfo.plant_runinfo(node.session, node.keys, args, node.stop, node.reject, node.log, own=OWN)
+            if isinstance(info, int):
+                return info
+            try:
+                cfg = runinfo.local_config(args, info, OWN)
+                if args.device:
+                    cfg = cfg.replace(controller=dataclasses.replace(cfg.controller, device=args.device))
+                net = Network.from_dict(json.loads(info.network_json))
+                ctl = make_policy(node, cfg, net, int(info.seed), closers)
+            except (cfgmod.ConfigError, KeyError, PlannerFailed) as exc:
+                node.log(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}")  # KeyError's str() adds quotes
+                return 1
+            ctl.reset()
+            loop = Loop(node, cfg, net, ctl)
+            node.subscribe(node.keys.potentials, "potentials")
+            node.subscribe(node.keys.events, "events")
+            node.watch(node.keys.alive(NodeName.PLANT), "plant")
+            # Only now: the plant starts stepping when it sees this token, and the
+            # subscriber above must already exist so that no potentials are missed.
+            node.declare_alive()
+            node.log(f"controlling network {info.fingerprint} (seed {info.seed}) with {getattr(ctl, 'name', args.controller)}")
+            return loop.run()
+        finally:
+            for close in closers:
+                close()
 
 
 if __name__ == "__main__":

@@ -21,7 +21,8 @@ import time
 import numpy as np
 import zenoh
 
-from spikeloop.messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials, RunInfo, decode, encode, zenoh_encoding
+from spikeloop.messages import SUMMARY_TAG, Currents, DecodeError, Event, EventKind, NodeName, Potentials, RunInfo, decode, encode
+from spikeloop.messages import zenoh_encoding
 from spikeloop import __version__
 from spikeloop import config as cfgmod
 from spikeloop import safety
@@ -31,8 +32,9 @@ from spikeloop.plant import Plant
 
 from . import options, runinfo, runtime
 
-NODE = "plant"
-SUMMARY_TAG = "SPIKELOOP_SUMMARY"
+NODE = NodeName.PLANT
+# Realtime clock counters exist from the start, so a recording shows "0 late" rather than nothing.
+REALTIME_COUNTERS = ("late", "missing", "held", "zeroed", "overrun")
 
 
 class Failure(Exception):
@@ -74,20 +76,17 @@ STOP_GRACE_S = 0.3
 
 
 class PlantNode:
-    def __init__(self, cfg, net, args, session: zenoh.Session, log: runtime.Log, stop):
-        self.cfg, self.net, self.args, self.session, self.log, self.stop = cfg, net, args, session, log, stop
-        self.k = Keys(args.prefix)
+    """The plant's side of the loop, on a node of the runtime (its counters go out at every change)."""
+
+    def __init__(self, node: runtime.Node, cfg, net):
+        self.node, self.cfg, self.net, self.args = node, cfg, net, node.args
+        self.log, self.stop, self.k = node.log, node.stop, node.keys
         self.sim = Plant(cfg, net)
         self.spec = safety.InputSpec.of(cfg, net)
         self.dt = cfg.neuron.dt
         self.init_steps = cfg.init.steps
         self.realtime = cfg.clock.mode == "realtime"
-        self.expect = ([] if args.open_loop else ["controller"]) + ([] if args.no_recorder else ["recorder"])
-        # Realtime clock counters exist from the start, so a recording shows "0 late" rather than nothing.
-        self.counters: dict[str, int] = dict.fromkeys(("late", "missing", "held", "zeroed", "overrun"), 0) if (
-            cfg.clock.mode == "realtime") else {}
-        self.dirty = False
-        self.rejections = runtime.RejectLog(log)
+        self.expect = ([] if self.args.open_loop else [NodeName.CONTROLLER]) + ([] if self.args.no_recorder else [NodeName.RECORDER])
         self.alive: set[str] = set()
         self.faults = cfg.faults
         self.running = False  # from the first step on, a node that goes away is a fault
@@ -106,26 +105,20 @@ class PlantNode:
         self.published_at: dict[int, float] = {}  # recent steps only
         self.last: tuple[int, np.ndarray, float] | None = None  # the latest accepted input (realtime hold)
         self.step = 0
-        info = RunInfo(
-            cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), int(args.seed), __version__
+        self.runinfo = RunInfo(
+            cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), int(self.args.seed), __version__
         )
-        self.runinfo = info
-        self.runinfo_bytes = encode(info)
-
-        self.inbox = runtime.Inbox()
-        self.subs = [
-            self.inbox.subscribe(session, self.k.currents, "currents"),
-            self.inbox.watch(session, self.k.alive_all, "alive"),
-        ]
+        self.runinfo_bytes = encode(self.runinfo)
+        node.subscribe(self.k.currents, "currents")
+        node.watch(self.k.alive_all, "alive")
         # The answer never changes, so replying inside Zenoh's callback keeps
         # the queryable working while the loop blocks waiting for a step.
-        self.queryable = session.declare_queryable(self.k.runinfo, self._answer)
-        self.out_pot = runtime.Out(session, self.k.potentials, Potentials, express=True)
-        self.out_applied = runtime.Out(session, self.k.applied, Currents)
-        self.out_diag = runtime.Out(session, self.k.diagnostics, Diagnostics)
-        self.out_event = runtime.Out(session, self.k.events, Event)
-        self.out_info = runtime.Out(session, self.k.runinfo, RunInfo)
-        self.token = session.liveliness().declare_token(self.k.alive(NODE))
+        node.serve(self.k.runinfo, self._answer)
+        self.out_pot = node.publisher(self.k.potentials, Potentials, express=True)
+        self.out_applied = node.publisher(self.k.applied, Currents)
+        self.out_event = node.publisher(self.k.events, Event)
+        self.out_info = node.publisher(self.k.runinfo, RunInfo)
+        node.declare_alive()
 
     def _answer(self, query: zenoh.Query) -> None:
         query.reply(self.k.runinfo, self.runinfo_bytes, encoding=zenoh_encoding(RunInfo))
@@ -133,28 +126,29 @@ class PlantNode:
     # -- bookkeeping ---------------------------------------------------------
 
     @property
+    def step(self) -> int:
+        return self.node.step
+
+    @step.setter
+    def step(self, s: int) -> None:
+        self.node.step, self.node.time_ms = s, (s - self.init_steps) * self.dt
+
+    @property
     def time_ms(self) -> float:
-        return (self.step - self.init_steps) * self.dt
+        return self.node.time_ms
 
     def count(self, name: str, notify: bool = True) -> int:
         """Bump a counter; `notify` publishes Diagnostics for the change (not for routine counts)."""
-        self.counters[name] = self.counters.get(name, 0) + 1
-        self.dirty |= notify
-        return self.counters[name]
+        return self.node.count(name, notify)
 
     def publish_diagnostics(self) -> None:
-        names = sorted(self.counters)
-        self.out_diag.put(
-            Diagnostics(self.step, self.time_ms, NODE, names, np.array([self.counters[n] for n in names], dtype=np.uint64))
-        )
-        self.dirty = False
+        self.node.publish_counters(force=True)
 
     def event(self, kind: str, detail: str = "") -> None:
         self.out_event.put(Event(self.step, self.time_ms, NODE, kind, detail))
 
     def reject(self, key: str, reason: str, msg_step: int | None) -> None:
-        self.count(f"rejected.{reason}")
-        self.rejections.note(key, reason, self.step, msg_step)
+        self.node.reject(key, reason, msg_step)
 
     # -- faults --------------------------------------------------------------
 
@@ -174,7 +168,7 @@ class PlantNode:
         self.last = None
         self.count("controller_lost")
         self.log(f"controller lost at step {self.step}: {why}; applying zero current (faults.on_controller_lost={policy})")
-        self.event("controller_lost", json.dumps({"why": why, "policy": policy}))
+        self.event(EventKind.CONTROLLER_LOST, json.dumps({"why": why, "policy": policy}))
         if policy == "stop":
             raise Failure(f"controller lost at step {self.step}: {why} (faults.on_controller_lost=stop)")
 
@@ -185,7 +179,7 @@ class PlantNode:
         self.resend = resend
         self.count("controller_back")
         self.log(f"controller back at step {self.step}: {why}")
-        self.event("controller_back", why)
+        self.event(EventKind.CONTROLLER_BACK, why)
 
     def recorder_lost(self) -> None:
         policy = self.faults.on_recorder_lost
@@ -194,7 +188,7 @@ class PlantNode:
         self.rec_lost = True
         self.count("recorder_lost")
         self.log(f"recorder lost at step {self.step} (faults.on_recorder_lost={policy})")
-        self.event("recorder_lost", json.dumps({"policy": policy}))
+        self.event(EventKind.RECORDER_LOST, json.dumps({"policy": policy}))
         if policy == "stop":
             raise Failure(f"recorder lost at step {self.step} (faults.on_recorder_lost=stop)")
 
@@ -205,18 +199,18 @@ class PlantNode:
             node = m.key.rsplit("/", 1)[-1]
             if m.kind == zenoh.SampleKind.PUT:
                 self.alive.add(node)
-                if node == "controller":
+                if node == NodeName.CONTROLLER:
                     self.controller_back("its liveliness token is back", resend=True)
-                elif node == "recorder" and self.rec_lost:
+                elif node == NodeName.RECORDER and self.rec_lost:
                     self.rec_lost = False
                     self.log(f"recorder back at step {self.step}")
-                    self.event("recorder_back")
+                    self.event(EventKind.RECORDER_BACK)
             elif node in self.alive:
                 self.alive.discard(node)
                 if node in self.expect and self.running:
-                    if node == "controller":
+                    if node == NodeName.CONTROLLER:
                         self.controller_lost("its liveliness token went away")
-                    elif node == "recorder":
+                    elif node == NodeName.RECORDER:
                         self.recorder_lost()
                     else:
                         self.log(f"{node} went away at step {self.step}")
@@ -243,13 +237,12 @@ class PlantNode:
     def pump(self, until: float, done=None) -> None:
         """Handle inbox messages until the monotonic time `until`, or until done() holds."""
         while not (done and done()):
-            m = self.inbox.get(max(0.0, until - time.monotonic()))
+            m = self.node.get(max(0.0, until - time.monotonic()))
+            if self.stop.is_set() or (m is not None and m.tag == runtime.STOP):
+                raise Stopped
             if m is not None:
                 self.handle(m)
-            if self.dirty:
-                self.publish_diagnostics()
-            if self.stop.is_set():
-                raise Stopped
+                self.node.publish_counters()
             if m is None or time.monotonic() >= until:
                 return
 
@@ -350,77 +343,91 @@ class PlantNode:
         self.count("zeroed")
         return np.zeros(self.spec.ctrl.size), 0.0
 
-    def run(self) -> dict:
-        cfg, n = self.cfg, self.net.n
+    def begin(self) -> None:
+        """Wait for the peers, refuse a second plant, and announce the run."""
+        cfg = self.cfg
         self.wait_for_peers()
         # A plant started beside this one, or one that was not reachable when
         # this one started, answers here too (this one answers itself).  A
         # stranger's junk must not stop the run, so a reply counts only when it
         # holds a config and a network with its fingerprint; the network is not
         # drawn again from the config (seconds at N = 10,000).
-        plants = sum(1 for _, payload, enc in runinfo.runinfo_replies(self.session, self.k) if is_plant(payload, enc))
+        replies = runinfo.runinfo_replies(self.node.session, self.k)
+        plants = sum(1 for _, payload, enc in replies if is_plant(payload, enc))
         if plants > 1:
             raise Failure(f"{plants - 1} other plant(s) answer on {self.k.runinfo}; refusing to step: one plant per --prefix")
         self.running = True
         self.out_info.put(self.runinfo)
-        self.event("start", json.dumps({"clock": cfg.clock.mode, "n_steps": cfg.n_steps, "init_steps": self.init_steps}))
+        self.event(EventKind.START, json.dumps({"clock": cfg.clock.mode, "n_steps": cfg.n_steps, "init_steps": self.init_steps}))
         self.log(
             f"stepping: {self.init_steps} init + {cfg.n_steps} control steps, clock {cfg.clock.mode}, "
             f"network {self.net.fingerprint()} (seed {self.args.seed})"
         )
+
+    def take_step(self, s: int, take_at: float | None, init_cur, counters) -> None:
+        """Publish step s's potentials, get its input (init current or the controller's), apply it."""
+        self.step = s
+        v = self.sim.state.v.copy()
+        self.current = Potentials(s, self.time_ms, v)
+        self.out_pot.put(self.current)
+        self.resend = False
+        if s < self.init_steps:
+            self.pump(take_at if take_at is not None else time.monotonic())
+            self.out_applied.put(Currents(s, self.all_n, init_cur[s], 0.0))
+            self.sim.advance(init_cur[s])
+            return
+        self.published_at[s] = time.monotonic()
+        self.published_at.pop(s - 64, None)  # an answer that much later is not waited for
+        for c in counters:
+            c.add(s - self.init_steps, v)
+        if s == self.init_steps:
+            self.last_input_at = time.monotonic()
+        cur, ms = self.control_input(s, take_at)
+        self.out_applied.put(Currents(s, self.spec.ctrl.astype(np.uint32), cur, ms))
+        self.sim.apply_control(cur)
+
+    def run(self) -> dict:
+        cfg = self.cfg
+        self.begin()
         period = self.dt / cfg.clock.speed / 1e3 if self.realtime else None
         t0 = time.monotonic()
-        all_n = np.arange(n, dtype=np.uint32)
-        ctrl = self.spec.ctrl.astype(np.uint32)
+        self.all_n = np.arange(self.net.n, dtype=np.uint32)
         every = self.args.progress if self.args.progress is not None else max(1, cfg.n_steps // 5)
-        counter = FireCounter(cfg, self.net.v1, self.net.v2)
+        fires = FireCounter(cfg, self.net.v1, self.net.v2)
         periods = PeriodCounter(cfg, self.net.v1, self.net.v2)
         total = self.init_steps + cfg.n_steps
         init_cur = self.sim.init_currents(self.args.seed)
         for s in range(total):
-            self.step = s
             take_at = None
             if period is not None:
                 take_at = t0 + (s + 1) * period
                 if time.monotonic() > take_at:
                     self.count("overrun")  # the plant itself fell behind its clock
-            v = self.sim.state.v.copy()
-            self.current = Potentials(s, self.time_ms, v)
-            self.out_pot.put(self.current)
-            if s >= self.init_steps:
-                self.published_at[s] = time.monotonic()
-                self.published_at.pop(s - 64, None)  # an answer that much later is not waited for
-            self.resend = False
-            if s < self.init_steps:
-                self.pump(take_at if take_at is not None else time.monotonic())
-                self.out_applied.put(Currents(s, all_n, init_cur[s], 0.0))
-                self.sim.advance(init_cur[s])
-                continue
-            counter.add(s - self.init_steps, v)
-            periods.add(s - self.init_steps, v)
-            if s == self.init_steps:
-                self.last_input_at = time.monotonic()
-            cur, ms = self.control_input(s, take_at)
-            self.out_applied.put(Currents(s, ctrl, cur, ms))
-            self.sim.apply_control(cur)
+            self.take_step(s, take_at, init_cur, (fires, periods))
             k = s - self.init_steps + 1
-            if every and (k % every == 0 or k == cfg.n_steps):
+            if s >= self.init_steps and every and (k % every == 0 or k == cfg.n_steps):
                 self.log(f"progress {k}/{cfg.n_steps} steps (t = {k * self.dt:g} ms)")
         self.step = total
         self.running = False
         v = self.sim.state.v.copy()
-        counter.add(cfg.n_steps, v)
+        fires.add(cfg.n_steps, v)
         periods.add(cfg.n_steps, v)
         self.out_pot.put(Potentials(total, self.time_ms, v))
-        fires = counter.fires
-        summary = {
+        summary = self.summary(fires.fires, periods, time.monotonic() - t0)
+        self.publish_diagnostics()
+        self.event(EventKind.END, json.dumps(summary, sort_keys=True))
+        return summary
+
+    def summary(self, fires, periods, wall_s: float) -> dict:
+        cfg = self.cfg
+        return {
             "fires": fires.as_dict(),
             "objective": fires.objective,
             "success": fires.success,
             "solve_ms": solve_stats(self.solve_ms),
             "latency_ms": latency_stats(self.latency_ms),
             "periods": periods.summary(),
-            "counters": dict(sorted(self.counters.items())),
+            "counters": dict(sorted(self.node.counters.counts.items())),
             "clock": cfg.clock.mode,
             "n_steps": cfg.n_steps,
             "init_steps": self.init_steps,
@@ -428,17 +435,14 @@ class PlantNode:
             "t_e": cfg.task.t_e,
             "seed": int(self.args.seed),
             "fingerprint": self.net.fingerprint(),
-            "wall_s": time.monotonic() - t0,
+            "wall_s": wall_s,
         }
-        self.publish_diagnostics()
-        self.event("end", json.dumps(summary, sort_keys=True))
-        return summary
 
     def linger(self, timeout_s: float) -> None:
         """Give the others time to see the end: wait until their tokens are gone."""
         deadline = time.monotonic() + timeout_s
         while self.alive & set(self.expect) and time.monotonic() < deadline and not self.stop.is_set():
-            m = self.inbox.get(min(0.1, max(0.0, deadline - time.monotonic())))
+            m = self.node.get(min(0.1, max(0.0, deadline - time.monotonic())))
             if m is not None and m.tag == "alive":
                 self.handle(m)
 
@@ -452,45 +456,47 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--progress", type=int, default=None, metavar="N", help="log progress every N control steps (0: never)")
 
 
+def step_through(plant: PlantNode) -> int:
+    """Run the plant to its end, a signal or a failure; returns the exit status."""
+    log = plant.log
+    try:
+        summary = plant.run()
+    except Stopped:
+        log(f"stopped by signal at step {plant.step}")
+        plant.publish_diagnostics()
+        plant.event(EventKind.STOPPED, f"signal at step {plant.step}")
+        plant.linger(2.0)
+        return 0
+    except Failure as exc:
+        log(f"error: {exc}")
+        plant.publish_diagnostics()
+        plant.event(EventKind.ERROR, str(exc))
+        return 1
+    f = summary["fires"]
+    log(
+        f"done: V1 {f['v1_i1']}/{f['v1_i2']} V2 {f['v2_i1']}/{f['v2_i2']} fires (I1/I2), objective "
+        f"{summary['objective']}, success {summary['success']}, counters {summary['counters']}"
+    )
+    print(f"{SUMMARY_TAG} {json.dumps(summary, sort_keys=True)}", flush=True)
+    plant.linger(5.0)
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
-    log, stop = runtime.Log(NODE), runtime.stop_on_signals()
     try:
         sets = options.overrides(args) + ([f"clock.mode={args.clock}"] if args.clock else [])
         cfg = cfgmod.load(args.config, sets)
     except cfgmod.ConfigError as exc:
-        log(f"error: {exc}")
+        runtime.Log(NODE)(f"error: {exc}")
         return 1
-    session = runtime.open_session(args, node=NODE)
-    try:
-        other = runinfo.other_plant(session, Keys(args.prefix))
+    start = REALTIME_COUNTERS if cfg.clock.mode == "realtime" else ()
+    with runtime.Node(NODE, args, counters_every_s=0.0, counters_start=start) as node:
+        other = runinfo.other_plant(node.session, node.keys)
         if other:
-            log(f"error: a plant is already running on prefix {args.prefix} (its liveliness token {other} is there); "
-                "refusing to start a second one")
+            node.log(f"error: a plant is already running on prefix {args.prefix} (its liveliness token {other} is there); "
+                     "refusing to start a second one")
             return 1
-        node = PlantNode(cfg, generate(cfg, args.seed), args, session, log, stop)
-        try:
-            summary = node.run()
-        except Stopped:
-            log(f"stopped by signal at step {node.step}")
-            node.publish_diagnostics()
-            node.event("stopped", f"signal at step {node.step}")
-            node.linger(2.0)
-            return 0
-        except Failure as exc:
-            log(f"error: {exc}")
-            node.publish_diagnostics()
-            node.event("error", str(exc))
-            return 1
-        f = summary["fires"]
-        log(
-            f"done: V1 {f['v1_i1']}/{f['v1_i2']} V2 {f['v2_i1']}/{f['v2_i2']} fires (I1/I2), objective "
-            f"{summary['objective']}, success {summary['success']}, counters {summary['counters']}"
-        )
-        print(f"{SUMMARY_TAG} {json.dumps(summary, sort_keys=True)}", flush=True)
-        node.linger(5.0)
-        return 0
-    finally:
-        session.close()
+        return step_through(PlantNode(node, cfg, generate(cfg, args.seed)))
 
 
 if __name__ == "__main__":

@@ -37,15 +37,15 @@ from pathlib import Path
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from spikeloop.messages import BY_SCHEMA_NAME, DecodeError, Diagnostics, Event, Keys, Potentials, decode, encode, schema_from_encoding
 from spikeloop import __version__
-from spikeloop.messages import MCAP_CHANNEL_METADATA, MCAP_PROFILE, schema_record, zenoh_encoding
+from spikeloop.messages import BY_SCHEMA_NAME, DecodeError, Diagnostics, Event, EventKind, NodeName, Potentials, decode, encode
+from spikeloop.messages import MCAP_CHANNEL_METADATA, MCAP_PROFILE, MESSAGE_ENCODING, RUN_METADATA, RUN_OVER
+from spikeloop.messages import schema_from_encoding, schema_record, zenoh_encoding
 
 from . import options, runinfo, runtime
 from spikeloop.tools.outputs import OVERWRITE_HELP, Output, OutputError
 
-NODE = "recorder"
-METADATA_NAME = "spikeloop.run"
+NODE = NodeName.RECORDER
 CHUNK_BYTES = 1024 * 1024
 # A chunk is only written when it is closed, and a crash loses the open one:
 # closing it at least this often bounds the loss to about this much time.
@@ -81,7 +81,7 @@ class StepTrack:
         }
 
 
-class Recording:
+class RecordingWriter:
     """The file being recorded: NAME.part until it is finished, then NAME if it holds a step."""
 
     def __init__(self, path: Path, overwrite: bool = False):
@@ -111,7 +111,7 @@ class Recording:
                         name=name, encoding=schema_encoding, data=data
                     )
                 cid = self.writer.register_channel(
-                    topic=topic, message_encoding="cdr", schema_id=sid, metadata=MCAP_CHANNEL_METADATA
+                    topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=sid, metadata=MCAP_CHANNEL_METADATA
                 )
             else:
                 cid = self.writer.register_channel(
@@ -153,7 +153,7 @@ class Recording:
     def run_info(self, info, prefix: str) -> None:
         now = time.time_ns()
         self.writer.add_metadata(
-            name=METADATA_NAME,
+            name=RUN_METADATA,
             data={
                 "config_json": info.config_json,
                 "network_json": info.network_json,
@@ -210,105 +210,129 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    log, stop = runtime.Log(NODE), runtime.stop_on_signals()
-    try:
-        rec = Recording(args.out, args.overwrite)
-    except OutputError as exc:
-        log(f"error: {exc}")
-        return 2
-    status = 1
-    try:
-        status = record_run(args, rec, log, stop)
-    finally:
-        if not rec.finish(log) and rec.tracks:
-            status = 1  # a recording that could not take its name
-    return status
+    with runtime.Node(NODE, args) as node:
+        try:
+            rec = RecordingWriter(args.out, args.overwrite)
+        except OutputError as exc:
+            node.log(f"error: {exc}")
+            return 2
+        status = 1
+        try:
+            status = record_run(node, rec)
+        finally:
+            if not rec.finish(node.log) and rec.tracks:
+                status = 1  # a recording that could not take its name
+        return status
 
 
-def record_run(args: argparse.Namespace, rec: Recording, log, stop) -> int:
-    """Record until the plant ends the run; returns the exit status."""
-    k = Keys(args.prefix)
-    session = runtime.open_session(args)
-    try:
-        inbox = runtime.Inbox()
-        subs = [inbox.subscribe(session, k.all, "data"), inbox.watch(session, k.alive("plant"), "plant")]
-        diag_key = f"{args.prefix}/{NODE}/diagnostics"
-        counters = runtime.Counters(NODE, runtime.Out(session, diag_key, Diagnostics))
-        rejections = runtime.RejectLog(log)
-        last = (0, 0.0)  # (step, time_ms) of the latest plant message seen, to stamp the recorder's own
+def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
+    """Ask the plant for the run and wait for the nodes to record; an exit status if there is no run."""
+    args, k = node.args, node.keys
+    node.log(f"recording {k.all} to {args.out}")
+    info = runinfo.plant_runinfo(node.session, k, args, node.stop, node.reject, node.log)
+    if isinstance(info, int):
+        return info
+    rec.run_info(info, args.prefix)
+    # Peers link pairwise: seeing the controller's token means its currents
+    # reach this session directly, not only the plant's.  The plant starts
+    # on this node's token, so nothing the controller sends is missed.
+    need = [n for n in (args.wait_for or [NodeName.CONTROLLER]) if n != "none"]
+    if need:
+        node.log(f"waiting for {', '.join(need)} (up to {args.wait_timeout:g} s)")
+        missing = runtime.wait_for_tokens(node.session, k, need, args.wait_timeout, node.stop)
+        if node.stop.is_set():
+            node.log("stopped by signal before the run started; the recording holds no steps")
+            return 0
+        if missing:
+            node.log(f"error: no liveliness token of {', '.join(missing)} within {args.wait_timeout:g} s")
+            return 1
+    node.declare_alive()
+    return None
 
-        def reject(key: str, reason: str, msg_step: int | None = None) -> None:
-            counters.count(f"rejected.{reason}")
-            rejections.note(key, reason, last[0], msg_step)
 
-        def record(m: runtime.Received):
-            msg, bad = rec.add(m.key, m.encoding, m.payload, m.recv_ns, m.sent_ns)
-            if bad:
-                reject(m.key, bad)
-            return msg
+class Session:
+    """One recording session: every sample to the file, until the plant's run is over."""
 
-        log(f"recording {k.all} to {args.out}")
-        info = runinfo.plant_runinfo(session, k, args, stop, reject, log)
-        if isinstance(info, int):
-            return info
-        rec.run_info(info, args.prefix)
-        # Peers link pairwise: seeing the controller's token means its currents
-        # reach this session directly, not only the plant's.  The plant starts
-        # on this node's token, so nothing the controller sends is missed.
-        need = [n for n in (args.wait_for or ["controller"]) if n != "none"]
-        if need:
-            log(f"waiting for {', '.join(need)} (up to {args.wait_timeout:g} s)")
-            missing = runtime.wait_for_tokens(session, k, need, args.wait_timeout, stop)
-            if stop.is_set():
-                log("stopped by signal before the run started; the recording holds no steps")
-                return 0
-            if missing:
-                log(f"error: no liveliness token of {', '.join(missing)} within {args.wait_timeout:g} s")
-                return 1
-        token = session.liveliness().declare_token(k.alive(NODE))  # noqa: F841  (alive while held)
-        finish_at, why, status = None, "signal", 0
-        plant_gone = False
-        while finish_at is None or time.monotonic() < finish_at:
-            if stop.is_set() and finish_at is None:
-                # A terminal's Ctrl-C stops every node at once: keep recording
-                # briefly so the plant's last samples and "stopped" event land.
-                finish_at = time.monotonic() + (0.0 if plant_gone else SIGNAL_WAIT_S)
-            m = inbox.get(0.1)
-            rec.maybe_flush()
-            counters.maybe_publish(*last)
+    def __init__(self, node: runtime.Node, rec: "RecordingWriter"):
+        self.node, self.rec, self.k = node, rec, node.keys
+        self.finish_at: float | None = None
+        self.why, self.status = "signal", 0
+        self.plant_gone = False
+
+    def record(self, m: runtime.Received):
+        msg, bad = self.rec.add(m.key, m.encoding, m.payload, m.recv_ns, m.sent_ns)
+        if bad:
+            self.node.reject(m.key, bad)
+        return msg
+
+    def stopped(self) -> None:
+        # A terminal's Ctrl-C stops every node at once: keep recording
+        # briefly so the plant's last samples and "stopped" event land.
+        if self.finish_at is None:
+            self.finish_at = time.monotonic() + (0.0 if self.plant_gone else SIGNAL_WAIT_S)
+
+    def plant_liveliness(self, m: runtime.Received) -> None:
+        if m.kind != zenoh.SampleKind.DELETE:
+            return
+        self.plant_gone = True
+        now = time.monotonic()
+        if self.node.stop.is_set():
+            self.finish_at = min(self.finish_at or now, now + 0.2)
+        elif self.finish_at is None:
+            self.finish_at, self.why, self.status = now + self.node.args.grace, "the plant went away before its end event", 1
+            self.node.log(f"error: {self.why} (after step {self.node.step or 0}); finishing the recording")
+
+    def data(self, m: runtime.Received) -> None:
+        msg = self.record(m)
+        if isinstance(msg, (Potentials, Event)) and m.key in (self.k.potentials, self.k.events):
+            self.node.step, self.node.time_ms = int(msg.step), float(msg.time_ms)
+        if isinstance(msg, Event) and m.key == self.k.events and msg.node == NodeName.PLANT and msg.kind in RUN_OVER:
+            self.finish_at = min(self.finish_at or float("inf"), time.monotonic() + self.node.args.grace)
+            self.why = f"plant {msg.kind}" if not self.node.stop.is_set() else self.why
+
+    def run(self) -> int:
+        for m in self.node.events(tick_s=0.1):
+            self.rec.maybe_flush()
             if m is None:
-                continue
-            if m.tag == "plant":
-                if m.kind == zenoh.SampleKind.DELETE:
-                    plant_gone = True
-                    if stop.is_set():
-                        finish_at = min(finish_at or time.monotonic(), time.monotonic() + 0.2)
-                    elif finish_at is None:
-                        finish_at, why, status = time.monotonic() + args.grace, "the plant went away before its end event", 1
-                        log(f"error: {why} (after step {last[0]}); finishing the recording")
-                continue
-            msg = record(m)
-            if isinstance(msg, (Potentials, Event)) and m.key in (k.potentials, k.events):
-                last = (int(msg.step), float(msg.time_ms))
-            if isinstance(msg, Event) and m.key == k.events and msg.node == "plant":
-                if msg.kind in ("end", "stopped", "error"):
-                    finish_at = min(finish_at or float("inf"), time.monotonic() + args.grace)
-                    why = f"plant {msg.kind}" if not stop.is_set() else why
-        for m in inbox.drain():
+                pass
+            elif m.tag == runtime.STOP:
+                self.stopped()
+            elif m.tag == "plant":
+                self.plant_liveliness(m)
+            else:
+                self.data(m)
+            if self.finish_at is not None and time.monotonic() >= self.finish_at:
+                break
+        for m in self.node.drain():
             if m.tag == "data":
-                record(m)
+                self.record(m)
+        return self.status
+
+    def close(self) -> None:
+        """The recorder's own last words, written directly: published ones would no longer come back."""
+        node, rec = self.node, self.rec
         report = {topic: t.as_dict() for topic, t in rec.tracks.items()}
         lost = sum(t.lost for t in rec.tracks.values())
-        now = time.time_ns()
-        # Published samples would no longer come back through the subscription: written directly.
-        rec.add(diag_key, str(zenoh_encoding(Diagnostics)), encode(counters.message(*last)), now, now)
-        ev = Event(last[0], last[1], NODE, "continuity", json.dumps(report, sort_keys=True))
-        rec.add(k.events, str(zenoh_encoding(Event)), encode(ev), now, now)
-        log(f"finished ({why}): {rec.messages} messages, {lost} potentials steps lost, "
-            f"counters {json.dumps(counters.counts)}; {json.dumps(report)}")
+        now, step = time.time_ns(), node.step or 0
+        diag = node.counters.message(step, node.time_ms)
+        rec.add(self.k.diagnostics_of(NODE), str(zenoh_encoding(Diagnostics)), encode(diag), now, now)
+        ev = Event(step, node.time_ms, NODE, EventKind.CONTINUITY, json.dumps(report, sort_keys=True))
+        rec.add(self.k.events, str(zenoh_encoding(Event)), encode(ev), now, now)
+        node.log(f"finished ({self.why}): {rec.messages} messages, {lost} potentials steps lost, "
+                 f"counters {json.dumps(node.counters.counts)}; {json.dumps(report)}")
+
+
+def record_run(node: runtime.Node, rec: "RecordingWriter") -> int:
+    """Record until the plant ends the run; returns the exit status."""
+    node.subscribe(node.keys.all, "data")
+    node.watch(node.keys.alive(NodeName.PLANT), "plant")
+    status = start(node, rec)
+    if status is not None:
         return status
-    finally:
-        session.close()
+    session = Session(node, rec)
+    status = session.run()
+    session.close()
+    return status
 
 
 if __name__ == "__main__":

@@ -104,12 +104,14 @@ class RejectLog:
         return True
 
 
-def stop_on_signals() -> threading.Event:
-    """SIGINT / SIGTERM set the returned event; the node's loop checks it and exits 0."""
+def stop_on_signals(on_stop=None) -> threading.Event:
+    """SIGINT / SIGTERM set the returned event (and call `on_stop`); the node's loop ends and exits 0."""
     stop = threading.Event()
 
     def handler(signum, frame):  # noqa: ARG001
         stop.set()
+        if on_stop is not None:
+            on_stop()
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
@@ -227,22 +229,138 @@ class Out:
 class Counters:
     """A node's named counters, published as Diagnostics when they change (at most every `every_s`)."""
 
-    def __init__(self, node: str, out: "Out | None" = None, every_s: float = 0.5):
+    def __init__(self, node: str, out: "Out | None" = None, every_s: float = 0.5, start: tuple[str, ...] = ()):
         self.node, self.out, self.every_s = node, out, every_s
-        self.counts: dict[str, int] = {}
+        # Counters named in `start` exist from the beginning, so a recording shows "0 late" rather than nothing.
+        self.counts: dict[str, int] = dict.fromkeys(start, 0)
         self.dirty = False
         self.sent_at = 0.0
 
-    def count(self, name: str) -> None:
-        self.counts[name] = self.counts.get(name, 0) + 1
-        self.dirty = True
+    def count(self, name: str, notify: bool = True) -> int:
+        """Bump a counter; `notify=False` for routine counts that need no Diagnostics of their own."""
+        n = self.counts[name] = self.counts.get(name, 0) + 1
+        self.dirty |= notify
+        return n
 
     def message(self, step: int, time_ms: float):
         names = sorted(self.counts)
         return Diagnostics(int(step), float(time_ms), self.node, names, np.array([self.counts[n] for n in names], dtype=np.uint64))
+
+    def due_in(self) -> float | None:
+        """Seconds until a change is due to go out; None when nothing changed."""
+        if not self.dirty or self.out is None:
+            return None
+        return max(0.0, self.sent_at + self.every_s - time.monotonic())
 
     def maybe_publish(self, step: int, time_ms: float, force: bool = False) -> None:
         now = time.monotonic()
         if self.out is not None and (force or (self.dirty and now - self.sent_at >= self.every_s)):
             self.out.put(self.message(step, time_ms))
             self.dirty, self.sent_at = False, now
+
+
+# Tag of the message a signal puts into the inbox: a node blocked on its inbox wakes at once.
+STOP = "stop"
+
+
+class Node:
+    """One process on the bus: its session, keys, log, inbox, counters, rejections and liveliness.
+
+    Subscriptions, queryables and tokens declared through the node live as
+    long as it does.  Iterating over the node yields what arrives, a STOP
+    message on SIGINT / SIGTERM, and None every `tick_s` when given, while
+    the node's counters go out as Diagnostics on their own schedule::
+
+        with Node(NodeName.RECORDER, args) as node:
+            node.subscribe(node.keys.all, "data")
+            for m in node.events(tick_s=0.1):
+                ...
+    """
+
+    def __init__(self, name: str, args: argparse.Namespace, *, mode: str = "peer", counters_every_s: float = 0.5,
+                 counters_start: tuple[str, ...] = ()):
+        self.name, self.args = str(name), args
+        self.keys = Keys(args.prefix)
+        self.log = Log(self.name)
+        self.inbox = Inbox()
+        self.stop = stop_on_signals(lambda: self.inbox.queue.put(Received(STOP, "", b"", "", None, time.time_ns(), None)))
+        self.session = open_session(args, mode=mode, node=self.name)
+        self._held: list[Any] = []
+        self.counters = Counters(self.name, self.publisher(self.keys.diagnostics_of(self.name), Diagnostics),
+                                 every_s=counters_every_s, start=counters_start)
+        self.rejections = RejectLog(self.log)
+        self.step: int | None = None  # where the node is: stamps its log lines and Diagnostics
+        self.time_ms = 0.0
+
+    # -- declarations, held as long as the node ------------------------------
+
+    def subscribe(self, key: str, tag: str) -> None:
+        self._held.append(self.inbox.subscribe(self.session, key, tag))
+
+    def watch(self, key: str, tag: str) -> None:
+        self._held.append(self.inbox.watch(self.session, key, tag))
+
+    def serve(self, key: str, handler) -> None:
+        self._held.append(self.session.declare_queryable(key, handler))
+
+    def declare_alive(self) -> None:
+        """The liveliness token others wait for: declare it only once ready for what they send."""
+        self._held.append(self.session.liveliness().declare_token(self.keys.alive(self.name)))
+
+    def publisher(self, key: str, cls: type, express: bool = False) -> "Out":
+        return Out(self.session, key, cls, express=express)
+
+    # -- bookkeeping -----------------------------------------------------------
+
+    def count(self, name: str, notify: bool = True) -> int:
+        return self.counters.count(name, notify)
+
+    def reject(self, key: str, reason: str, msg_step: int | None = None) -> None:
+        """Count a rejected input and log it (rate limited)."""
+        self.counters.count(f"rejected.{reason}")
+        self.rejections.note(key, reason, self.step, msg_step)
+
+    def publish_counters(self, force: bool = False) -> None:
+        self.counters.maybe_publish(self.step or 0, self.time_ms, force=force)
+
+    # -- the loop --------------------------------------------------------------
+
+    def get(self, timeout: float | None) -> "Received | None":
+        """The next message within `timeout` s (None: wait), publishing counters when they are due."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            due = self.counters.due_in()
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            wait = left if due is None else due if left is None else min(due, left)
+            m = self.inbox.get(wait)
+            self.publish_counters()
+            if m is not None or (left is not None and time.monotonic() >= deadline):
+                return m
+
+    def events(self, tick_s: float | None = None):
+        """Messages as they arrive (a STOP message after a signal); None every `tick_s` without one."""
+        while True:
+            yield self.get(tick_s)
+
+    __iter__ = events
+
+    def drain(self) -> list["Received"]:
+        """Everything already waiting, without blocking."""
+        return self.inbox.drain()
+
+    def close(self) -> None:
+        for held in reversed(self._held):
+            undeclare = getattr(held, "undeclare", None)
+            if undeclare is not None:
+                try:
+                    undeclare()
+                except Exception:  # noqa: BLE001  (the session goes next anyway)
+                    pass
+        self._held.clear()
+        self.session.close()
+
+    def __enter__(self) -> "Node":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -12,7 +12,7 @@ import pytest
 
 from spikeloop.tools import cli as spikeloop_cli
 from spikeloop import config, episode
-from spikeloop.nodes.plant import SUMMARY_TAG
+from spikeloop.messages import SUMMARY_TAG
 
 from .conftest import REPO, launch
 

@@ -28,7 +28,7 @@ def record(tmp_path: Path) -> tuple[Path, list]:
     made = write_recording(tmp_path / "reference.mcap")
     written = made["written"]
     path = tmp_path / "rec.mcap"
-    rec = recorder.Recording(path)
+    rec = recorder.RecordingWriter(path)
     (info,) = [messages.decode(data, RunInfo) for _, schema, data, _ in written if schema == RunInfo.SCHEMA_NAME]
     rec.run_info(info, "spikeloop")
     for topic, schema, data, t in written:

@@ -29,7 +29,8 @@ from spikeloop.tools import cli
 from spikeloop import messages
 from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo
 from spikeloop.tools import report as report_cmd
-from spikeloop.tools.recording import RUN_METADATA, open_recording, scan
+from spikeloop.messages import RUN_METADATA
+from spikeloop.tools.recording import open_recording, scan
 from spikeloop import config, controllers, episode
 from spikeloop.network import generate
 from spikeloop.observer import UObserver

@@ -30,7 +30,7 @@ from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, 
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from spikeloop import messages
-from spikeloop.messages import BY_SCHEMA_NAME, Currents, Diagnostics, Event, Keys, Potentials, RunInfo
+from spikeloop.messages import BY_SCHEMA_NAME, RUN_METADATA, Currents, Diagnostics, Event, EventKind, Keys, NodeName, Potentials, RunInfo
 from spikeloop import config as sl_config
 from spikeloop.config import Config
 from spikeloop.network import Network
@@ -38,7 +38,6 @@ from spikeloop.objective import Fires, fire_counts
 
 from .outputs import part_path
 
-RUN_METADATA = "spikeloop.run"
 MAGIC = b"\x89MCAP0\r\n"
 # opcode (1 byte) + record length (8 bytes)
 _RECORD_PREFIX = struct.Struct("<BQ")
@@ -378,7 +377,7 @@ class Recording:
     def end_summary(self) -> dict[str, Any] | None:
         """The JSON detail of the plant's "end" event, if it was recorded."""
         for ev in self.events():
-            if ev.kind == "end":
+            if ev.node == NodeName.PLANT and ev.kind == EventKind.END:
                 try:
                     detail = json.loads(ev.detail)
                 except ValueError:

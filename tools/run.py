@@ -34,16 +34,15 @@ import threading
 import time
 from pathlib import Path
 
-from spikeloop.messages import DEFAULT_PREFIX
+from spikeloop.messages import DEFAULT_PREFIX, SUMMARY_TAG, NodeName
 from spikeloop import config as cfgmod
 from spikeloop.objective import margins_text
 from spikeloop import controllers
 
 from . import outputs
 from spikeloop.nodes import options, runtime
-from spikeloop.nodes.plant import SUMMARY_TAG
 
-ORDER = ("plant", "recorder", "controller")
+ORDER = (NodeName.PLANT, NodeName.RECORDER, NodeName.CONTROLLER)
 # How long the others may take to wind down once the plant has finished.
 WIND_DOWN_S = 15.0
 

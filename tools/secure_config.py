@@ -44,9 +44,9 @@ import secrets
 import sys
 from pathlib import Path
 
-from spikeloop.messages import DEFAULT_PREFIX, Keys
+from spikeloop.messages import DEFAULT_PREFIX, Keys, NodeName
 
-NODES = ("plant", "controller", "recorder")
+NODES = (NodeName.PLANT, NodeName.CONTROLLER, NodeName.RECORDER)
 DEFAULT_PORT = 7447
 # Everything a session does besides putting data: these are allowed to every
 # authenticated node under the prefix, in both directions.
@@ -149,7 +149,7 @@ def access_control(prefix: str) -> dict:
         {"id": "events", "permission": "allow", "flows": ["ingress"], "messages": ["put"], "key_exprs": [k.events]},
     ] + [
         {"id": f"{node}-puts", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
-         "key_exprs": [f"{prefix}/{node}/**"]}
+         "key_exprs": [k.node_all(node)]}
         for node in NODES
     ]
     subjects = [{"id": everyone, "cert_common_names": list(NODES)}] + [
@@ -162,8 +162,8 @@ def access_control(prefix: str) -> dict:
 
 
 def node_config(node: str, out: Path, prefix: str, port: int, password: str) -> dict:
-    listen = [f"tls/127.0.0.1:{port}"] if node == "plant" else ["tls/127.0.0.1:0"]
-    connect = [] if node == "plant" else [f"tls/127.0.0.1:{port}"]
+    listen = [f"tls/127.0.0.1:{port}"] if node == NodeName.PLANT else ["tls/127.0.0.1:0"]
+    connect = [] if node == NodeName.PLANT else [f"tls/127.0.0.1:{port}"]
     return {
         "mode": "peer",
         "listen": {"endpoints": listen},
