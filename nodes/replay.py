@@ -31,13 +31,14 @@ import numpy as np
 import zenoh
 
 from spikeloop import messages
-from spikeloop.messages import BY_SCHEMA_NAME, Currents, DecodeError, Event, Keys, Potentials, RunInfo, decode, encode
+from spikeloop.messages import BY_SCHEMA_NAME, RUN_METADATA, Currents, DecodeError, Event, Keys, NodeName, Potentials, RunInfo
+from spikeloop.messages import decode, encode
 from spikeloop import config as sl_config
 
 from . import options, runtime
 from spikeloop.tools.recording import Record, Recording, RecordingError, open_recording
 
-NODE = "replay"
+NODE = NodeName.REPLAY
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -162,23 +163,47 @@ class Publishers:
         return [k for k, p in self.pubs.items() if not p.matching_status.matching]
 
 
-def wait_for_subscribers(session, pubs: Publishers, k: Keys, args, log, stop) -> None:
+def wait_for_subscribers(node: runtime.Node, pubs: Publishers) -> None:
+    args, stop = node.args, node.stop
     if args.no_wait:
         return
     if args.wait_for:
-        missing = runtime.wait_for_tokens(session, k, args.wait_for, args.wait_timeout, stop)
+        missing = runtime.wait_for_tokens(node.session, node.keys, args.wait_for, args.wait_timeout, stop)
         if missing:
-            log(f"warning: no liveliness token of {', '.join(missing)} after {args.wait_timeout:g} s; replaying anyway")
+            node.log(f"warning: no liveliness token of {', '.join(missing)} after {args.wait_timeout:g} s; replaying anyway")
         return
     deadline = time.monotonic() + args.wait_timeout
     while pubs.unmatched() and time.monotonic() < deadline and not stop.is_set():
         stop.wait(0.02)
     missing = pubs.unmatched()
     if missing:
-        log(f"warning: no subscriber for {', '.join(missing)} after {args.wait_timeout:g} s; replaying anyway")
+        node.log(f"warning: no subscriber for {', '.join(missing)} after {args.wait_timeout:g} s; replaying anyway")
 
 
-def replay(rec: Recording, args: argparse.Namespace, log, stop: threading.Event) -> int:
+def send(plan: list[Record], pub_of: list, encodings: list, args: argparse.Namespace, stop: threading.Event) -> tuple[int, int]:
+    """Publish the plan with its recorded timing (scaled by --rate), once or in a loop; (samples, rounds)."""
+    scale = 0.0 if args.as_fast_as_possible else 1.0 / args.rate
+    base = plan[0].log_time
+    sent, rounds = 0, 0
+    while not stop.is_set():
+        t0 = time.monotonic()
+        for r, pub, enc in zip(plan, pub_of, encodings):
+            if scale:
+                delay = t0 + (r.log_time - base) * 1e-9 * scale - time.monotonic()
+                if delay > 0 and stop.wait(delay):
+                    break
+            elif stop.is_set():
+                break
+            pub.put(r.data, encoding=enc)
+            sent += 1
+        rounds += 1
+        if not args.loop:
+            break
+    return sent, rounds
+
+
+def replay(rec: Recording, args: argparse.Namespace) -> int:
+    log = runtime.Log(NODE)
     plan = select(rec, args)
     if not plan:
         log("nothing to replay (no samples selected)")
@@ -193,37 +218,18 @@ def replay(rec: Recording, args: argparse.Namespace, log, stop: threading.Event)
             "no empty chunk, no '*', '$', '?' or '#'); choose others with --topics")
         return 2
     encodings = [zenoh_encoding_of(r) for r in plan]
-    session = runtime.open_session(args)
-    try:
-        pubs = Publishers(session)
+    with runtime.Node(NODE, args, prefix=new) as node:
+        pubs = Publishers(node.session)
         pub_of = [pubs.get(key) for key in out_keys]
-        token = session.liveliness().declare_token(Keys(new).alive(NODE))  # noqa: F841  (alive while held)
-        wait_for_subscribers(session, pubs, Keys(new), args, log, stop)
-        scale = 0.0 if args.as_fast_as_possible else 1.0 / args.rate
-        base = plan[0].log_time
-        sent, rounds = 0, 0
+        node.declare_alive()
+        wait_for_subscribers(node, pubs)
         t_begin = time.monotonic()
-        while not stop.is_set():
-            t0 = time.monotonic()
-            for r, pub, enc in zip(plan, pub_of, encodings):
-                if scale:
-                    delay = t0 + (r.log_time - base) * 1e-9 * scale - time.monotonic()
-                    if delay > 0 and stop.wait(delay):
-                        break
-                elif stop.is_set():
-                    break
-                pub.put(r.data, encoding=enc)
-                sent += 1
-            rounds += 1
-            if not args.loop:
-                break
+        sent, rounds = send(plan, pub_of, encodings, args, node.stop)
         wall = time.monotonic() - t_begin
         log(f"replayed {sent} samples on {len(pubs.pubs)} keys in {wall:.3f} s ({rounds} round(s), prefix {new})")
         if args.linger > 0:
             time.sleep(args.linger)
         return 0
-    finally:
-        session.close()
 
 
 # --- --replace plant ------------------------------------------------------------
@@ -237,7 +243,7 @@ def served_runinfo(rec: Recording, args: argparse.Namespace) -> RunInfo:
         info = msg
         break
     if info is None:
-        md = rec.metadata.get("spikeloop.run", {})
+        md = rec.metadata.get(RUN_METADATA, {})
         info = RunInfo(md.get("config_json", meta.config.to_json()), md.get("network_json", ""),
                        meta.fingerprint, meta.seed, meta.version)
     sets = list(args.overrides) + ([f"controller.name={args.controller}"] if args.controller else [])
@@ -287,17 +293,8 @@ def compare(recorded: dict[int, Currents], live: dict[int, Currents], k0: int, s
     }
 
 
-def replace_plant(rec: Recording, args: argparse.Namespace, log, stop: threading.Event) -> int:
-    meta = rec.run()
-    cfg = meta.config
-    k0, n_steps = cfg.init.steps, cfg.n_steps
-    old = meta.prefix
-    new = args.prefix or old
-    k_old, k = Keys(old), Keys(new)
-    info = served_runinfo(rec, args)
-    info_bytes = encode(info)
-    recorded = {int(m.step): m for _, m in rec.decoded(k_old.currents, Currents)}
-    # Everything the plant sent, in order; the controller's own samples come live.
+def plant_feed(rec: Recording, k_old: Keys) -> list[tuple[Record, Any]]:
+    """Everything the plant sent, in order (its events decoded); the controller's own samples come live."""
     plant_topics = {k_old.potentials, k_old.applied, k_old.diagnostics, k_old.runinfo}
     feed: list[tuple[Record, Any]] = []
     for r in rec.records:
@@ -308,76 +305,101 @@ def replace_plant(rec: Recording, args: argparse.Namespace, log, stop: threading
                 ev = r.decode()
             except DecodeError:
                 continue
-            if ev.node == "plant":
+            if ev.node == NodeName.PLANT:
                 feed.append((r, ev))
-    control_steps = list(range(k0, k0 + n_steps))
+    return feed
+
+
+def spawn_controller(node: runtime.Node, listen: list[str]) -> subprocess.Popen:
+    args = node.args
+    cmd = [sys.executable, "-m", "spikeloop.nodes.controller", "--prefix", node.keys.prefix]
+    for ep in listen:
+        cmd += ["--connect", ep]
+    if args.zenoh_config:
+        cmd += ["--zenoh-config", args.zenoh_config]
+    node.log(f"starting {' '.join(cmd)}")
+    return subprocess.Popen(cmd)
+
+
+def controller_ready(node: runtime.Node, pot_pub) -> bool:
+    """Whether a controller's token and its potentials subscriber showed up within --wait-timeout."""
+    args, stop = node.args, node.stop
+    missing = runtime.wait_for_tokens(node.session, node.keys, [NodeName.CONTROLLER], args.wait_timeout, stop)
+    deadline = time.monotonic() + args.wait_timeout
+    while not pot_pub.matching_status.matching and time.monotonic() < deadline and not stop.is_set():
+        stop.wait(0.02)
+    return not missing and pot_pub.matching_status.matching
+
+
+def feed_lockstep(node: runtime.Node, feed, pubs: Publishers, k_old: Keys, info_bytes: bytes, k0: int, n_steps: int,
+                  live: dict[int, Currents]) -> str | None:
+    """Publish the recorded plant samples, waiting at each control step for the live currents; why it stopped."""
+    old, new = k_old.prefix, node.keys.prefix
+    for r, _ev in feed:
+        if node.stop.is_set():
+            return "stopped by signal"
+        data = info_bytes if r.topic == k_old.runinfo else r.data
+        pubs.get(rewrite_prefix(r.topic, old, new)).put(data, encoding=zenoh_encoding_of(r))
+        if r.topic != k_old.potentials or r.schema_name != Potentials.SCHEMA_NAME:
+            continue
+        try:
+            step = int(decode(r.data, Potentials).step)
+        except DecodeError:
+            continue
+        if k0 <= step < k0 + n_steps and (failure := _await_currents(node, live, step, node.args.step_timeout)):
+            return failure
+    return None
+
+
+def replace_plant(rec: Recording, args: argparse.Namespace) -> int:
+    meta = rec.run()
+    k0, n_steps = meta.config.init.steps, meta.config.n_steps
+    k_old = Keys(meta.prefix)
+    info = served_runinfo(rec, args)
+    info_bytes = encode(info)
+    recorded = {int(m.step): m for _, m in rec.decoded(k_old.currents, Currents)}
+    feed = plant_feed(rec, k_old)
     listen = list(args.listen)
     if args.spawn_controller and not listen and not args.zenoh_config:
-        listen = [f"tcp/127.0.0.1:{runtime.free_port()}"]
-        args.listen = listen
-    session = runtime.open_session(args)
-    child = None
-    live: dict[int, Currents] = {}
-    try:
-        inbox = runtime.Inbox()
-        subs = [inbox.subscribe(session, k.currents, "currents"), inbox.watch(session, k.alive("controller"), "controller")]  # noqa: F841
-        queryable = session.declare_queryable(  # noqa: F841  (serving while held)
-            k.runinfo, lambda q: q.reply(k.runinfo, info_bytes, encoding=messages.zenoh_encoding(RunInfo))
-        )
-        pubs = Publishers(session)
-        for r, _ in feed:
-            pubs.get(rewrite_prefix(r.topic, old, new))
-        tokens = [session.liveliness().declare_token(k.alive(n)) for n in ("plant", NODE)]  # noqa: F841
-        if args.spawn_controller:
-            cmd = [sys.executable, "-m", "spikeloop.nodes.controller", "--prefix", new]
-            for ep in listen:
-                cmd += ["--connect", ep]
-            if args.zenoh_config:
-                cmd += ["--zenoh-config", args.zenoh_config]
-            log(f"starting {' '.join(cmd)}")
-            child = subprocess.Popen(cmd)
-        else:
-            log(f"waiting for a controller on {k.alive('controller')} (up to {args.wait_timeout:g} s)")
-        missing = runtime.wait_for_tokens(session, k, ["controller"], args.wait_timeout, stop)
-        pot_pub = pubs.get(k.potentials)
-        deadline = time.monotonic() + args.wait_timeout
-        while not pot_pub.matching_status.matching and time.monotonic() < deadline and not stop.is_set():
-            stop.wait(0.02)
-        if missing or not pot_pub.matching_status.matching:
-            log(f"error: no controller within {args.wait_timeout:g} s")
-            return 1
-        log(f"feeding {len(feed)} recorded plant samples, lock-step over {n_steps} control steps")
-        failure = None
-        t0 = time.monotonic()
-        for r, ev in feed:
-            if stop.is_set():
-                failure = "stopped by signal"
-                break
-            data = info_bytes if r.topic == k_old.runinfo else r.data
-            pubs.get(rewrite_prefix(r.topic, old, new)).put(data, encoding=zenoh_encoding_of(r))
-            if r.topic != k_old.potentials or r.schema_name != Potentials.SCHEMA_NAME:
-                continue
-            try:
-                step = int(decode(r.data, Potentials).step)
-            except DecodeError:
-                continue
-            if not k0 <= step < k0 + n_steps:
-                continue
-            failure = _await_currents(inbox, live, step, args.step_timeout, stop)
-            if failure:
-                break
-        wall = time.monotonic() - t0
-        if child is not None and failure is None:
-            try:
-                child.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                failure = "the spawned controller did not exit after the end event"
-    finally:
-        if child is not None and child.poll() is None:
-            child.terminate()
-            child.wait(timeout=10)
-        session.close()
-    result = compare(recorded, live, k0, control_steps)
+        listen = args.listen = [f"tcp/127.0.0.1:{runtime.free_port()}"]
+    child, live, failure, wall = None, {}, None, 0.0
+    with runtime.Node(NODE, args, prefix=args.prefix or meta.prefix) as node:
+        k = node.keys
+        try:
+            node.subscribe(k.currents, "currents")
+            node.watch(k.alive(NodeName.CONTROLLER), "controller")
+            node.serve(k.runinfo, lambda q: q.reply(k.runinfo, info_bytes, encoding=messages.zenoh_encoding(RunInfo)))
+            pubs = Publishers(node.session)
+            for r, _ in feed:
+                pubs.get(rewrite_prefix(r.topic, k_old.prefix, k.prefix))
+            node.declare_alive(NodeName.PLANT)
+            node.declare_alive()
+            if args.spawn_controller:
+                child = spawn_controller(node, listen)
+            else:
+                node.log(f"waiting for a controller on {k.alive(NodeName.CONTROLLER)} (up to {args.wait_timeout:g} s)")
+            if not controller_ready(node, pubs.get(k.potentials)):
+                node.log(f"error: no controller within {args.wait_timeout:g} s")
+                return 1
+            node.log(f"feeding {len(feed)} recorded plant samples, lock-step over {n_steps} control steps")
+            t0 = time.monotonic()
+            failure = feed_lockstep(node, feed, pubs, k_old, info_bytes, k0, n_steps, live)
+            wall = time.monotonic() - t0
+            if child is not None and failure is None:
+                try:
+                    child.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    failure = "the spawned controller did not exit after the end event"
+        finally:
+            if child is not None and child.poll() is None:
+                child.terminate()
+                child.wait(timeout=10)
+    result = compare(recorded, live, k0, list(range(k0, k0 + n_steps)))
+    return report_comparison(args, info, result, n_steps, wall, failure, child)
+
+
+def report_comparison(args, info: RunInfo, result: dict[str, Any], n_steps: int, wall: float, failure: str | None,
+                      child) -> int:
     result["wall_s"] = wall
     result["controller"] = json.loads(info.config_json)["controller"]["name"]
     result["failure"] = failure
@@ -389,14 +411,14 @@ def replace_plant(rec: Recording, args: argparse.Namespace, log, stop: threading
     return 1 if args.strict and (result["differing"] or result["missing_steps"]) else 0
 
 
-def _await_currents(inbox: runtime.Inbox, live: dict[int, Currents], step: int, timeout: float, stop) -> str | None:
+def _await_currents(node: runtime.Node, live: dict[int, Currents], step: int, timeout: float) -> str | None:
     deadline = time.monotonic() + timeout
     while step not in live:
         left = deadline - time.monotonic()
         if left <= 0:
             return f"no currents for step {step} within {timeout:g} s"
-        m = inbox.get(min(left, 0.5))
-        if stop.is_set():
+        m = node.get(left)
+        if node.stop.is_set() or (m is not None and m.tag == runtime.STOP):
             return "stopped by signal"
         if m is None:
             continue
@@ -429,14 +451,13 @@ def render_comparison(r: dict[str, Any], n_steps: int) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    log, stop = runtime.Log(NODE), runtime.stop_on_signals()
     try:
         rec = open_recording(args.recording)
         if args.replace == "plant":
-            return replace_plant(rec, args, log, stop)
-        return replay(rec, args, log, stop)
+            return replace_plant(rec, args)
+        return replay(rec, args)
     except (RecordingError, sl_config.ConfigError) as exc:
-        log(f"error: {exc}")
+        runtime.Log(NODE)(f"error: {exc}")
         return 2
 
 

@@ -12,9 +12,11 @@ import sys
 
 import zenoh
 
+from spikeloop.messages import NodeName
+
 from . import options, runtime
 
-NODE = "router"
+NODE = NodeName.ROUTER
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
@@ -34,8 +36,7 @@ def main(args: argparse.Namespace) -> int:
         return 1
     try:
         log(f"routing on {', '.join(listen) or 'the configured endpoints'} (zenoh id {session.info.zid()}); Ctrl-C to stop")
-        while not stop.wait(0.5):
-            pass
+        stop.wait()
         log("stopped by signal")
         return 0
     finally:

@@ -277,10 +277,10 @@ class Node:
                 ...
     """
 
-    def __init__(self, name: str, args: argparse.Namespace, *, mode: str = "peer", counters_every_s: float = 0.5,
-                 counters_start: tuple[str, ...] = ()):
+    def __init__(self, name: str, args: argparse.Namespace, *, prefix: str | None = None, mode: str = "peer",
+                 counters_every_s: float = 0.5, counters_start: tuple[str, ...] = ()):
         self.name, self.args = str(name), args
-        self.keys = Keys(args.prefix)
+        self.keys = Keys(prefix or args.prefix)
         self.log = Log(self.name)
         self.inbox = Inbox()
         self.stop = stop_on_signals(lambda: self.inbox.queue.put(Received(STOP, "", b"", "", None, time.time_ns(), None)))
@@ -300,12 +300,18 @@ class Node:
     def watch(self, key: str, tag: str) -> None:
         self._held.append(self.inbox.watch(self.session, key, tag))
 
+    def hold(self, declared: Any) -> Any:
+        """Keep something declared on the session (e.g. a subscriber with its own handler) as long as the node."""
+        self._held.append(declared)
+        return declared
+
     def serve(self, key: str, handler) -> None:
         self._held.append(self.session.declare_queryable(key, handler))
 
-    def declare_alive(self) -> None:
-        """The liveliness token others wait for: declare it only once ready for what they send."""
-        self._held.append(self.session.liveliness().declare_token(self.keys.alive(self.name)))
+    def declare_alive(self, name: str | None = None) -> None:
+        """The liveliness token others wait for (this node's, or `name`'s for a stand-in): declare it
+        only once ready for what they send."""
+        self._held.append(self.session.liveliness().declare_token(self.keys.alive(name or self.name)))
 
     def publisher(self, key: str, cls: type, express: bool = False) -> "Out":
         return Out(self.session, key, cls, express=express)
@@ -349,6 +355,9 @@ class Node:
         return self.inbox.drain()
 
     def close(self) -> None:
+        """Undeclare what the node holds and close its session (again: nothing)."""
+        if self.session is None:
+            return
         for held in reversed(self._held):
             undeclare = getattr(held, "undeclare", None)
             if undeclare is not None:
@@ -357,7 +366,8 @@ class Node:
                 except Exception:  # noqa: BLE001  (the session goes next anyway)
                     pass
         self._held.clear()
-        self.session.close()
+        session, self.session = self.session, None
+        session.close()
 
     def __enter__(self) -> "Node":
         return self

@@ -23,12 +23,12 @@ import threading
 import time
 from pathlib import Path
 
-from spikeloop.messages import BY_SCHEMA_NAME, DEFAULT_PREFIX, Currents, Diagnostics, Event, Keys, Potentials, RunInfo
+from spikeloop.messages import BY_SCHEMA_NAME, DEFAULT_PREFIX, NodeName, Currents, Diagnostics, Event, Keys, Potentials, RunInfo
 from spikeloop.messages import schema_from_encoding, schema_record
 
 from . import options, runtime
 
-NODE = "view"
+NODE = NodeName.VIEW
 # Samples the forwarder may lag behind before the oldest are dropped: about 0.3 s of a paper-n30 run.
 RING = 1024
 INSTALL_HINT = "spikeloop view needs the foxglove-sdk package: pip install 'spikeloop[view]'"
@@ -113,54 +113,54 @@ def start_server(foxglove, args, listener=None):
     return context, server
 
 
-def serve_live(foxglove, args, stop: threading.Event, log) -> int:
+def serve_live(foxglove, args) -> int:
     import zenoh
 
+    with runtime.Node(NODE, args) as node:
+        k = node.keys
+        context, server = start_server(foxglove, args)
+        bridge = Bridge(foxglove, context)
+        # The contract's own keys are advertised before any client connects: a
+        # channel created while a client is connected is advertised to it before
+        # the server accepts subscriptions to it ("Unknown channel ID"), and a
+        # client that subscribes at once would never receive it.
+        for key, cls in ((k.potentials, Potentials), (k.currents, Currents), (k.applied, Currents),
+                         (k.diagnostics, Diagnostics), (k.events, Event), (k.runinfo, RunInfo)):
+            bridge.channel(key, cls.SCHEMA_NAME)
+        # A ring buffer, not a Python callback: Zenoh's receive path never waits
+        # for this process, and when the forwarder falls behind the oldest samples
+        # are dropped here instead of pushing back on the publishers (BLOCK).
+        sub = node.hold(node.session.declare_subscriber(k.all, zenoh.handlers.RingChannel(RING)))
 
-    k = Keys(args.prefix)
-    context, server = start_server(foxglove, args)
-    bridge = Bridge(foxglove, context)
-    # The contract's own keys are advertised before any client connects: a
-    # channel created while a client is connected is advertised to it before
-    # the server accepts subscriptions to it ("Unknown channel ID"), and a
-    # client that subscribes at once would never receive it.
-    for key, cls in ((k.potentials, Potentials), (k.currents, Currents), (k.applied, Currents),
-                     (k.diagnostics, Diagnostics), (k.events, Event), (k.runinfo, RunInfo)):
-        bridge.channel(key, cls.SCHEMA_NAME)
+        def forward() -> None:
+            try:
+                while True:
+                    sample = sub.recv()
+                    if sample.kind == zenoh.SampleKind.PUT:
+                        bridge.forward(str(sample.key_expr), schema_from_encoding(sample.encoding),
+                                       sample.payload.to_bytes(), time.time_ns())
+            except zenoh.ZError:  # the session closed: the channel ends
+                return
 
-    session = runtime.open_session(args)
-    # A ring buffer, not a Python callback: Zenoh's receive path never waits
-    # for this process, and when the forwarder falls behind the oldest samples
-    # are dropped here instead of pushing back on the publishers (BLOCK).
-    sub = session.declare_subscriber(k.all, zenoh.handlers.RingChannel(RING))
-
-    def forward() -> None:
+        forwarder = threading.Thread(target=forward, name="forward", daemon=True)
+        forwarder.start()
         try:
-            while True:
-                sample = sub.recv()
-                if sample.kind == zenoh.SampleKind.PUT:
-                    bridge.forward(str(sample.key_expr), schema_from_encoding(sample.encoding),
-                                   sample.payload.to_bytes(), time.time_ns())
-        except zenoh.ZError:  # the session closed: the channel ends
-            return
-
-    forwarder = threading.Thread(target=forward, name="forward", daemon=True)
-    forwarder.start()
-    try:
-        log(f"serving {k.all} on ws://{args.host}:{server.port} (Foxglove: Open connection -> Foxglove WebSocket)")
-        shown: set[str] = set()
-        while not stop.wait(0.5):
-            new = set(bridge.channels) - shown
-            for topic, schema in sorted(new):
-                log(f"channel {topic} ({schema})")
-            shown |= new
-        skipped = f"; not shown (no spikeloop schema): {', '.join(sorted(bridge.skipped))}" if bridge.skipped else ""
-        log(f"stopped: {bridge.forwarded} messages forwarded on {len(bridge.channels)} channels{skipped}")
-        return 0
-    finally:
-        session.close()
-        forwarder.join(5)
-        server.stop()
+            node.log(f"serving {k.all} on ws://{args.host}:{server.port} (Foxglove: Open connection -> Foxglove WebSocket)")
+            shown: set[str] = set()
+            for m in node.events(tick_s=0.5):  # new channels are logged as they appear
+                if m is not None and m.tag == runtime.STOP:
+                    break
+                new = set(bridge.channels) - shown
+                for topic, schema in sorted(new):
+                    node.log(f"channel {topic} ({schema})")
+                shown |= new
+            skipped = f"; not shown (no spikeloop schema): {', '.join(sorted(bridge.skipped))}" if bridge.skipped else ""
+            node.log(f"stopped: {bridge.forwarded} messages forwarded on {len(bridge.channels)} channels{skipped}")
+            return 0
+        finally:
+            node.close()
+            forwarder.join(5)
+            server.stop()
 
 
 def serve_recording(foxglove, args, stop: threading.Event, log) -> int:
@@ -205,11 +205,10 @@ def main(args: argparse.Namespace) -> int:
     except ImportError:
         print(f"spikeloop view: {INSTALL_HINT}", file=sys.stderr)
         return 2
-    stop = runtime.stop_on_signals()
     try:
         if args.recording is not None:
-            return serve_recording(foxglove, args, stop, log)
-        return serve_live(foxglove, args, stop, log)
+            return serve_recording(foxglove, args, runtime.stop_on_signals(), log)
+        return serve_live(foxglove, args)
     except RuntimeError as exc:
         # foxglove-sdk reports a port already in use (and the like) as RuntimeError
         log(f"error: cannot serve on {args.host}:{args.port}: {exc}")
