@@ -83,8 +83,7 @@ class Keys:
         return f"{self.prefix}/{node}/**"
 
     def under(self, relative: str) -> str:
-        """A key given relative to the prefix (e.g. ``plant/potentials``) as a full key."""
-        _check_chunks(relative, "relative key")
+        """A key given relative to the prefix (e.g. ``plant/potentials``) as a full key (not checked)."""
         return f"{self.prefix}/{relative}"
 
     def __repr__(self) -> str:

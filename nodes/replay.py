@@ -100,7 +100,7 @@ def select(rec: Recording, args: argparse.Namespace) -> list[Record]:
     prefix = recorded_prefix(rec)
     wanted = None
     if args.topics:
-        wanted = set(args.topics) | ({f"{prefix}/{t}" for t in args.topics} if prefix else set())
+        wanted = set(args.topics) | ({Keys(prefix).under(t) for t in args.topics} if prefix else set())
     out = []
     for r in rec.records:
         t_ms = (r.log_time - base) / 1e6

@@ -95,7 +95,9 @@ def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> bool:
     return False
 
 
-class Node:
+class Child:
+    """A node started as a child process, its output passed through (and the plant's summary line read)."""
+
     def __init__(self, name: str, argv: list[str], summary: dict):
         self.name = name
         self.signalled = False
@@ -149,7 +151,7 @@ class Node:
         return f"exit {rc}"
 
 
-def wait_for(nodes: list[Node], timeout_s: float) -> None:
+def wait_for(nodes: list[Child], timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while any(nd.proc.poll() is None for nd in nodes) and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -192,62 +194,49 @@ def table(summary: dict, spec_name: str) -> str:
     return "\n".join(lines)
 
 
-def main(args: argparse.Namespace) -> int:
-    try:
-        sets = options.overrides(args) + ([f"clock.mode={args.clock}"] if args.clock else [])
-        # the plant's resolved config names the policy, so the recording does too
-        sets += [f"controller.name={args.controller}"] if args.controller else []
-        cfg = cfgmod.load(args.spec, sets)
-        # Checked here, not by the controller node once everything else has started.
-        if cfg.controller.name not in controllers.REGISTRY and cfg.controller.name not in controllers.names():
-            raise cfgmod.ConfigError(f"unknown controller {cfg.controller.name!r}; known: {', '.join(controllers.names())}")
-    except cfgmod.ConfigError as exc:
-        print(f"spikeloop run: {exc}", file=sys.stderr)
-        return 2
+def resolve(args: argparse.Namespace) -> tuple[cfgmod.Config, list[str], Path]:
+    """The run's config, its --set list and the recording's path; every refusal before any node starts."""
+    sets = options.overrides(args) + ([f"clock.mode={args.clock}"] if args.clock else [])
+    # the plant's resolved config names the policy, so the recording does too
+    sets += [f"controller.name={args.controller}"] if args.controller else []
+    cfg = cfgmod.load(args.spec, sets)
+    # Checked here, not by the controller node once everything else has started.
+    if cfg.controller.name not in controllers.REGISTRY and cfg.controller.name not in controllers.names():
+        raise cfgmod.ConfigError(f"unknown controller {cfg.controller.name!r}; known: {', '.join(controllers.names())}")
     if args.port and (why := port_in_use(args.port)):
-        print(f"spikeloop run: --port {args.port}: cannot listen on 127.0.0.1:{args.port}: {why}", file=sys.stderr)
-        return 2
-    name = Path(args.spec).stem
-    out = args.out or Path("recordings") / f"{name}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+        raise cfgmod.ConfigError(f"--port {args.port}: cannot listen on 127.0.0.1:{args.port}: {why}")
+    out = args.out or Path("recordings") / f"{Path(args.spec).stem}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
     try:
         # before any node starts: a refused output must not cost a run
         outputs.check(out, args.overwrite, part=True)
     except outputs.OutputError as exc:
-        print(f"spikeloop run: {exc}", file=sys.stderr)
-        return 2
-    before = outputs.identity(out)
-    port = args.port or runtime.free_port()
-    prefix = args.prefix
-    bus = ["--prefix", prefix, "--wait-timeout", str(args.wait_timeout)]
+        raise cfgmod.ConfigError(str(exc)) from None
+    return cfg, sets, out
+
+
+def node_argvs(args: argparse.Namespace, sets: list[str], out: Path, port: int) -> dict[str, list[str]]:
+    bus = ["--prefix", args.prefix, "--wait-timeout", str(args.wait_timeout)]
     here = ["--connect", f"tcp/127.0.0.1:{port}"]
     cfg_args = ["--config", args.spec, "--seed", str(args.seed)] + [a for s in sets for a in ("--set", s)]
-    argvs = {
-        "plant": ["--listen", f"tcp/127.0.0.1:{port}", *bus, *cfg_args]
+    return {
+        NodeName.PLANT: ["--listen", f"tcp/127.0.0.1:{port}", *bus, *cfg_args]
         + (["--progress", str(args.progress)] if args.progress is not None else []),
-        "recorder": [*here, "--out", str(out), *bus] + (["--overwrite"] if args.overwrite else []),
-        "controller": [*here, *bus] + (["--device", args.device] if args.device else []),
+        NodeName.RECORDER: [*here, "--out", str(out), *bus] + (["--overwrite"] if args.overwrite else []),
+        NodeName.CONTROLLER: [*here, *bus] + (["--device", args.device] if args.device else []),
     }
-    stop = runtime.stop_on_signals()
-    print(f"run {name} seed {args.seed}, clock {cfg.clock.mode}, prefix {prefix}, port {port}, recording {out}")
-    summary: dict = {}
-    nodes: dict[str, Node] = {}
-    failed: list[str] = []
+
+
+def supervise(nodes: dict[str, Child], failed: list[str], stop) -> None:
+    """Watch the nodes until the run is over: the plant done (and wound down), a failure before it stepped, or a signal."""
+    plant = nodes[NodeName.PLANT]
     plant_done_at = None
-    nodes["plant"] = Node("plant", argvs["plant"], summary)
-    if not wait_listening(port, nodes["plant"].proc, 30.0):
-        print(f"spikeloop run: the plant is not listening on port {port}", file=sys.stderr)
-        failed.append("plant")
-    for n in ORDER[1:]:
-        if not failed:
-            nodes[n] = Node(n, argvs[n], summary)
-    plant = nodes["plant"]
     while any(nd.proc.poll() is None for nd in nodes.values()):
         if stop.is_set():
             break
         for n, nd in nodes.items():
             if nd.proc.poll() is not None and nd.failed and n not in failed:
                 failed.append(n)
-                after = " (the plant applies its [faults] policy)" if plant.stepping and n != "plant" else ""
+                after = " (the plant applies its [faults] policy)" if plant.stepping and n != NodeName.PLANT else ""
                 print(f"spikeloop run: {n} died ({nd.how}){after}", file=sys.stderr, flush=True)
         if failed and not plant.stepping:
             break
@@ -256,15 +245,18 @@ def main(args: argparse.Namespace) -> int:
         if plant_done_at is not None and time.monotonic() - plant_done_at > WIND_DOWN_S:
             break
         time.sleep(0.1)
+
+
+def wind_down(nodes: dict[str, Child]) -> None:
     # Plant first: its "stopped" event tells the recorder to finish on its own;
     # the recorder is only signalled if it has not done so shortly after.
-    for n in ("plant", "controller"):
+    for n in (NodeName.PLANT, NodeName.CONTROLLER):
         if n in nodes:
             nodes[n].signal()
-    wait_for([nd for n, nd in nodes.items() if n != "recorder"], 10.0)
-    if "recorder" in nodes:
-        wait_for([nodes["recorder"]], 3.0)
-        nodes["recorder"].signal()
+    wait_for([nd for n, nd in nodes.items() if n != NodeName.RECORDER], 10.0)
+    if NodeName.RECORDER in nodes:
+        wait_for([nodes[NodeName.RECORDER]], 3.0)
+        nodes[NodeName.RECORDER].signal()
     wait_for(list(nodes.values()), 7.0)
     for nd in nodes.values():
         if nd.proc.poll() is None:
@@ -273,6 +265,10 @@ def main(args: argparse.Namespace) -> int:
         nd.proc.wait()
         for t in nd.readers:
             t.join(timeout=2.0)
+
+
+def conclude(nodes: dict[str, Child], failed: list[str], summary: dict, name: str, out: Path, before, stop) -> int:
+    """Print the run's table and where its recording is; the exit status."""
     for n, nd in nodes.items():
         if nd.failed and n not in failed:
             failed.append(n)
@@ -295,6 +291,32 @@ def main(args: argparse.Namespace) -> int:
         print("spikeloop run: the plant ended without a summary", file=sys.stderr)
         return 1
     return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        cfg, sets, out = resolve(args)
+    except cfgmod.ConfigError as exc:
+        print(f"spikeloop run: {exc}", file=sys.stderr)
+        return 2
+    before = outputs.identity(out)
+    port = args.port or runtime.free_port()
+    argvs = node_argvs(args, sets, out, port)
+    stop = runtime.stop_on_signals()
+    name = Path(args.spec).stem
+    print(f"run {name} seed {args.seed}, clock {cfg.clock.mode}, prefix {args.prefix}, port {port}, recording {out}")
+    summary: dict = {}
+    failed: list[str] = []
+    nodes = {NodeName.PLANT: Child(NodeName.PLANT, argvs[NodeName.PLANT], summary)}
+    if not wait_listening(port, nodes[NodeName.PLANT].proc, 30.0):
+        print(f"spikeloop run: the plant is not listening on port {port}", file=sys.stderr)
+        failed.append(NodeName.PLANT)
+    for n in ORDER[1:]:
+        if not failed:
+            nodes[n] = Child(n, argvs[n], summary)
+    supervise(nodes, failed, stop)
+    wind_down(nodes)
+    return conclude(nodes, failed, summary, name, out, before, stop)
 
 
 if __name__ == "__main__":
