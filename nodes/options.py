@@ -119,13 +119,25 @@ def first_paragraph(doc: str | None) -> str:
     return (doc or "").strip().split("\n\n")[0].strip()
 
 
+def add_command(module, parser: argparse.ArgumentParser) -> None:
+    """A command's own options, and the ones every command takes (-v / -q)."""
+    from . import console
+
+    module.add_arguments(parser)
+    console.add_verbosity(parser)
+
+
 def run_verb(module, parser: argparse.ArgumentParser, argv: list[str]) -> int:
-    """Parse `argv` with a parser `module.add_arguments` filled, check, and run `module.main`."""
+    """Parse `argv` with the command's parser, check, set up the console, and run `module.main`."""
+    from . import console
+
     args = parser.parse_args(argv)
     check = getattr(module, "check_args", None)
     problem = check(args) if check else None
     if problem:
         parser.error(problem)
+    console.setup(args.verbosity)
+    console.survive_closed_pipe()
     return int(module.main(args) or 0)
 
 
@@ -135,5 +147,5 @@ def script(module_name: str, command: str) -> int:
 
     module = sys.modules[module_name]
     parser = argparse.ArgumentParser(prog=f"spikeloop {command}", description=first_paragraph(module.__doc__))
-    module.add_arguments(parser)
+    add_command(module, parser)
     return run_verb(module, parser, sys.argv[1:])

@@ -13,7 +13,6 @@ import queue
 import re
 import signal
 import socket
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -24,6 +23,7 @@ import zenoh
 
 from spikeloop.messages import Diagnostics, Keys, encode, zenoh_encoding
 
+from . import console
 from .options import DEFAULT_LISTEN
 
 
@@ -64,13 +64,21 @@ def open_session(args: argparse.Namespace, mode: str = "peer", node: str | None 
 
 
 class Log:
-    """One-line messages on stderr, tagged with the node name."""
+    """One-line messages on stderr, tagged with the node name, through the `logging` module.
+
+    A message says its level: "error: ..." and "warning: ..." are logged as
+    such, everything else as info (hidden by -q).
+    """
 
     def __init__(self, node: str):
-        self.node = node
+        self.node = str(node)
+        self.logger = console.logger(self.node)
 
     def __call__(self, msg: str) -> None:
-        print(f"[{self.node}] {msg}", file=sys.stderr, flush=True)
+        self.logger.log(console.level_of(msg), f"[{self.node}] {msg}")
+
+    def debug(self, msg: str) -> None:
+        self.logger.debug(f"[{self.node}] {msg}")
 
 
 class RejectLog:

@@ -13,7 +13,7 @@ import importlib
 import sys
 
 from spikeloop import __version__
-from spikeloop.nodes.options import first_paragraph, run_verb
+from spikeloop.nodes.options import add_command, first_paragraph, run_verb
 
 COMMANDS = {
     "run": ("spikeloop.tools.run", "launch plant, controller and recorder as separate processes"),
@@ -44,7 +44,7 @@ def parser(command: str | None = None) -> tuple[argparse.ArgumentParser, object 
         if name == command:
             module = importlib.import_module(path)
             p.description = first_paragraph(module.__doc__) or text
-            module.add_arguments(p)
+            add_command(module, p)
             chosen = p
     return (top if module is None else chosen), module
 
@@ -54,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["--version"]:
         print(f"spikeloop {__version__}")
         return 0
+    if argv[:1] in (["-v"], ["-q"]) and len(argv) > 1:  # `spikeloop -v run ...` as well as `spikeloop run -v ...`
+        argv = [argv[1], argv[0], *argv[2:]]
     command = argv[0] if argv and argv[0] in COMMANDS else None
     if command is None:
         top, _ = parser()
