@@ -51,7 +51,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import Config
-from .controllers import register
 from .network import Network
 from .objective import targets_v1
 
@@ -594,6 +593,3 @@ class AnytimeController:
 
     def close(self) -> None:
         self.planner.close()
-
-
-register("anytime", AnytimeController)

@@ -1,5 +1,10 @@
 """Controllers: the protocol every policy follows, the baselines, and the registry.
 
+The registry maps a name to a factory, or to the factory's place written as
+``"module:attr"``, which is imported only when a controller of that name is
+made.  The TDU-MPC and anytime controllers are registered that way, so this
+module imports neither ``mpc`` nor ``anytime`` and neither of them imports it.
+
 A controller sees, at control step k (time k*dt after initialisation), the
 observed potentials v[k] and the observer's estimate of u[k], and returns one
 current per V_ctrl neuron.  It must be deterministic for a given config, network
@@ -8,6 +13,7 @@ and seed, so a closed loop over Zenoh reproduces the in-process run exactly.
 
 from __future__ import annotations
 
+import importlib
 from typing import Callable, Protocol
 
 import numpy as np
@@ -70,27 +76,38 @@ class RandomControl(NoControl):
 
 
 Factory = Callable[[Config, Network, int], Controller]
-REGISTRY: dict[str, Factory] = {
+# name -> factory, or "module:attr" of a factory, imported when first made
+REGISTRY: dict[str, Factory | str] = {
     "none": NoControl,
     "constant": ConstantControl,
     "random": RandomControl,
+    "paper": "spikeloop.mpc:PaperTDUMPC",
+    "default": "spikeloop.mpc:DefaultMPC",
+    "anytime": "spikeloop.anytime:AnytimeController",
 }
 
 
-def register(name: str, factory: Factory) -> None:
+def register(name: str, factory: Factory | str) -> None:
+    """Add (or replace) a controller: a factory, or its place as "module:attr"."""
+    if isinstance(factory, str) and ":" not in factory:
+        raise ValueError(f"a controller given by its place must read 'module:attr', not {factory!r}")
     REGISTRY[name] = factory
 
 
+def factory(name: str) -> Factory:
+    """The factory registered as `name`, imported now if it was registered by its place."""
+    if name not in REGISTRY:
+        raise KeyError(f"unknown controller {name!r}; known: {', '.join(names())}")
+    f = REGISTRY[name]
+    if isinstance(f, str):
+        module, _, attr = f.partition(":")
+        f = getattr(importlib.import_module(module), attr)
+    return f
+
+
 def make(cfg: Config, net: Network, seed: int, name: str | None = None) -> Controller:
-    name = name or cfg.controller.name
-    if name not in REGISTRY:
-        from . import anytime, mpc  # noqa: F401  (register the TDU-MPC and anytime controllers)
-    if name not in REGISTRY:
-        raise KeyError(f"unknown controller {name!r}; known: {', '.join(sorted(REGISTRY))}")
-    return REGISTRY[name](cfg, net, seed)
+    return factory(name or cfg.controller.name)(cfg, net, seed)
 
 
 def names() -> list[str]:
-    from . import anytime, mpc  # noqa: F401
-
     return sorted(REGISTRY)

@@ -42,7 +42,6 @@ import torch
 
 from . import izhikevich as izh
 from .config import Config, ConfigError
-from .controllers import register
 from .network import Network
 from .objective import plan_score, stage_cost, targets_v1
 from .plant import neuron_params, soft_synapse
@@ -358,7 +357,3 @@ class DefaultMPC(_MPC):
         self.plan = best
         self.pred_v, self.pred_u = pred
         return best[0].copy()
-
-
-register("paper", PaperTDUMPC)
-register("default", DefaultMPC)
