@@ -99,9 +99,9 @@ def time_plant(cfg, net, state, ext, steps: int, sparse: bool | None) -> tuple[f
 
 def run_brian2(py: Path, cfg, net, state, ext, steps: int, target: str) -> dict:
     p = cfg.neuron
-    from spikeloop import plant
+    from spikeloop import izhikevich
 
-    prm = plant.neuron_params(cfg)
+    prm = izhikevich.params_from(cfg)
     with tempfile.TemporaryDirectory() as tmp:
         f = Path(tmp) / "net.npz"
         np.savez(

@@ -38,7 +38,7 @@ from spikeloop import controllers
 from spikeloop.anytime import AnytimeController, PlannerFailed, ProcessPlanner, plan_age_stats, render_plan_age
 from spikeloop.network import Network
 from spikeloop.observer import UObserver
-from spikeloop.plant import neuron_params
+from spikeloop.izhikevich import params_from as neuron_params
 
 from . import common
 

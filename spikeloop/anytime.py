@@ -50,6 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import izhikevich as izh
 from .config import Config
 from .network import Network
 from .objective import targets_v1
@@ -440,9 +441,7 @@ class AnytimeController:
 
     def calibrate(self) -> float:
         """Time one full search from rest (before the plant starts) to set the first plan's delay."""
-        from .plant import neuron_params
-
-        prm = neuron_params(self.cfg)
+        prm = izh.params_from(self.cfg)
         n, nc, per = self.net.n, self.net.ctrl.size, self.period
         hz = min(2 * per, self.k_end)
         c = self.cfg.controller

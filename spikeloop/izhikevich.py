@@ -8,7 +8,7 @@ controller's differentiable torch model run the very same code.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -16,6 +16,9 @@ try:  # torch is a hard dependency of the controller, optional for the map itsel
     import torch
 except ImportError:  # pragma: no cover
     torch = None
+
+if TYPE_CHECKING:  # config imports this module (lazily): no import of config at run time
+    from .config import Config
 
 
 class IzhikevichParams(NamedTuple):
@@ -96,3 +99,14 @@ def params_for(type_name: str, v_peak: float = 30.0, dt: float = 1.0, **override
     vals = dict(a=a, b=b, c=c, d=d)
     vals.update({k: v for k, v in override.items() if v is not None})
     return IzhikevichParams(v_peak=v_peak, dt=dt, **vals)
+
+
+def params_from(cfg: Config) -> IzhikevichParams:
+    """The map's parameters as cfg's [neuron] section gives them."""
+    n = cfg.neuron
+    return params_for(n.type, v_peak=n.v_peak, dt=n.dt, a=n.a, b=n.b, c=n.c, d=n.d)
+
+
+def synapse_from(cfg: Config) -> SoftSynapse:
+    """The soft synapse as cfg's [synapse] section gives it."""
+    return SoftSynapse(sigma=cfg.synapse.sigma, v_half=cfg.synapse.v_half)

@@ -44,7 +44,6 @@ from . import izhikevich as izh
 from .config import Config, ConfigError
 from .network import Network
 from .objective import plan_score, stage_cost, targets_v1
-from .plant import neuron_params, soft_synapse
 
 
 def _torch_setup(cfg: Config) -> tuple[torch.dtype, torch.device]:
@@ -84,7 +83,7 @@ class Model:
         self, cfg: Config, net: Network, dtype=torch.float64, device=torch.device("cpu"), sparse: bool | None = None
     ):
         self.cfg, self.net = cfg, net
-        self.p, self.syn = neuron_params(cfg), soft_synapse(cfg)
+        self.p, self.syn = izh.params_from(cfg), izh.synapse_from(cfg)
         c = cfg.controller
         self.wide = izh.SoftSynapse(sigma=c.surrogate_sigma, v_half=c.surrogate_v_half)
         self.dtype, self.device = dtype, device

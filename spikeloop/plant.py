@@ -27,15 +27,6 @@ from .network import Network
 SPARSE_ABOVE = 256
 
 
-def neuron_params(cfg: Config) -> izh.IzhikevichParams:
-    n = cfg.neuron
-    return izh.params_for(n.type, v_peak=n.v_peak, dt=n.dt, a=n.a, b=n.b, c=n.c, d=n.d)
-
-
-def soft_synapse(cfg: Config) -> izh.SoftSynapse:
-    return izh.SoftSynapse(sigma=cfg.synapse.sigma, v_half=cfg.synapse.v_half)
-
-
 @dataclass
 class PlantState:
     k: int  # simulation step index, counted from the start of initialisation
@@ -49,8 +40,8 @@ class Plant:
 
     def __init__(self, cfg: Config, net: Network, sparse: bool | None = None):
         self.cfg, self.net = cfg, net
-        self.p = neuron_params(cfg)
-        self.syn = soft_synapse(cfg)
+        self.p = izh.params_from(cfg)
+        self.syn = izh.synapse_from(cfg)
         self.hard = cfg.synapse.model == "hard"
         self.tau = cfg.synapse.tau
         self.sparse = net.n > SPARSE_ABOVE if sparse is None else bool(sparse)

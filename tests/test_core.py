@@ -577,7 +577,7 @@ class TestConfig:
         assert cfg.network.inhibitory == (1, 2)
         assert cfg.controller.incremental is False
         assert cfg.synapse.tau == 3 and cfg.neuron.c == -60.0
-        assert plant.neuron_params(cfg).c == -60.0 and plant.neuron_params(cfg).a == 0.1
+        assert izh.params_from(cfg).c == -60.0 and izh.params_from(cfg).a == 0.1
         # later overrides win
         assert config.load("paper-n15", ["task.t_e=30", "task.t_e=50"]).task.t_e == 50.0
 

@@ -34,7 +34,7 @@ def drive_schedule(net, seed: int, steps: int = STEPS) -> np.ndarray:
 
 
 def reference_run(cfg, net, w, ext: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    p, syn = plant.neuron_params(cfg), plant.soft_synapse(cfg)
+    p, syn = izh.params_from(cfg), izh.synapse_from(cfg)
     tau = cfg.synapse.tau
     v, u = np.full(net.n, p.c), np.zeros(net.n)
     last = np.full(net.n, -(10**9))
