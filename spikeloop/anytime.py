@@ -164,7 +164,7 @@ class PeriodScore:
     def __init__(self, cfg: Config, net: Network, req: Request, pred_v: np.ndarray):
         self.w = cfg.controller.violation_weight
         per, ke, ks = 2 * cfg.switch_step, cfg.n_steps, cfg.switch_step
-        vp = cfg.neuron.v_peak
+        prm = izh.params_from(cfg)
         p0 = int(period_of(req.s0, per, ke))
         steps = req.s0 + 1 + np.arange(req.horizon)
         rel = period_of(steps, per, ke) - p0
@@ -175,7 +175,7 @@ class PeriodScore:
         # fires the committed inputs lead to, from k_obs + 1 to s0, in the plan's first period
         for j, kk in enumerate(range(req.k_obs + 1, req.s0 + 1)):
             if int(period_of(kk, per, ke)) == p0:
-                f = pred_v[j] >= vp
+                f = izh.fired(pred_v[j], prm)
                 col = 0 if targets_v1(kk, ks, ke) else 2
                 self.seen[0, col] += f[net.v1].sum()
                 self.seen[0, col + 1] += f[net.v2].sum()
@@ -372,6 +372,7 @@ class AnytimeController:
         self.step_s = step_s if step_s is not None else cfg.neuron.dt / cfg.clock.speed / 1e3
         self.first_delay = 0 if self.sync else 1000
         self.tol = cfg.controller.event_tolerance
+        self.p = izh.params_from(cfg)
         self.on_count = None  # optional callback(name) for a node's counters
         self.reset()
 
@@ -407,7 +408,7 @@ class AnytimeController:
         self.latest = k
         self.obs[k] = (v, u)
         p = int(period_of(k, self.period, self.k_end))
-        f = v >= self.cfg.neuron.v_peak
+        f = izh.fired(v, self.p)
         col = 0 if targets_v1(k, self.cfg.switch_step, self.k_end) else 2
         seen = self.seen.setdefault(p, np.zeros(4))
         seen[col] += f[self.net.v1].sum()
@@ -441,7 +442,7 @@ class AnytimeController:
 
     def calibrate(self) -> float:
         """Time one full search from rest (before the plant starts) to set the first plan's delay."""
-        prm = izh.params_from(self.cfg)
+        prm = self.p
         n, nc, per = self.net.n, self.net.ctrl.size, self.period
         hz = min(2 * per, self.k_end)
         c = self.cfg.controller

@@ -3,7 +3,9 @@
 This is the only implementation of the neuron equations in spikeloop.  It is
 written once for numpy arrays and torch tensors alike (``where`` is the only
 array function it needs), so the plant's float64 numpy simulation and the
-controller's differentiable torch model run the very same code.
+controller's differentiable torch model run the very same code.  The synaptic
+current, W times the presynaptic drive, is formed here too
+(``synaptic_current``), for dense and CSR weights, numpy and torch alike.
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import _sparsetools
 
 try:  # torch is a hard dependency of the controller, optional for the map itself
     import torch
@@ -65,7 +69,7 @@ def step(v, u, current, p: IzhikevichParams):
     c, exactly as the paper writes it; an overshoot far above v_peak therefore
     fires again on the next step.
     """
-    spike = v >= p.v_peak
+    spike = fired(v, p)
     v_euler = v + (0.04 * v * v + 5.0 * v + 140.0 - u + current) * p.dt
     u_euler = u + (p.a * (p.b * v - u)) * p.dt
     v_next = _where(spike, v - (p.v_peak - p.c), v_euler)
@@ -75,7 +79,7 @@ def step(v, u, current, p: IzhikevichParams):
 
 def step_u(v, u, p: IzhikevichParams):
     """The u half of the map: needs only v, which is how u is reconstructed."""
-    return _where(v >= p.v_peak, u + p.d, u + (p.a * (p.b * v - u)) * p.dt)
+    return _where(fired(v, p), u + p.d, u + (p.a * (p.b * v - u)) * p.dt)
 
 
 def sigmoid_drive(v, syn: SoftSynapse, out: np.ndarray | None = None):
@@ -92,6 +96,35 @@ def sigmoid_drive(v, syn: SoftSynapse, out: np.ndarray | None = None):
     np.add(d, 1.0, out=d)
     np.divide(1.0, d, out=d)
     return d if d.ndim else d[()]
+
+
+def synaptic_current(w, drive, out: np.ndarray | None = None):
+    """I_i = sum_j W[i, j] drive_j, for one state (n_pre,) or a batch (B, n_pre).
+
+    ``w`` is W, (n_post, n_pre): a numpy array, a scipy CSR matrix, or a dense
+    or sparse torch tensor (then ``drive`` is a tensor too).  A batch is
+    multiplied as ``drive @ W.T``; pass the transpose of a row-major W.T (as the
+    controller's model does) and that product is one BLAS call on it.
+
+    With a CSR matrix every row is summed sequentially in ascending
+    presynaptic order, one state or a batch alike, so the batched rollout on
+    CSR weights gives the plant's float64 currents bit for bit.  Numpy callers
+    with CSR weights and one state may pass ``out`` (length n_post): the
+    compiled CSR kernel then writes into it (the plant's hot path).
+    """
+    if torch is not None and isinstance(drive, torch.Tensor):
+        if w.is_sparse:
+            return torch.sparse.mm(w, drive.T).T if drive.ndim == 2 else torch.mv(w, drive)
+        return drive @ w.T
+    if sp.issparse(w):
+        if drive.ndim == 2:
+            return (w @ drive.T).T
+        if out is None:
+            return w @ drive
+        out.fill(0.0)
+        _sparsetools.csr_matvec(w.shape[0], w.shape[1], w.indptr, w.indices, w.data, drive, out)
+        return out
+    return w @ drive if drive.ndim == 1 else drive @ w.T
 
 
 def params_for(type_name: str, v_peak: float = 30.0, dt: float = 1.0, **override) -> IzhikevichParams:

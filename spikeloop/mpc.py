@@ -42,7 +42,7 @@ import torch
 
 from . import izhikevich as izh
 from .config import Config, ConfigError
-from .network import Network
+from .network import Network, is_sparse
 from .objective import plan_score, stage_cost, targets_v1
 
 
@@ -88,11 +88,14 @@ class Model:
         self.wide = izh.SoftSynapse(sigma=c.surrogate_sigma, v_half=c.surrogate_v_half)
         self.dtype, self.device = dtype, device
         self.ctrl, self.v1, self.v2 = net.ctrl, net.v1, net.v2
-        # Large networks keep the plant's CSR matrix: a dense copy at N = 10,000
-        # would be 800 MB, and the (n_ctrl, n) scatter matrix another 270 MB.
-        self.sparse = sp.issparse(net.weights) if sparse is None else sparse
+        # The plant's rule (network.is_sparse): above it the CSR matrix, with
+        # which the numpy rollout sums the synaptic currents as the plant does;
+        # it also spares a dense copy (800 MB at N = 10,000) and the (n_ctrl, n)
+        # scatter matrix (another 270 MB).
+        self.sparse = is_sparse(net) if sparse is None else sparse
         if self.sparse:
             self.w_csr = sp.csr_matrix(net.weights)
+            self.w_csr.sort_indices()  # rows summed in ascending presynaptic order, as the plant sums them
             coo = self.w_csr.tocoo()
             idx = torch.as_tensor(np.vstack([coo.row, coo.col]), dtype=torch.int64)
             self.w_sp = torch.sparse_coo_tensor(
@@ -100,13 +103,15 @@ class Model:
             ).coalesce()
         else:
             w_np = np.asarray(net.weights, dtype=np.float64)
-            self.w_t = torch.as_tensor(w_np.T.copy(), dtype=dtype, device=device)
+            # W as the transpose of a row-major W.T: a batch of drives times it is one matmul
+            self.w_torch = torch.as_tensor(w_np.T.copy(), dtype=dtype, device=device).T
             # (n_ctrl, n) 0/1 matrix: a plan row times it is the external current
             scatter = np.zeros((net.ctrl.size, net.n))
             scatter[np.arange(net.ctrl.size), net.ctrl] = 1.0
             self.scatter = torch.as_tensor(scatter, dtype=dtype, device=device)
-            # [S(v), plan row] @ w_ext is the whole input current of one step
-            self.w_ext = np.vstack([w_np.T, scatter])
+            # (n, n + n_ctrl): W and the scatter side by side, so that the
+            # current of [S(v), plan row] is the whole input current of one step
+            self.w_ext = np.vstack([w_np.T, scatter]).T
         # fired mask @ count = (V1 fires, V2 fires)
         self.count = np.zeros((net.n, 2))
         self.count[net.v1, 0] = 1.0
@@ -125,11 +130,11 @@ class Model:
             vv = vs[-1]
             drive = SurrogateDrive.apply(vv, self.syn, self.wide) if surrogate else izh.sigmoid_drive(vv, self.syn)
             if self.sparse:
-                cur = torch.sparse.mm(self.w_sp, drive.T).T.index_add(
+                cur = izh.synaptic_current(self.w_sp, drive).index_add(
                     1, torch.as_tensor(self.ctrl, device=self.device), plan[:, h]
                 )
             else:
-                cur = drive @ self.w_t + plan[:, h] @ self.scatter
+                cur = izh.synaptic_current(self.w_torch, drive) + plan[:, h] @ self.scatter
             vn, uu = izh.step(vv, uu, cur, self.p)
             vs.append(vn)
         return vs
@@ -145,10 +150,11 @@ class Model:
     def fires_exact(self, v: np.ndarray, u: np.ndarray, plans: np.ndarray) -> np.ndarray:
         """Exact-model fire counts of (V1, V2) at each predicted step: (B, H, 2).
 
-        numpy float64 and the plant's own map (izh.sigmoid_drive, izh.step);
-        synaptic and external currents come from one matmul per step, which
-        may sum in another order than the plant's matvec (ulps, never a fire
-        count in the tests).
+        numpy float64 and the plant's own map (izh.sigmoid_drive, izh.step,
+        izh.synaptic_current).  On dense weights the synaptic and external
+        currents come from one matmul per step, which may sum in another order
+        than the plant's matvec (ulps, never a fire count in the tests); on CSR
+        weights (network.is_sparse) the sums are the plant's, bit for bit.
         """
         return self._rollout(v, u, plans, keep=False)[0]
 
@@ -168,14 +174,14 @@ class Model:
         us = np.empty((b, hz, n)) if keep else None
         for h in range(hz):
             if self.sparse:
-                cur = (self.w_csr @ izh.sigmoid_drive(vv, self.syn).T).T
+                cur = izh.synaptic_current(self.w_csr, izh.sigmoid_drive(vv, self.syn))
                 cur[:, self.ctrl] += plans[:, h]
             else:
                 x[:, :n] = izh.sigmoid_drive(vv, self.syn)
                 x[:, n:] = plans[:, h]
-                cur = x @ self.w_ext
+                cur = izh.synaptic_current(self.w_ext, x)
             vv, uu = izh.step(vv, uu, cur, self.p)
-            np.matmul(vv >= self.p.v_peak, self.count, out=out[:, h])
+            np.matmul(izh.fired(vv, self.p), self.count, out=out[:, h])
             if keep:
                 vs[:, h], us[:, h] = vv, uu
         return out, vs, us
@@ -268,7 +274,7 @@ class DefaultMPC(_MPC):
         return plan_score(f, self.cfg, self.cfg.controller.violation_weight)
 
     def _observe(self, k: int, v: np.ndarray) -> None:
-        f = v >= self.model.p.v_peak
+        f = izh.fired(v, self.model.p)
         j = 0 if targets_v1(k, self.model.k_switch, self.model.k_end) else 2
         self.seen[j] += f[self.net.v1].sum()
         self.seen[j + 1] += f[self.net.v2].sum()

@@ -1,7 +1,7 @@
 """The simulated plant: a network of Izhikevich neurons stepped with numpy float64.
 
 Small networks (the paper's presets) keep the dense synaptic matrix and plain
-``W @ drive``.  Above SPARSE_ABOVE neurons the step avoids the generic sparse
+``W @ drive``.  Above network.SPARSE_ABOVE neurons the step avoids the generic sparse
 API: the soft drive is formed in preallocated buffers and multiplied with
 scipy's compiled CSR kernel in place, and the hard synapse is event driven
 (only the out-edges of neurons inside their tau window are summed).  Both give
@@ -15,16 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse import _sparsetools
 
 from . import izhikevich as izh
 from .config import Config
-from .network import Network
-
-# Below this the dense matrix is both fast and what the paper presets' pinned
-# results were computed with; above it CSR wins by far (N = 1,000, in-degree
-# 10: ~8 us against ~150 us for the dense matvec).
-SPARSE_ABOVE = 256
+from .network import Network, is_sparse
 
 
 @dataclass
@@ -44,7 +38,7 @@ class Plant:
         self.syn = izh.synapse_from(cfg)
         self.hard = cfg.synapse.model == "hard"
         self.tau = cfg.synapse.tau
-        self.sparse = net.n > SPARSE_ABOVE if sparse is None else bool(sparse)
+        self.sparse = is_sparse(net) if sparse is None else bool(sparse)
         if self.sparse:
             w = net.weights
             self.w = w if sp.issparse(w) else sp.csr_matrix(w)
@@ -78,7 +72,7 @@ class Plant:
                 drive = (s.k - s.last_fire < self.tau).astype(np.float64)
             else:
                 drive = izh.sigmoid_drive(s.v, self.syn)
-            return self.w @ drive
+            return izh.synaptic_current(self.w, drive)
         out = self._current
         if self.hard:
             active = np.flatnonzero(s.k - s.last_fire < self.tau)
@@ -92,11 +86,7 @@ class Plant:
             edges = np.repeat(ends - np.cumsum(lens), lens) + np.arange(lens.sum())
             out[:] = np.bincount(self._out_dst[edges], weights=self._out_w[edges], minlength=self.net.n)
             return out
-        d = izh.sigmoid_drive(s.v, self.syn, out=self._drive)
-        out.fill(0.0)
-        w = self.w
-        _sparsetools.csr_matvec(self.net.n, self.net.n, w.indptr, w.indices, w.data, d, out)
-        return out
+        return izh.synaptic_current(self.w, izh.sigmoid_drive(s.v, self.syn, out=self._drive), out=out)
 
     def advance(self, external: np.ndarray) -> None:
         """Take step k with `external` current into every neuron (length n)."""

@@ -150,6 +150,41 @@ class TestIzhikevichStep:
         assert izh.fired(np.array([29.999, 30.0, 31.0]), FS).tolist() == [False, True, True]
 
 
+class TestSynapticCurrent:
+    """W @ drive for every weight form the plant and the controller's model use."""
+
+    @pytest.fixture
+    def w_drive(self):
+        rng = np.random.default_rng(11)
+        w = np.where(rng.random((6, 6)) < 0.4, rng.choice([15.0, -3.0], size=(6, 6)), 0.0)
+        return w, rng.uniform(0.0, 1.0, size=(3, 6))
+
+    def test_numpy_dense_and_csr_one_state_and_batch(self, w_drive):
+        import scipy.sparse as sp
+
+        w, drive = w_drive
+        want = np.array([[sum(w[i, j] * d[j] for j in range(6)) for i in range(6)] for d in drive])
+        csr = sp.csr_matrix(w)
+        for ww in (w, csr):
+            np.testing.assert_allclose(izh.synaptic_current(ww, drive), want, rtol=1e-14, atol=1e-14)
+            np.testing.assert_allclose(izh.synaptic_current(ww, drive[1]), want[1], rtol=1e-14, atol=1e-14)
+        out = np.full(6, 99.0)
+        got = izh.synaptic_current(csr, drive[2], out=out)
+        assert got is out and np.array_equal(out, csr @ drive[2])
+        # a batch on CSR sums each row as the one-state kernel does, bit for bit
+        batch = izh.synaptic_current(csr, drive)
+        assert all(np.array_equal(batch[b], izh.synaptic_current(csr, drive[b], out=np.empty(6))) for b in range(3))
+
+    def test_torch_dense_and_sparse(self, w_drive):
+        w, drive = w_drive
+        want = drive @ w.T
+        td = torch.tensor(drive)
+        ts = torch.tensor(w).to_sparse().coalesce()
+        for ww in (torch.tensor(w), torch.tensor(w.T.copy()).T, ts):
+            np.testing.assert_allclose(izh.synaptic_current(ww, td).numpy(), want, rtol=1e-14, atol=1e-14)
+            np.testing.assert_allclose(izh.synaptic_current(ww, td[0]).numpy(), want[0], rtol=1e-14, atol=1e-14)
+
+
 class TestStepU:
     def test_matches_hand_and_step(self):
         v = np.array([-65.0, -40.0, 30.0, 105.0])

@@ -129,6 +129,22 @@ def test_batched_exact_rollout_matches_the_plant(sparse):
         assert fires.sum() > 0  # the comparison saw fires, not just silence
 
 
+def test_model_takes_the_plants_sparsity_rule_and_then_its_sums():
+    # above network.SPARSE_ABOVE both use CSR: the prediction is the plant's, bit for bit
+    cfg = config.load("scale-1k", ["network.module_sizes=[100, 100, 100]"])
+    plan = np.random.default_rng(3).uniform(0.0, 40.0, size=(12, 100))
+    pl, v, u = state_after_init(cfg, 1)
+    m = mpc.Model(cfg, pl.net)
+    assert network.is_sparse(pl.net) and pl.sparse and m.sparse
+    pv, pu = m.trajectory(v, u, plan)
+    for h, row in enumerate(plan):
+        pl.apply_control(row)
+        assert np.array_equal(pv[h], pl.state.v) and np.array_equal(pu[h], pl.state.u), h
+    assert (pv >= cfg.neuron.v_peak).any()
+    small = config.load("paper-n30")
+    assert not network.is_sparse(network.generate(small, 0))
+
+
 def test_predicted_trajectory_matches_the_plant():
     cfg = config.load("paper-n30")
     plan = np.random.default_rng(3).choice([0.0, 40.0], size=(15, 10))
