@@ -113,20 +113,19 @@ class ControllerConfig:
     # upwards and fires (v^2 term), so u_min stays 0.
     u_min: float = 0.0
     u_max: float = 40.0
-    # TDU (gradient) part.  "paper": Adam steps per incremental-learning stage
-    # (stages use horizons 1, 2, .., T).  "default": Adam steps refining the
-    # best sampled plan on the soft model; off by default because on
-    # validation seeds the refined plan never scored higher on the exact model
-    # than the searched one (the soft cost rewards V1 fires that then carry
-    # over into I2) while it made each step ~15x slower.
+    # TDU (gradient) part.  iterations ("paper"): Adam steps per
+    # incremental-learning stage (stages use horizons 1, 2, .., T).
+    # refine_iterations ("default"): Adam steps refining the best sampled plan
+    # on the soft model; 0 turns the refinement off (the default, measured in
+    # README.md, "Control quality").
     iterations: int = 10
     refine_iterations: int = 0
     lr: float = 2.0
-    # "paper" keeps torch's Adam eps; "default" uses adam_eps_default because
-    # the sigmoid drive of neurons near rest has gradients ~1e-14 that the
-    # usual 1e-8 swallows.
+    # Adam's eps: adam_eps for "paper" (torch's default), refine_adam_eps for
+    # the refinement of "default", because the sigmoid drive of neurons near
+    # rest has gradients ~1e-14 that the usual 1e-8 swallows.
     adam_eps: float = 1e-8
-    adam_eps_default: float = 1e-30
+    refine_adam_eps: float = 1e-30
     incremental: bool = True
     warm_start: bool = True
     # First-call initialisation of the "paper" plan, as a fraction of
@@ -149,12 +148,9 @@ class ControllerConfig:
     elite_fraction: float = 0.1
     # Rounds for the first solve of an episode (0: search_rounds).  With the
     # full horizon that solve plans the whole run and every later solve starts
-    # from it, so search spent there pays off most (validation seeds 100:120,
-    # N = 30: 25 % -> 60 % success); it sets the p99 solve time.  Splitting
-    # these rounds into 2 / 4 / 8 independent restarts (initial u_max
-    # probabilities spread over [0.2, 0.8]) did worse on validation seeds
-    # (N = 30 100:130, N = 15 100:140): success 70 % -> 60 / 53 / 50 % and
-    # 82.5 % -> 75 / 80 / 77.5 %, so one long search is kept.
+    # from it, so search spent there pays off most; it sets the p99 solve time.
+    # One long search, not independent restarts (measured in README.md,
+    # "Control quality").
     first_search_rounds: int = 80
     # Plans are scored by the episode's fire counts (observed so far plus
     # predicted): objective - violation_weight * (shortfall from Table I's
@@ -166,12 +162,10 @@ class ControllerConfig:
     # search rounds; a larger deviation (model mismatch, a missed step)
     # triggers a full re-plan with search_rounds.  A negative tolerance
     # re-plans at every step.  On the nominal plant the prediction differs
-    # from the plant only by the summation order of the synaptic currents.
-    # Validation (N = 15 seeds 100:140, N = 30 seeds 100:130), steady_rounds
-    # 0 against 8: success 82.5 / 66.7 % against 82.5 / 70 %, median
-    # objective 22.5 / 28.5 against 24.5 / 38.5, median solve 0.03 ms
-    # against 22 / 52 ms per step.  Quality comes first, so the default keeps
-    # improving the plan (8); steady_rounds = 0 is the fast variant.
+    # from the plant only by the summation order of the synaptic currents
+    # (on dense weights; on CSR weights not at all).  steady_rounds = 8 keeps
+    # improving the plan, 0 is the fast variant (measured in README.md,
+    # "Control quality").
     event_tolerance: float = 1e-6
     steady_rounds: int = 8
     # "anytime" (spikeloop/anytime.py): every plan searches with
@@ -396,7 +390,7 @@ _RULES: dict[str, dict[str, tuple]] = {
         "name": (lambda x: bool(x.strip()), "a non-empty name"),
         "horizon": _AT_LEAST_1, "u_min": _FINITE, "u_max": _FINITE,
         "iterations": _COUNT, "refine_iterations": _COUNT, "lr": _POSITIVE,
-        "adam_eps": _POSITIVE, "adam_eps_default": _POSITIVE, "init_fraction": _FRACTION,
+        "adam_eps": _POSITIVE, "refine_adam_eps": _POSITIVE, "init_fraction": _FRACTION,
         "surrogate_sigma": _POSITIVE, "surrogate_v_half": _FINITE,
         "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT,
         "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),

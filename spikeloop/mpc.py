@@ -121,8 +121,8 @@ class Model:
     def tensor(self, x) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x), dtype=self.dtype, device=self.device)
 
-    def rollout(self, v, u, plan: torch.Tensor, surrogate: bool = False) -> list[torch.Tensor]:
-        """Soft model: v[k..k+H] for plan (B, H, n_ctrl) from state v, u (n,)."""
+    def rollout_soft(self, v, u, plan: torch.Tensor, surrogate: bool = False) -> list[torch.Tensor]:
+        """Soft, differentiable torch model: v[k..k+H] for plan (B, H, n_ctrl) from state v, u (n,)."""
         b = plan.shape[0]
         vs = [v.expand(b, -1)]
         uu = u.expand(b, -1)
@@ -156,14 +156,19 @@ class Model:
         than the plant's matvec (ulps, never a fire count in the tests); on CSR
         weights (network.is_sparse) the sums are the plant's, bit for bit.
         """
-        return self._rollout(v, u, plans, keep=False)[0]
+        return self.rollout_exact(v, u, plans, keep=False)[0]
 
     def trajectory(self, v: np.ndarray, u: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predicted v, u at steps k+1..k+H of one plan (H, n_ctrl), the same arithmetic as fires_exact."""
-        _, vs, us = self._rollout(v, u, plan[None], keep=True)
+        _, vs, us = self.rollout_exact(v, u, plan[None], keep=True)
         return vs[0], us[0]
 
-    def _rollout(self, v, u, plans, keep):
+    def rollout_exact(self, v, u, plans, keep: bool):
+        """Exact model, numpy float64: plans (B, H, n_ctrl) from state v, u (n,).
+
+        Returns the fires of (V1, V2) at steps k+1..k+H, (B, H, 2), and, with
+        `keep`, v and u there, (B, H, n) each (else None).
+        """
         b, hz, nc = plans.shape
         n = v.size
         x = None if self.sparse else np.empty((b, n + nc))
@@ -239,7 +244,7 @@ class PaperTDUMPC(_MPC):
             opt = torch.optim.Adam([x], lr=c.lr, eps=c.adam_eps)
             for _ in range(c.iterations):
                 opt.zero_grad()
-                cost = m.horizon_cost(m.rollout(v0, u0, x[None, :h]), k).sum()
+                cost = m.horizon_cost(m.rollout_soft(v0, u0, x[None, :h]), k).sum()
                 cost.backward()
                 opt.step()
                 with torch.no_grad():
@@ -314,10 +319,10 @@ class DefaultMPC(_MPC):
         m = self.model
         x = m.tensor(plan).clone().requires_grad_(True)
         v0, u0 = m.tensor(v), m.tensor(u)
-        opt = torch.optim.Adam([x], lr=c.lr, eps=c.adam_eps_default)
+        opt = torch.optim.Adam([x], lr=c.lr, eps=c.refine_adam_eps)
         for _ in range(c.refine_iterations):
             opt.zero_grad()
-            m.horizon_cost(m.rollout(v0, u0, x[None], surrogate=True), k).sum().backward()
+            m.horizon_cost(m.rollout_soft(v0, u0, x[None], surrogate=True), k).sum().backward()
             opt.step()
             with torch.no_grad():
                 x.clamp_(self.lo, self.hi)

@@ -49,7 +49,7 @@ def test_gradient_of_horizon_cost_is_finite_and_nonzero_from_initialisation(name
         x = torch.full((hz, pl.net.ctrl.size), cfg.controller.u_min, dtype=m.dtype)
         surrogate = True
     x = x.clone().requires_grad_(True)
-    cost = m.horizon_cost(m.rollout(m.tensor(v), m.tensor(u), x[None], surrogate=surrogate), 0).sum()
+    cost = m.horizon_cost(m.rollout_soft(m.tensor(v), m.tensor(u), x[None], surrogate=surrogate), 0).sum()
     cost.backward()
     g = x.grad
     assert torch.isfinite(g).all()
@@ -61,7 +61,7 @@ def test_plain_sigmoid_gradient_vanishes_at_rest_which_is_why_default_uses_a_sur
     pl, v, u = state_after_init(cfg, 0)
     m = mpc.Model(cfg, pl.net)
     x = torch.zeros((3, pl.net.ctrl.size), dtype=m.dtype, requires_grad=True)
-    m.horizon_cost(m.rollout(m.tensor(v), m.tensor(u), x[None]), 0).sum().backward()
+    m.horizon_cost(m.rollout_soft(m.tensor(v), m.tensor(u), x[None]), 0).sum().backward()
     assert x.grad.abs().max() < 1e-6
 
 
@@ -200,7 +200,7 @@ def test_torch_model_rollout_matches_the_plant(sparse):
     pl0, v, u = state_after_init(cfg, 2)
     m = mpc.Model(cfg, pl0.net, sparse=sparse)
     plan = np.random.default_rng(1).uniform(0, 40, size=(8, 5))
-    vs = m.rollout(m.tensor(v), m.tensor(u), m.tensor(plan)[None])
+    vs = m.rollout_soft(m.tensor(v), m.tensor(u), m.tensor(plan)[None])
     got = torch.stack(vs, 1)[0].numpy()
     pl, _, _ = state_after_init(cfg, 2)
     want = _plant_trajectory(cfg, pl, plan)
@@ -224,7 +224,7 @@ def test_horizon_cost_uses_the_phase_of_the_step_it_reaches():
     cfg = config.load("paper-n15")
     pl, v, u = state_after_init(cfg, 0)
     m = mpc.Model(cfg, pl.net)
-    vs = m.rollout(m.tensor(v), m.tensor(u), torch.full((1, 3, 5), 30.0, dtype=m.dtype))
+    vs = m.rollout_soft(m.tensor(v), m.tensor(u), torch.full((1, 3, 5), 30.0, dtype=m.dtype))
     k = cfg.switch_step - 2  # transitions reach steps T_s-1 (V1 phase), T_s, T_s+1 (V2 phase)
     from spikeloop.objective import stage_cost
 
