@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from spikeloop import config
 from spikeloop.nodes.common import free_port
 
 REPO = Path(__file__).resolve().parent.parent
@@ -120,3 +121,14 @@ def launch(args: list[str], timeout: float, logdir: Path) -> tuple[int, str, str
             p.wait()
             raise AssertionError(f"spikeloop run did not finish within {timeout} s\n{err.read_text()[-3000:]}") from None
     return rc, out.read_text(), err.read_text()
+
+
+# The paper presets, loaded once per test module.
+@pytest.fixture(scope="module")
+def n15():
+    return config.load("paper-n15")
+
+
+@pytest.fixture(scope="module")
+def n30():
+    return config.load("paper-n30")

@@ -1,0 +1,118 @@
+"""Experiment configuration (spikeloop/config.py): presets, overrides, errors, JSON round trips."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from spikeloop import config, izhikevich as izh
+from spikeloop.config import ConfigError
+
+from .by_hand import cfg_sizes
+
+
+class TestConfig:
+    def test_presets(self, n15, n30):
+        assert {"paper-n15", "paper-n30"} <= set(config.preset_names())
+        assert n15.name == "paper-n15" and n30.name == "paper-n30"
+        assert n15.network.ctrl == (0, 1, 2, 3, 4)
+        assert n15.network.inhibitory == (6, 9, 13)
+        assert n15.neuron.type == "fast_spiking" and n15.neuron.dt == 1.0
+        assert n15.synapse.model == "soft" and n15.synapse.sigma == 0.38
+        assert (n15.task.t_s, n15.task.t_e) == (10.0, 20.0)
+        assert n15.controller.horizon == 10  # paper: T = 10
+        assert n15.init.steps == 10  # 10 ms of random current at dt = 1
+        assert n30.network.p_out == 0.04 and n30.network.inhibitory == (3, 4, 6, 20, 26, 27)
+
+    def test_set_overrides(self):
+        cfg = config.load("paper-n15", ["synapse.model=hard", "task.t_e=40"])
+        assert cfg.synapse.model == "hard"
+        assert cfg.task.t_e == 40.0 and isinstance(cfg.task.t_e, float)
+        assert cfg.n_steps == 40 and cfg.switch_step == 10
+        cfg = config.load("paper-n15", ["network.inhibitory=[1, 2]", "controller.incremental=false",
+                                        "synapse.tau=3", "neuron.c=-60"])
+        assert cfg.network.inhibitory == (1, 2)
+        assert cfg.controller.incremental is False
+        assert cfg.synapse.tau == 3 and cfg.neuron.c == -60.0
+        assert izh.params_from(cfg).c == -60.0 and izh.params_from(cfg).a == 0.1
+        # later overrides win
+        assert config.load("paper-n15", ["task.t_e=30", "task.t_e=50"]).task.t_e == 50.0
+
+    def test_dt_derived_steps(self):
+        cfg = config.load("paper-n15", ["neuron.dt=0.5"])
+        assert (cfg.switch_step, cfg.n_steps) == (20, 40)
+
+    @pytest.mark.parametrize(
+        "override, fragment",
+        [
+            ("bogus.x=1", "unknown config section"),
+            ("network.bogus=1", "unknown field"),
+            ("task.t_e=abc", "task.t_e"),
+            ("synapse.tau=1.5", "synapse.tau"),
+            ("controller.incremental=maybe", "controller.incremental"),
+            ("network.ctrl=5", "network.ctrl"),
+            ("synapse.model=medium", "synapse.model"),
+            ("task.t_s=30", "t_s < t_e"),
+            ("network.p_in=1.5", "network.p_in"),
+            ("network.v2=[10, 11, 12, 13, 15]", "partition"),
+            ("network.v2=[9, 10, 11, 12, 13, 14]", "partition"),
+            ("network.v1=[]", "must all be given"),
+            ("network.inhibitory=[15]", "network.inhibitory"),
+            ("neuron.type=bogus", "neuron.type"),
+            ("neuron.dt=0", "neuron.dt"),
+            ("clock.mode=fast", "clock.mode"),
+            ("controller.horizon=0", "controller.horizon"),
+            ("controller.u_min=50", "u_min"),
+            ("init.distribution=cauchy", "init.distribution"),
+            ("t_e=40", "section.field"),
+            ("task.t_e", "FIELD=VALUE"),
+        ],
+    )
+    def test_errors(self, override, fragment):
+        with pytest.raises(ConfigError) as exc:
+            config.load("paper-n15", [override])
+        assert fragment in str(exc.value), str(exc.value)
+
+    def test_module_sizes_errors(self):
+        with pytest.raises(ConfigError, match="module_sizes"):
+            config.from_dict({"network": {"module_sizes": [5, 0, 5]}})
+        with pytest.raises(ConfigError):
+            config.from_dict({"network": {"module_sizes": [5, 5]}})
+
+    def test_duplicate_index_in_module_is_not_a_partition(self):
+        with pytest.raises(ConfigError, match="partition"):
+            config.load("paper-n15", ["network.ctrl=[0, 0, 1, 2, 3, 4]"])
+
+    def test_unknown_preset_and_file(self, tmp_path):
+        with pytest.raises(ConfigError, match="unknown preset"):
+            config.load("paper-n999")
+        with pytest.raises(ConfigError, match="not found"):
+            config.load(str(tmp_path / "missing.toml"))
+        bad = tmp_path / "bad.toml"
+        bad.write_text("[network\n")
+        with pytest.raises(ConfigError, match="invalid TOML"):
+            config.load(str(bad))
+        good = tmp_path / "mine.toml"
+        good.write_text('[network]\nmodule_sizes = [3, 4, 5]\n[task]\nt_s = 5\nt_e = 12\n')
+        cfg = config.load(str(good))
+        assert cfg.name == "mine" and cfg.network.module_sizes == (3, 4, 5) and cfg.n_steps == 12
+
+    def test_config_error_is_value_error(self):
+        assert issubclass(ConfigError, ValueError)
+
+    @pytest.mark.parametrize(
+        "spec, overrides",
+        [("paper-n15", []), ("paper-n30", []), ("paper-n15", ["synapse.model=hard", "task.t_e=40", "neuron.a=0.05"])],
+    )
+    def test_json_round_trip(self, spec, overrides):
+        cfg = config.load(spec, overrides)
+        back = config.from_json(cfg.to_json())
+        assert back == cfg
+        assert back.to_json() == cfg.to_json()
+        assert json.loads(cfg.to_json())["network"]["ctrl"] == list(cfg.network.ctrl)
+
+    def test_json_round_trip_defaults(self):
+        cfg = cfg_sizes((4, 4, 4))
+        assert cfg.network.inhibitory is None
+        assert config.from_json(cfg.to_json()) == cfg
