@@ -239,6 +239,7 @@ def test_a_plan_swap_only_ever_applies_a_plan_to_its_own_steps():
             np.testing.assert_array_equal(applied[s], s % 40 + 0.5)
 
 
+@pytest.mark.slow  # starts a process
 def test_a_planner_crash_means_zero_current_and_is_reported():
     cfg, net = setup()
     planner = ProcessPlanner(cfg, net, 1)
@@ -276,6 +277,7 @@ def test_lockstep_anytime_is_deterministic_and_plans_every_period():
     assert a.i_ctrl.any()
 
 
+@pytest.mark.slow  # starts a process
 def test_planner_error_in_the_worker_is_reported(monkeypatch):
     cfg, net = setup()
     planner = ProcessPlanner(cfg, net, 1)

@@ -12,6 +12,8 @@ from spikeloop.nodes import bench
 
 from .conftest import REPO
 
+pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
+
 
 @pytest.fixture(scope="module")
 def controller_part():

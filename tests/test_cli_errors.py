@@ -16,6 +16,8 @@ from spikeloop.nodes.plant import SUMMARY_TAG
 
 from .conftest import REPO, launch
 
+pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
+
 # Generous bounds: these only keep a broken build from hanging the suite.
 CLI_S = 120
 

@@ -21,6 +21,8 @@ from spikeloop.objective import fire_counts
 
 from .conftest import REPO, launch
 
+pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
+
 CFG = config.load("paper-n15")
 INIT, N = CFG.init.steps, CFG.n_steps
 

@@ -28,6 +28,7 @@ def registry():
     controllers.REGISTRY.update(saved)
 
 
+@pytest.mark.slow  # starts a process
 def test_builtins_are_named_without_importing_them():
     code = (
         "import sys; from spikeloop import controllers;"

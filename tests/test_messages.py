@@ -487,6 +487,7 @@ def test_zenoh_encoding_round_trip():
     assert m.schema_from_encoding(zenoh.Encoding.ZENOH_BYTES) is None
 
 
+@pytest.mark.slow  # starts a process
 def test_importing_messages_does_not_import_zenoh():
     code = (
         "import sys\nfrom spikeloop import messages as m\n"

@@ -136,6 +136,7 @@ class TestNetwork:
         d2 = dict(d, edges=d["edges"][1:])
         assert network.Network.from_dict(d2).fingerprint() != fp
 
+    @pytest.mark.slow  # starts a process
     def test_fingerprint_stable_across_processes(self, n15):
         code = (
             "from spikeloop import config, network;"

@@ -16,6 +16,8 @@ from spikeloop.nodes import common
 from spikeloop import config, safety
 from spikeloop.network import generate
 
+pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
+
 CTRL = np.array([0, 1, 2, 3, 4])
 SPEC = safety.InputSpec(n=15, ctrl=CTRL, u_min=0.0, u_max=40.0)
 

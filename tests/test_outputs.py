@@ -23,6 +23,8 @@ from spikeloop.nodes import report as report_cmd
 from .conftest import REPO, launch
 from .test_recordings import write_recording
 
+pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
+
 PRECIOUS = b"a user's file, not to be lost\n"
 
 

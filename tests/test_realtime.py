@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from spikeloop import config
 from spikeloop.anytime import plan_age_stats
@@ -14,6 +15,8 @@ from spikeloop.nodes.recording import open_recording
 from spikeloop.objective import fire_counts, period_success
 
 from .conftest import REPO
+
+pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
 
 
 def test_period_success_counts_each_period_by_table_one():

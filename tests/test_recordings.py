@@ -166,6 +166,7 @@ def real(tmp_path_factory):
     return path, spikeloop_run(path)
 
 
+@pytest.mark.slow  # starts a process
 def test_real_run_report_equals_what_the_run_printed_and_the_in_process_run(real, capsys):
     path, ran = real
     assert report_cmd.main([str(path), "--json"]) == 0
@@ -183,6 +184,7 @@ def test_real_run_report_equals_what_the_run_printed_and_the_in_process_run(real
     assert report_cmd.main([str(path)]) == 0 and line in capsys.readouterr().out
 
 
+@pytest.mark.slow  # starts a process
 def test_real_run_info_counts_and_ros2_decoding(real, capsys):
     path, ran = real
     assert info_cmd.main([str(path), "--json"]) == 0
@@ -381,6 +383,7 @@ def test_not_an_mcap_file_is_an_error(tmp_path, capsys):
     assert "not an MCAP file" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # starts a process
 def test_cli_dispatch_runs_info(rec):
     path, _ = rec
     out = subprocess.run([sys.executable, "-m", "spikeloop.nodes.cli", "info", str(path)], capture_output=True, text=True, timeout=60)

@@ -29,6 +29,8 @@ from spikeloop import config
 from .conftest import REPO
 from .test_closed_loop import by_suffix, decoded, read
 
+pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
+
 CFG = config.load("paper-n15")
 INIT, CTRL = CFG.init.steps, list(CFG.network.ctrl)
 RNG = random.Random(20240611)

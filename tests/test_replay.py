@@ -32,6 +32,8 @@ from spikeloop.nodes.common import free_port, zenoh_config
 from spikeloop.nodes.recording import open_recording
 from tests.test_recordings import spikeloop_run, write_recording
 
+pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
+
 MEDIAN_JITTER_MS = 25.0
 P90_JITTER_MS = 100.0
 SPAN_S = 0.25

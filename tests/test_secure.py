@@ -8,6 +8,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 import zenoh
 
 from spikeloop.messages import Currents, Keys, Potentials, encode, zenoh_encoding
@@ -15,6 +16,8 @@ from spikeloop.nodes import common, secure_config
 from spikeloop import config
 
 from .test_closed_loop import by_suffix, decoded, read
+
+pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
 
 CFG = config.load("paper-n15")
 INIT, CTRL = CFG.init.steps, np.array(CFG.network.ctrl, dtype=np.uint32)

@@ -5,11 +5,14 @@ from __future__ import annotations
 import json
 
 import zenoh
+import pytest
 
 from spikeloop import config
 from spikeloop.messages import Keys, RunInfo, encode, zenoh_encoding
 from spikeloop.network import generate
 from spikeloop.nodes import common
+
+pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
 
 # Generous: other people's load on the machine slows start-up, never the verdict.
 START_S = 90

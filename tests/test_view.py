@@ -22,6 +22,8 @@ from spikeloop.nodes.common import free_port  # noqa: E402
 
 from .test_recordings import write_recording  # noqa: E402
 
+pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
+
 # foxglove-sdk 0.30 accepts only the new name of the protocol; its messages are
 # those of ws-protocol's spec for foxglove.websocket.v1, which the client offers too.
 SUBPROTOCOL = "foxglove.sdk.v1"
