@@ -42,10 +42,8 @@ import torch
 
 from . import izhikevich as izh
 from .config import Config, ConfigError
-from .controllers import register
-from .network import Network
+from .network import Network, is_sparse
 from .objective import plan_score, stage_cost, targets_v1
-from .plant import neuron_params, soft_synapse
 
 
 def _torch_setup(cfg: Config) -> tuple[torch.dtype, torch.device]:
@@ -85,16 +83,19 @@ class Model:
         self, cfg: Config, net: Network, dtype=torch.float64, device=torch.device("cpu"), sparse: bool | None = None
     ):
         self.cfg, self.net = cfg, net
-        self.p, self.syn = neuron_params(cfg), soft_synapse(cfg)
+        self.p, self.syn = izh.params_from(cfg), izh.synapse_from(cfg)
         c = cfg.controller
         self.wide = izh.SoftSynapse(sigma=c.surrogate_sigma, v_half=c.surrogate_v_half)
         self.dtype, self.device = dtype, device
         self.ctrl, self.v1, self.v2 = net.ctrl, net.v1, net.v2
-        # Large networks keep the plant's CSR matrix: a dense copy at N = 10,000
-        # would be 800 MB, and the (n_ctrl, n) scatter matrix another 270 MB.
-        self.sparse = sp.issparse(net.weights) if sparse is None else sparse
+        # The plant's rule (network.is_sparse): above it the CSR matrix, with
+        # which the numpy rollout sums the synaptic currents as the plant does;
+        # it also spares a dense copy (800 MB at N = 10,000) and the (n_ctrl, n)
+        # scatter matrix (another 270 MB).
+        self.sparse = is_sparse(net) if sparse is None else sparse
         if self.sparse:
             self.w_csr = sp.csr_matrix(net.weights)
+            self.w_csr.sort_indices()  # rows summed in ascending presynaptic order, as the plant sums them
             coo = self.w_csr.tocoo()
             idx = torch.as_tensor(np.vstack([coo.row, coo.col]), dtype=torch.int64)
             self.w_sp = torch.sparse_coo_tensor(
@@ -102,13 +103,15 @@ class Model:
             ).coalesce()
         else:
             w_np = np.asarray(net.weights, dtype=np.float64)
-            self.w_t = torch.as_tensor(w_np.T.copy(), dtype=dtype, device=device)
+            # W as the transpose of a row-major W.T: a batch of drives times it is one matmul
+            self.w_torch = torch.as_tensor(w_np.T.copy(), dtype=dtype, device=device).T
             # (n_ctrl, n) 0/1 matrix: a plan row times it is the external current
             scatter = np.zeros((net.ctrl.size, net.n))
             scatter[np.arange(net.ctrl.size), net.ctrl] = 1.0
             self.scatter = torch.as_tensor(scatter, dtype=dtype, device=device)
-            # [S(v), plan row] @ w_ext is the whole input current of one step
-            self.w_ext = np.vstack([w_np.T, scatter])
+            # (n, n + n_ctrl): W and the scatter side by side, so that the
+            # current of [S(v), plan row] is the whole input current of one step
+            self.w_ext = np.vstack([w_np.T, scatter]).T
         # fired mask @ count = (V1 fires, V2 fires)
         self.count = np.zeros((net.n, 2))
         self.count[net.v1, 0] = 1.0
@@ -118,8 +121,8 @@ class Model:
     def tensor(self, x) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x), dtype=self.dtype, device=self.device)
 
-    def rollout(self, v, u, plan: torch.Tensor, surrogate: bool = False) -> list[torch.Tensor]:
-        """Soft model: v[k..k+H] for plan (B, H, n_ctrl) from state v, u (n,)."""
+    def rollout_soft(self, v, u, plan: torch.Tensor, surrogate: bool = False) -> list[torch.Tensor]:
+        """Soft, differentiable torch model: v[k..k+H] for plan (B, H, n_ctrl) from state v, u (n,)."""
         b = plan.shape[0]
         vs = [v.expand(b, -1)]
         uu = u.expand(b, -1)
@@ -127,11 +130,11 @@ class Model:
             vv = vs[-1]
             drive = SurrogateDrive.apply(vv, self.syn, self.wide) if surrogate else izh.sigmoid_drive(vv, self.syn)
             if self.sparse:
-                cur = torch.sparse.mm(self.w_sp, drive.T).T.index_add(
+                cur = izh.synaptic_current(self.w_sp, drive).index_add(
                     1, torch.as_tensor(self.ctrl, device=self.device), plan[:, h]
                 )
             else:
-                cur = drive @ self.w_t + plan[:, h] @ self.scatter
+                cur = izh.synaptic_current(self.w_torch, drive) + plan[:, h] @ self.scatter
             vn, uu = izh.step(vv, uu, cur, self.p)
             vs.append(vn)
         return vs
@@ -147,19 +150,25 @@ class Model:
     def fires_exact(self, v: np.ndarray, u: np.ndarray, plans: np.ndarray) -> np.ndarray:
         """Exact-model fire counts of (V1, V2) at each predicted step: (B, H, 2).
 
-        numpy float64 and the plant's own map (izh.sigmoid_drive, izh.step);
-        synaptic and external currents come from one matmul per step, which
-        may sum in another order than the plant's matvec (ulps, never a fire
-        count in the tests).
+        numpy float64 and the plant's own map (izh.sigmoid_drive, izh.step,
+        izh.synaptic_current).  On dense weights the synaptic and external
+        currents come from one matmul per step, which may sum in another order
+        than the plant's matvec (ulps, never a fire count in the tests); on CSR
+        weights (network.is_sparse) the sums are the plant's, bit for bit.
         """
-        return self._rollout(v, u, plans, keep=False)[0]
+        return self.rollout_exact(v, u, plans, keep=False)[0]
 
     def trajectory(self, v: np.ndarray, u: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predicted v, u at steps k+1..k+H of one plan (H, n_ctrl), the same arithmetic as fires_exact."""
-        _, vs, us = self._rollout(v, u, plan[None], keep=True)
+        _, vs, us = self.rollout_exact(v, u, plan[None], keep=True)
         return vs[0], us[0]
 
-    def _rollout(self, v, u, plans, keep):
+    def rollout_exact(self, v, u, plans, keep: bool):
+        """Exact model, numpy float64: plans (B, H, n_ctrl) from state v, u (n,).
+
+        Returns the fires of (V1, V2) at steps k+1..k+H, (B, H, 2), and, with
+        `keep`, v and u there, (B, H, n) each (else None).
+        """
         b, hz, nc = plans.shape
         n = v.size
         x = None if self.sparse else np.empty((b, n + nc))
@@ -170,14 +179,14 @@ class Model:
         us = np.empty((b, hz, n)) if keep else None
         for h in range(hz):
             if self.sparse:
-                cur = (self.w_csr @ izh.sigmoid_drive(vv, self.syn).T).T
+                cur = izh.synaptic_current(self.w_csr, izh.sigmoid_drive(vv, self.syn))
                 cur[:, self.ctrl] += plans[:, h]
             else:
                 x[:, :n] = izh.sigmoid_drive(vv, self.syn)
                 x[:, n:] = plans[:, h]
-                cur = x @ self.w_ext
+                cur = izh.synaptic_current(self.w_ext, x)
             vv, uu = izh.step(vv, uu, cur, self.p)
-            np.matmul(vv >= self.p.v_peak, self.count, out=out[:, h])
+            np.matmul(izh.fired(vv, self.p), self.count, out=out[:, h])
             if keep:
                 vs[:, h], us[:, h] = vv, uu
         return out, vs, us
@@ -235,7 +244,7 @@ class PaperTDUMPC(_MPC):
             opt = torch.optim.Adam([x], lr=c.lr, eps=c.adam_eps)
             for _ in range(c.iterations):
                 opt.zero_grad()
-                cost = m.horizon_cost(m.rollout(v0, u0, x[None, :h]), k).sum()
+                cost = m.horizon_cost(m.rollout_soft(v0, u0, x[None, :h]), k).sum()
                 cost.backward()
                 opt.step()
                 with torch.no_grad():
@@ -270,7 +279,7 @@ class DefaultMPC(_MPC):
         return plan_score(f, self.cfg, self.cfg.controller.violation_weight)
 
     def _observe(self, k: int, v: np.ndarray) -> None:
-        f = v >= self.model.p.v_peak
+        f = izh.fired(v, self.model.p)
         j = 0 if targets_v1(k, self.model.k_switch, self.model.k_end) else 2
         self.seen[j] += f[self.net.v1].sum()
         self.seen[j + 1] += f[self.net.v2].sum()
@@ -310,10 +319,10 @@ class DefaultMPC(_MPC):
         m = self.model
         x = m.tensor(plan).clone().requires_grad_(True)
         v0, u0 = m.tensor(v), m.tensor(u)
-        opt = torch.optim.Adam([x], lr=c.lr, eps=c.adam_eps_default)
+        opt = torch.optim.Adam([x], lr=c.lr, eps=c.refine_adam_eps)
         for _ in range(c.refine_iterations):
             opt.zero_grad()
-            m.horizon_cost(m.rollout(v0, u0, x[None], surrogate=True), k).sum().backward()
+            m.horizon_cost(m.rollout_soft(v0, u0, x[None], surrogate=True), k).sum().backward()
             opt.step()
             with torch.no_grad():
                 x.clamp_(self.lo, self.hi)
@@ -358,7 +367,3 @@ class DefaultMPC(_MPC):
         self.plan = best
         self.pred_v, self.pred_u = pred
         return best[0].copy()
-
-
-register("paper", PaperTDUMPC)
-register("default", DefaultMPC)

@@ -5,12 +5,15 @@ from __future__ import annotations
 import json
 
 import zenoh
+import pytest
 
 from spikeloop import config
 from spikeloop.messages import Keys, RunInfo, encode, zenoh_encoding
 from spikeloop import __version__
 from spikeloop.network import generate
 from spikeloop.nodes import runtime
+
+pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
 
 # Generous: other people's load on the machine slows start-up, never the verdict.
 START_S = 90
