@@ -80,6 +80,16 @@ def progress(iterable=None, *, total: int | None = None, desc: str = "", unit: s
                 disable=quiet or not sys.stderr.isatty(), dynamic_ncols=True)
 
 
+def err(text: str) -> None:
+    """A line on stderr that does not tear a progress bar drawn there."""
+    from tqdm import tqdm
+
+    try:
+        tqdm.write(text, file=sys.stderr)
+    except (BrokenPipeError, ValueError):
+        pass
+
+
 class _ClosedPipeSafe:
     """sys.stdout that, once its reader has gone, drops the rest instead of raising BrokenPipeError."""
 

@@ -38,7 +38,7 @@ from spikeloop import controllers
 from spikeloop.anytime import AnytimeController, PlannerFailed, ProcessPlanner, plan_age_stats, render_plan_age
 from spikeloop.network import Network
 from spikeloop.observer import UObserver
-from spikeloop.izhikevich import params_from as neuron_params
+from spikeloop.izhikevich import params_from
 
 from . import options, runinfo, runtime
 
@@ -76,7 +76,7 @@ class Loop:
     def __init__(self, node: runtime.Node, cfg, net: Network, ctl):
         self.node, self.cfg, self.net, self.ctl = node, cfg, net, ctl
         self.anytime = hasattr(ctl, "answer")
-        self.obs = UObserver(net.n, neuron_params(cfg))
+        self.obs = UObserver(net.n, params_from(cfg))
         self.init_steps, self.n_steps = cfg.init.steps, cfg.n_steps
         self.ctrl = np.asarray(net.ctrl, dtype=np.uint32)
         self.out = node.publisher(node.keys.currents, Currents, express=True)

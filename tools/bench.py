@@ -39,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from spikeloop.nodes import console
+
 PARTS = ("controller", "loop", "plant", "recorder", "soak", "cuda", "view", "realtime")
 DEFAULT_PARTS = PARTS[:-1]
 # Aizawa et al., Sec. IV: mean computation time of one control input (1 ms of plant time).
@@ -159,13 +161,13 @@ def check_args(args: argparse.Namespace) -> str | None:
 
 
 def main(args: argparse.Namespace) -> int:
-    log = lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True)  # noqa: E731
+    log = lambda m: console.err(f"[bench] {m}")  # noqa: E731
     funcs = {"controller": part_controller, "loop": part_loop, "plant": part_plant,
              "recorder": part_recorder, "soak": part_soak, "cuda": part_cuda, "view": part_view,
              "realtime": lambda quick, log: part_realtime(quick, log, args.seeds, args.seconds)}
     result = {"machine": machine(), "quick": args.quick}
     t0 = time.monotonic()
-    for name in args.only or DEFAULT_PARTS:
+    for name in console.progress(args.only or DEFAULT_PARTS, desc="bench", unit="part"):
         try:
             result[name] = funcs[name](args.quick, log)
         except Exception as exc:  # one broken part must not hide the others' figures

@@ -13,6 +13,7 @@ import importlib
 import sys
 
 from spikeloop import __version__
+from spikeloop.nodes import console
 from spikeloop.nodes.options import add_command, first_paragraph, run_verb
 
 COMMANDS = {
@@ -51,6 +52,7 @@ def parser(command: str | None = None) -> tuple[argparse.ArgumentParser, object 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    console.survive_closed_pipe()
     if argv[:1] == ["--version"]:
         print(f"spikeloop {__version__}")
         return 0

@@ -20,6 +20,8 @@ from spikeloop import config, episode, objective
 from spikeloop.config import ConfigError
 from spikeloop.network import reachability
 
+from spikeloop.nodes import console
+
 PAPER = objective.PAPER
 
 
@@ -77,26 +79,20 @@ def summarize(rows: list[dict[str, Any]], solve_ms: Iterable[np.ndarray]) -> dic
     }
 
 
-def _progress(i: int, n: int, label: str) -> None:
-    width = 30
-    done = int(width * i / n)
-    sys.stderr.write(f"\r{label} [{'#' * done}{'.' * (width - done)}] {i}/{n}")
-    if i == n:
-        sys.stderr.write("\n")
-    sys.stderr.flush()
-
-
 def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool = True) -> dict[str, Any]:
     rows, times, base_rows, base_times = [], [], [], []
-    for i, seed in enumerate(seeds):
+    bar = console.progress(total=len(seeds), desc=f"{cfg.name} {controller}", unit="seed") if progress else None
+    for seed in seeds:
         ep = episode.run(cfg, seed, controller)
         rows.append(seed_row(ep))
         times.append(ep.solve_ms)
         base = episode.run(cfg, seed, "none", net=ep.net)
         base_rows.append(seed_row(base))
         base_times.append(base.solve_ms)
-        if progress:
-            _progress(i + 1, len(seeds), f"{cfg.name} {controller}")
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
     out = {"config": cfg.name, "controller": controller, "seed_range": [seeds.start, seeds.stop]}
     out.update(summarize(rows, times))
     out["per_seed"] = rows
@@ -164,7 +160,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--device", default=None, help="controller device: cpu or cuda (falls back to cpu)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    ap.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar (there is none anyway unless stderr is a terminal)")
 
 
 def main(args: argparse.Namespace) -> int:

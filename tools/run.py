@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -40,8 +41,9 @@ from spikeloop.objective import margins_text
 from spikeloop import controllers
 
 from . import outputs
-from spikeloop.nodes import options, runtime
+from spikeloop.nodes import console, options, runtime
 
+PROGRESS = re.compile(r"progress (\d+)/(\d+) steps")
 ORDER = (NodeName.PLANT, NodeName.RECORDER, NodeName.CONTROLLER)
 # How long the others may take to wind down once the plant has finished.
 WIND_DOWN_S = 15.0
@@ -98,8 +100,9 @@ def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> bool:
 class Child:
     """A node started as a child process, its output passed through (and the plant's summary line read)."""
 
-    def __init__(self, name: str, argv: list[str], summary: dict):
+    def __init__(self, name: str, argv: list[str], summary: dict, bar=None):
         self.name = name
+        self.bar = bar  # the plant's "progress k/n" lines move this bar instead (a terminal only)
         self.signalled = False
         self.stepping = False  # the plant has logged its first step
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -123,7 +126,15 @@ class Child:
                 continue
             if line.startswith(f"{tag}stepping:"):
                 self.stepping = True
-            print(f"{self.name:<10} | {line.removeprefix(tag)}", file=sink, flush=True)
+            if self.bar is not None and (m := PROGRESS.match(line.removeprefix(tag))):
+                self.bar.n = int(m[1])
+                self.bar.refresh()
+                continue
+            text = f"{self.name:<10} | {line.removeprefix(tag)}"
+            if self.bar is not None and sink is sys.stderr:
+                console.err(text)
+            else:
+                print(text, file=sink, flush=True)
 
     # SIGTERM, not SIGINT: both stop a node that runs, but SIGINT to one still
     # importing prints a KeyboardInterrupt traceback, SIGTERM ends it quietly.
@@ -214,13 +225,13 @@ def resolve(args: argparse.Namespace) -> tuple[cfgmod.Config, list[str], Path]:
     return cfg, sets, out
 
 
-def node_argvs(args: argparse.Namespace, sets: list[str], out: Path, port: int) -> dict[str, list[str]]:
-    bus = ["--prefix", args.prefix, "--wait-timeout", str(args.wait_timeout)]
+def node_argvs(args: argparse.Namespace, sets: list[str], out: Path, port: int, progress: int | None) -> dict[str, list[str]]:
+    bus = ["--prefix", args.prefix, "--wait-timeout", str(args.wait_timeout), *console.verbosity_args(args.verbosity)]
     here = ["--connect", f"tcp/127.0.0.1:{port}"]
     cfg_args = ["--config", args.spec, "--seed", str(args.seed)] + [a for s in sets for a in ("--set", s)]
     return {
         NodeName.PLANT: ["--listen", f"tcp/127.0.0.1:{port}", *bus, *cfg_args]
-        + (["--progress", str(args.progress)] if args.progress is not None else []),
+        + (["--progress", str(progress)] if progress is not None else []),
         NodeName.RECORDER: [*here, "--out", str(out), *bus] + (["--overwrite"] if args.overwrite else []),
         NodeName.CONTROLLER: [*here, *bus] + (["--device", args.device] if args.device else []),
     }
@@ -301,21 +312,27 @@ def main(args: argparse.Namespace) -> int:
         return 2
     before = outputs.identity(out)
     port = args.port or runtime.free_port()
-    argvs = node_argvs(args, sets, out, port)
+    # On a terminal the plant's progress lines become a bar, so it may send them often.
+    bar = console.progress(total=cfg.n_steps, desc="control steps", unit="step")
+    bar = None if bar.disable else bar
+    progress = args.progress if args.progress is not None or bar is None else max(1, cfg.n_steps // 200)
+    argvs = node_argvs(args, sets, out, port, progress)
     stop = runtime.stop_on_signals()
     name = Path(args.spec).stem
     print(f"run {name} seed {args.seed}, clock {cfg.clock.mode}, prefix {args.prefix}, port {port}, recording {out}")
     summary: dict = {}
     failed: list[str] = []
-    nodes = {NodeName.PLANT: Child(NodeName.PLANT, argvs[NodeName.PLANT], summary)}
+    nodes = {NodeName.PLANT: Child(NodeName.PLANT, argvs[NodeName.PLANT], summary, bar)}
     if not wait_listening(port, nodes[NodeName.PLANT].proc, 30.0):
         print(f"spikeloop run: the plant is not listening on port {port}", file=sys.stderr)
         failed.append(NodeName.PLANT)
     for n in ORDER[1:]:
         if not failed:
-            nodes[n] = Child(n, argvs[n], summary)
+            nodes[n] = Child(n, argvs[n], summary, bar)
     supervise(nodes, failed, stop)
     wind_down(nodes)
+    if bar is not None:
+        bar.close()
     return conclude(nodes, failed, summary, name, out, before, stop)
 
 
