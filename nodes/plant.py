@@ -80,7 +80,7 @@ class PlantNode:
 
     def __init__(self, node: runtime.Node, cfg, net):
         self.node, self.cfg, self.net, self.args = node, cfg, net, node.args
-        self.log, self.stop, self.k = node.log, node.stop, node.keys
+        self.log, self.stop, self.keys = node.log, node.stop, node.keys
         self.sim = Plant(cfg, net)
         self.spec = safety.InputSpec.of(cfg, net)
         self.dt = cfg.neuron.dt
@@ -109,19 +109,19 @@ class PlantNode:
             cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), int(self.args.seed), __version__
         )
         self.runinfo_bytes = encode(self.runinfo)
-        node.subscribe(self.k.currents, "currents")
-        node.watch(self.k.alive_all, "alive")
+        node.subscribe(self.keys.currents, "currents")
+        node.watch(self.keys.alive_all, "alive")
         # The answer never changes, so replying inside Zenoh's callback keeps
         # the queryable working while the loop blocks waiting for a step.
-        node.serve(self.k.runinfo, self._answer)
-        self.out_pot = node.publisher(self.k.potentials, Potentials, express=True)
-        self.out_applied = node.publisher(self.k.applied, Currents)
-        self.out_event = node.publisher(self.k.events, Event)
-        self.out_info = node.publisher(self.k.runinfo, RunInfo)
+        node.serve(self.keys.runinfo, self._answer)
+        self.out_pot = node.publisher(self.keys.potentials, Potentials, express=True)
+        self.out_applied = node.publisher(self.keys.applied, Currents)
+        self.out_event = node.publisher(self.keys.events, Event)
+        self.out_info = node.publisher(self.keys.runinfo, RunInfo)
         node.declare_alive()
 
     def _answer(self, query: zenoh.Query) -> None:
-        query.reply(self.k.runinfo, self.runinfo_bytes, encoding=zenoh_encoding(RunInfo))
+        query.reply(self.keys.runinfo, self.runinfo_bytes, encoding=zenoh_encoding(RunInfo))
 
     # -- bookkeeping ---------------------------------------------------------
 
@@ -352,10 +352,10 @@ class PlantNode:
         # stranger's junk must not stop the run, so a reply counts only when it
         # holds a config and a network with its fingerprint; the network is not
         # drawn again from the config (seconds at N = 10,000).
-        replies = runinfo.runinfo_replies(self.node.session, self.k)
+        replies = runinfo.runinfo_replies(self.node.session, self.keys)
         plants = sum(1 for _, payload, enc in replies if is_plant(payload, enc))
         if plants > 1:
-            raise Failure(f"{plants - 1} other plant(s) answer on {self.k.runinfo}; refusing to step: one plant per --prefix")
+            raise Failure(f"{plants - 1} other plant(s) answer on {self.keys.runinfo}; refusing to step: one plant per --prefix")
         self.running = True
         self.out_info.put(self.runinfo)
         self.event(EventKind.START, json.dumps({"clock": cfg.clock.mode, "n_steps": cfg.n_steps, "init_steps": self.init_steps}))

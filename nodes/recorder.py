@@ -227,9 +227,9 @@ def main(args: argparse.Namespace) -> int:
 
 def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
     """Ask the plant for the run and wait for the nodes to record; an exit status if there is no run."""
-    args, k = node.args, node.keys
-    node.log(f"recording {k.all} to {args.out}")
-    info = runinfo.plant_runinfo(node.session, k, args, node.stop, node.reject, node.log)
+    args, keys = node.args, node.keys
+    node.log(f"recording {keys.all} to {args.out}")
+    info = runinfo.plant_runinfo(node.session, keys, args, node.stop, node.reject, node.log)
     if isinstance(info, int):
         return info
     rec.run_info(info, args.prefix)
@@ -239,7 +239,7 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
     need = [n for n in (args.wait_for or [NodeName.CONTROLLER]) if n != "none"]
     if need:
         node.log(f"waiting for {', '.join(need)} (up to {args.wait_timeout:g} s)")
-        missing = runtime.wait_for_tokens(node.session, k, need, args.wait_timeout, node.stop)
+        missing = runtime.wait_for_tokens(node.session, keys, need, args.wait_timeout, node.stop)
         if node.stop.is_set():
             node.log("stopped by signal before the run started; the recording holds no steps")
             return 0
@@ -254,7 +254,7 @@ class Session:
     """One recording session: every sample to the file, until the plant's run is over."""
 
     def __init__(self, node: runtime.Node, rec: "RecordingWriter"):
-        self.node, self.rec, self.k = node, rec, node.keys
+        self.node, self.rec, self.keys = node, rec, node.keys
         self.finish_at: float | None = None
         self.why, self.status = "signal", 0
         self.plant_gone = False
@@ -284,9 +284,9 @@ class Session:
 
     def data(self, m: runtime.Received) -> None:
         msg = self.record(m)
-        if isinstance(msg, (Potentials, Event)) and m.key in (self.k.potentials, self.k.events):
+        if isinstance(msg, (Potentials, Event)) and m.key in (self.keys.potentials, self.keys.events):
             self.node.step, self.node.time_ms = int(msg.step), float(msg.time_ms)
-        if isinstance(msg, Event) and m.key == self.k.events and msg.node == NodeName.PLANT and msg.kind in RUN_OVER:
+        if isinstance(msg, Event) and m.key == self.keys.events and msg.node == NodeName.PLANT and msg.kind in RUN_OVER:
             self.finish_at = min(self.finish_at or float("inf"), time.monotonic() + self.node.args.grace)
             self.why = f"plant {msg.kind}" if not self.node.stop.is_set() else self.why
 
@@ -315,9 +315,9 @@ class Session:
         lost = sum(t.lost for t in rec.tracks.values())
         now, step = time.time_ns(), node.step or 0
         diag = node.counters.message(step, node.time_ms)
-        rec.add(self.k.diagnostics_of(NODE), str(zenoh_encoding(Diagnostics)), encode(diag), now, now)
+        rec.add(self.keys.diagnostics_of(NODE), str(zenoh_encoding(Diagnostics)), encode(diag), now, now)
         ev = Event(step, node.time_ms, NODE, EventKind.CONTINUITY, json.dumps(report, sort_keys=True))
-        rec.add(self.k.events, str(zenoh_encoding(Event)), encode(ev), now, now)
+        rec.add(self.keys.events, str(zenoh_encoding(Event)), encode(ev), now, now)
         node.log(f"finished ({self.why}): {rec.messages} messages, {lost} potentials steps lost, "
                  f"counters {json.dumps(node.counters.counts)}; {json.dumps(report)}")
 

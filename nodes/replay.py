@@ -293,14 +293,14 @@ def compare(recorded: dict[int, Currents], live: dict[int, Currents], k0: int, s
     }
 
 
-def plant_feed(rec: Recording, k_old: Keys) -> list[tuple[Record, Any]]:
+def plant_feed(rec: Recording, recorded_keys: Keys) -> list[tuple[Record, Any]]:
     """Everything the plant sent, in order (its events decoded); the controller's own samples come live."""
-    plant_topics = {k_old.potentials, k_old.applied, k_old.diagnostics, k_old.runinfo}
+    plant_topics = {recorded_keys.potentials, recorded_keys.applied, recorded_keys.diagnostics, recorded_keys.runinfo}
     feed: list[tuple[Record, Any]] = []
     for r in rec.records:
         if r.topic in plant_topics:
             feed.append((r, None))
-        elif r.topic == k_old.events and r.schema_name == Event.SCHEMA_NAME:
+        elif r.topic == recorded_keys.events and r.schema_name == Event.SCHEMA_NAME:
             try:
                 ev = r.decode()
             except DecodeError:
@@ -331,16 +331,16 @@ def controller_ready(node: runtime.Node, pot_pub) -> bool:
     return not missing and pot_pub.matching_status.matching
 
 
-def feed_lockstep(node: runtime.Node, feed, pubs: Publishers, k_old: Keys, info_bytes: bytes, k0: int, n_steps: int,
+def feed_lockstep(node: runtime.Node, feed, pubs: Publishers, recorded_keys: Keys, info_bytes: bytes, k0: int, n_steps: int,
                   live: dict[int, Currents]) -> str | None:
     """Publish the recorded plant samples, waiting at each control step for the live currents; why it stopped."""
-    old, new = k_old.prefix, node.keys.prefix
+    old, new = recorded_keys.prefix, node.keys.prefix
     for r, _ev in feed:
         if node.stop.is_set():
             return "stopped by signal"
-        data = info_bytes if r.topic == k_old.runinfo else r.data
+        data = info_bytes if r.topic == recorded_keys.runinfo else r.data
         pubs.get(rewrite_prefix(r.topic, old, new)).put(data, encoding=zenoh_encoding_of(r))
-        if r.topic != k_old.potentials or r.schema_name != Potentials.SCHEMA_NAME:
+        if r.topic != recorded_keys.potentials or r.schema_name != Potentials.SCHEMA_NAME:
             continue
         try:
             step = int(decode(r.data, Potentials).step)
@@ -354,36 +354,36 @@ def feed_lockstep(node: runtime.Node, feed, pubs: Publishers, k_old: Keys, info_
 def replace_plant(rec: Recording, args: argparse.Namespace) -> int:
     meta = rec.run()
     k0, n_steps = meta.config.init.steps, meta.config.n_steps
-    k_old = Keys(meta.prefix)
+    recorded_keys = Keys(meta.prefix)
     info = served_runinfo(rec, args)
     info_bytes = encode(info)
-    recorded = {int(m.step): m for _, m in rec.decoded(k_old.currents, Currents)}
-    feed = plant_feed(rec, k_old)
+    recorded = {int(m.step): m for _, m in rec.decoded(recorded_keys.currents, Currents)}
+    feed = plant_feed(rec, recorded_keys)
     listen = list(args.listen)
     if args.spawn_controller and not listen and not args.zenoh_config:
         listen = args.listen = [f"tcp/127.0.0.1:{runtime.free_port()}"]
     child, live, failure, wall = None, {}, None, 0.0
     with runtime.Node(NODE, args, prefix=args.prefix or meta.prefix) as node:
-        k = node.keys
+        keys = node.keys
         try:
-            node.subscribe(k.currents, "currents")
-            node.watch(k.alive(NodeName.CONTROLLER), "controller")
-            node.serve(k.runinfo, lambda q: q.reply(k.runinfo, info_bytes, encoding=messages.zenoh_encoding(RunInfo)))
+            node.subscribe(keys.currents, "currents")
+            node.watch(keys.alive(NodeName.CONTROLLER), "controller")
+            node.serve(keys.runinfo, lambda q: q.reply(keys.runinfo, info_bytes, encoding=messages.zenoh_encoding(RunInfo)))
             pubs = Publishers(node.session)
             for r, _ in feed:
-                pubs.get(rewrite_prefix(r.topic, k_old.prefix, k.prefix))
+                pubs.get(rewrite_prefix(r.topic, recorded_keys.prefix, keys.prefix))
             node.declare_alive(NodeName.PLANT)
             node.declare_alive()
             if args.spawn_controller:
                 child = spawn_controller(node, listen)
             else:
-                node.log(f"waiting for a controller on {k.alive(NodeName.CONTROLLER)} (up to {args.wait_timeout:g} s)")
-            if not controller_ready(node, pubs.get(k.potentials)):
+                node.log(f"waiting for a controller on {keys.alive(NodeName.CONTROLLER)} (up to {args.wait_timeout:g} s)")
+            if not controller_ready(node, pubs.get(keys.potentials)):
                 node.log(f"error: no controller within {args.wait_timeout:g} s")
                 return 1
             node.log(f"feeding {len(feed)} recorded plant samples, lock-step over {n_steps} control steps")
             t0 = time.monotonic()
-            failure = feed_lockstep(node, feed, pubs, k_old, info_bytes, k0, n_steps, live)
+            failure = feed_lockstep(node, feed, pubs, recorded_keys, info_bytes, k0, n_steps, live)
             wall = time.monotonic() - t0
             if child is not None and failure is None:
                 try:

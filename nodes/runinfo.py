@@ -13,7 +13,7 @@ import time
 
 import zenoh
 
-from spikeloop.messages import DecodeError, Keys, RunInfo, decode
+from spikeloop.messages import DecodeError, Keys, NodeName, RunInfo, decode
 
 from .options import overrides
 
@@ -48,7 +48,7 @@ def runinfo_problem(info: RunInfo, regenerate: bool = True) -> str | None:
     return None
 
 
-def runinfo_replies(session: zenoh.Session, k: Keys, timeout_s: float = 1.0) -> list[tuple[str, bytes, str]]:
+def runinfo_replies(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) -> list[tuple[str, bytes, str]]:
     """Every answer on the RunInfo key as (key, payload, encoding), one per queryable.
 
     Not consolidated: Zenoh's default keeps one reply per key, and two plants
@@ -56,23 +56,23 @@ def runinfo_replies(session: zenoh.Session, k: Keys, timeout_s: float = 1.0) -> 
     """
     return [
         (str(r.ok.key_expr), r.ok.payload.to_bytes(), str(r.ok.encoding))
-        for r in session.get(k.runinfo, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
+        for r in session.get(keys.runinfo, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
         if r.ok is not None
     ]
 
 
-def other_plant(session: zenoh.Session, k: Keys) -> str | None:
+def other_plant(session: zenoh.Session, keys: Keys) -> str | None:
     """The key of a plant's liveliness token already on this prefix, or None."""
-    for r in session.liveliness().get(k.alive("plant"), timeout=1.0):
+    for r in session.liveliness().get(keys.alive(NodeName.PLANT), timeout=1.0):
         if r.ok is not None:
             return str(r.ok.key_expr)
     return None
 
 
-def valid_runinfos(session: zenoh.Session, k: Keys, reject=None) -> list[RunInfo]:
+def valid_runinfos(session: zenoh.Session, keys: Keys, reject=None) -> list[RunInfo]:
     """One query on the RunInfo key: every answer that is a valid RunInfo (others go to `reject(key, reason)`)."""
     infos = []
-    for key, payload, encoding in runinfo_replies(session, k):
+    for key, payload, encoding in runinfo_replies(session, keys):
         try:
             info = decode(payload, RunInfo, encoding=encoding)
         except DecodeError as exc:
@@ -88,7 +88,7 @@ def valid_runinfos(session: zenoh.Session, k: Keys, reject=None) -> list[RunInfo
 
 
 def fetch_runinfos(
-    session: zenoh.Session, k: Keys, timeout_s: float, stop: threading.Event | None = None, reject=None
+    session: zenoh.Session, keys: Keys, timeout_s: float, stop: threading.Event | None = None, reject=None
 ) -> list[RunInfo]:
     """Ask the plant what it runs, retrying until one answers; [] on timeout or stop.
 
@@ -99,7 +99,7 @@ def fetch_runinfos(
     """
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not (stop and stop.is_set()):
-        infos = valid_runinfos(session, k, reject)
+        infos = valid_runinfos(session, keys, reject)
         if infos:
             return infos
         time.sleep(0.1)
@@ -163,24 +163,24 @@ def local_config(args: argparse.Namespace, info: RunInfo, own: tuple[str, ...]):
 
 
 def plant_runinfo(
-    session: zenoh.Session, k: Keys, args: argparse.Namespace, stop, reject, log, own: tuple[str, ...] = ()
+    session: zenoh.Session, keys: Keys, args: argparse.Namespace, stop, reject, log, own: tuple[str, ...] = ()
 ) -> RunInfo | int:
     """The plant's RunInfo, checked against --config/--seed/--set; or the exit status when there is none.
 
     Two plants answering on one prefix is an error: their potentials would
     interleave and this node's currents would reach both.
     """
-    log(f"asking the plant on {k.runinfo} (up to {args.wait_timeout:g} s)")
-    infos = fetch_runinfos(session, k, args.wait_timeout, stop, reject)
+    log(f"asking the plant on {keys.runinfo} (up to {args.wait_timeout:g} s)")
+    infos = fetch_runinfos(session, keys, args.wait_timeout, stop, reject)
     if not infos:
         if stop.is_set():
             log("stopped by signal before the plant answered")
             return 0
-        log(f"error: no plant answered on {k.runinfo} within {args.wait_timeout:g} s")
+        log(f"error: no plant answered on {keys.runinfo} within {args.wait_timeout:g} s")
         return 1
     if len(infos) > 1:
         seeds = ", ".join(f"seed {i.seed} network {i.fingerprint}" for i in infos)
-        log(f"error: {len(infos)} plants answer on {k.runinfo} ({seeds}); refusing to proceed: one plant per --prefix")
+        log(f"error: {len(infos)} plants answer on {keys.runinfo} ({seeds}); refusing to proceed: one plant per --prefix")
         return 1
     info = infos[0]
     from spikeloop.config import ConfigError

@@ -127,13 +127,13 @@ def stop_on_signals(on_stop=None) -> threading.Event:
 
 
 def wait_for_tokens(
-    session: zenoh.Session, k: Keys, nodes: list[str], timeout_s: float, stop: threading.Event | None = None
+    session: zenoh.Session, keys: Keys, nodes: list[str], timeout_s: float, stop: threading.Event | None = None
 ) -> list[str]:
     """Wait until every named node's liveliness token is present; returns those still missing."""
     deadline = time.monotonic() + timeout_s
     missing = list(nodes)
     while missing and time.monotonic() < deadline and not (stop and stop.is_set()):
-        alive = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(k.alive_all, timeout=1.0) if r.ok}
+        alive = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(keys.alive_all, timeout=1.0) if r.ok}
         missing = [n for n in nodes if n not in alive]
         if missing:
             time.sleep(0.05)

@@ -117,20 +117,20 @@ def serve_live(foxglove, args) -> int:
     import zenoh
 
     with runtime.Node(NODE, args) as node:
-        k = node.keys
+        keys = node.keys
         context, server = start_server(foxglove, args)
         bridge = Bridge(foxglove, context)
         # The contract's own keys are advertised before any client connects: a
         # channel created while a client is connected is advertised to it before
         # the server accepts subscriptions to it ("Unknown channel ID"), and a
         # client that subscribes at once would never receive it.
-        for key, cls in ((k.potentials, Potentials), (k.currents, Currents), (k.applied, Currents),
-                         (k.diagnostics, Diagnostics), (k.events, Event), (k.runinfo, RunInfo)):
+        for key, cls in ((keys.potentials, Potentials), (keys.currents, Currents), (keys.applied, Currents),
+                         (keys.diagnostics, Diagnostics), (keys.events, Event), (keys.runinfo, RunInfo)):
             bridge.channel(key, cls.SCHEMA_NAME)
         # A ring buffer, not a Python callback: Zenoh's receive path never waits
         # for this process, and when the forwarder falls behind the oldest samples
         # are dropped here instead of pushing back on the publishers (BLOCK).
-        sub = node.hold(node.session.declare_subscriber(k.all, zenoh.handlers.RingChannel(RING)))
+        sub = node.hold(node.session.declare_subscriber(keys.all, zenoh.handlers.RingChannel(RING)))
 
         def forward() -> None:
             try:
@@ -145,7 +145,7 @@ def serve_live(foxglove, args) -> int:
         forwarder = threading.Thread(target=forward, name="forward", daemon=True)
         forwarder.start()
         try:
-            node.log(f"serving {k.all} on ws://{args.host}:{server.port} (Foxglove: Open connection -> Foxglove WebSocket)")
+            node.log(f"serving {keys.all} on ws://{args.host}:{server.port} (Foxglove: Open connection -> Foxglove WebSocket)")
             shown: set[str] = set()
             for m in node.events(tick_s=0.5):  # new channels are logged as they appear
                 if m is not None and m.tag == runtime.STOP:

@@ -68,9 +68,9 @@ def _split(items: list, direction: str) -> Any:
 
 
 def build(cfg, net, prefix: str) -> dict:
-    k = Keys(prefix)
+    keys = Keys(prefix)
     v_peak, k0, dt = cfg.neuron.v_peak, cfg.init.steps, cfg.neuron.dt
-    time_x = _q(k.potentials, "time_ms")
+    time_x = _q(keys.potentials, "time_ms")
     step_label = f"plant step (time_ms = (step - {k0}) x {dt:g} ms)"
     panels: dict[str, dict] = {}
     v_ids, state_ids = [], []
@@ -79,7 +79,7 @@ def build(cfg, net, prefix: str) -> dict:
         pid = f"Plot!v_{attr}"
         panels[pid] = _plot(
             f"membrane potential v of {name} ({shown})",
-            [{"value": _q(k.potentials, f"v[{int(i)}]"), "enabled": True, "label": f"v{int(i)}",
+            [{"value": _q(keys.potentials, f"v[{int(i)}]"), "enabled": True, "label": f"v{int(i)}",
               "xValuePath": time_x, "showLine": True, "lineSize": 1} for i in idx],
             time_x, "simulation time time_ms (ms)", "v (model units, mV)",
             maxYValue=v_peak + 5,
@@ -88,7 +88,7 @@ def build(cfg, net, prefix: str) -> dict:
         sid = f"StateTransitions!spikes_{attr}"
         panels[sid] = {
             "title": f"spikes of {name} ({shown}): v >= v_peak = {v_peak:g}",
-            "paths": [{"value": _q(k.potentials, f"v[{int(i)}]"), "label": f"{int(i)}", "enabled": True,
+            "paths": [{"value": _q(keys.potentials, f"v[{int(i)}]"), "label": f"{int(i)}", "enabled": True,
                        "timestampMethod": "receiveTime",
                        "customStates": {"type": "range", "states": [{"value": v_peak, "operator": ">=", "label": "spike", "color": colour}],
                                         "otherwise": {"label": "", "color": "#00000000"}}}
@@ -100,7 +100,7 @@ def build(cfg, net, prefix: str) -> dict:
     # `applied` lists all N neurons during initialisation and V_ctrl (in ctrl
     # order) afterwards: amplitude[j] is neuron j in both only when V_ctrl is 0..m-1.
     in_order = bool(np.array_equal(ctrl, np.arange(ctrl.size)))
-    cur_key = k.applied if in_order else k.currents
+    cur_key = keys.applied if in_order else keys.currents
     idx, shown = _shown(np.arange(ctrl.size))
     panels["Plot!currents"] = _plot(
         f"{'applied' if in_order else 'requested'} current I of V_ctrl ({_shown(ctrl)[1]}), {cur_key}",
@@ -110,10 +110,10 @@ def build(cfg, net, prefix: str) -> dict:
     )
     panels["Plot!solve"] = _plot(
         "controller solve time per step",
-        [{"value": _q(k.currents, "solve_ms"), "enabled": True, "label": "solve_ms", "xValuePath": _q(k.currents, "step")}],
-        _q(k.currents, "step"), step_label, "solve time (ms)",
+        [{"value": _q(keys.currents, "solve_ms"), "enabled": True, "label": "solve_ms", "xValuePath": _q(keys.currents, "step")}],
+        _q(keys.currents, "step"), step_label, "solve time (ms)",
     )
-    for pid, key in (("RawMessages!diagnostics", k.diagnostics), ("RawMessages!events", k.events)):
+    for pid, key in (("RawMessages!diagnostics", keys.diagnostics), ("RawMessages!events", keys.events)):
         panels[pid] = {"topicPath": f'"{key}"', "diffEnabled": False, "diffMethod": "custom",
                        "diffTopicPath": "", "showFullMessageForDiff": False, "expansion": "all"}
     left = _split([*v_ids, "Plot!currents"], "column")

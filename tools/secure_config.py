@@ -139,17 +139,17 @@ def _certificates(out: Path, valid_days: int) -> None:
 
 
 def access_control(prefix: str) -> dict:
-    k = Keys(prefix)
+    keys = Keys(prefix)
     everyone = "authenticated"
     rules = [
         {"id": "declare", "permission": "allow", "flows": ["ingress", "egress"], "messages": _NON_PUT,
-         "key_exprs": [k.all]},
+         "key_exprs": [keys.all]},
         # A session's own puts leave it freely: the receiver judges them.
-        {"id": "send", "permission": "allow", "flows": ["egress"], "messages": ["put", "delete"], "key_exprs": [k.all]},
-        {"id": "events", "permission": "allow", "flows": ["ingress"], "messages": ["put"], "key_exprs": [k.events]},
+        {"id": "send", "permission": "allow", "flows": ["egress"], "messages": ["put", "delete"], "key_exprs": [keys.all]},
+        {"id": "events", "permission": "allow", "flows": ["ingress"], "messages": ["put"], "key_exprs": [keys.events]},
     ] + [
         {"id": f"{node}-puts", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
-         "key_exprs": [k.node_all(node)]}
+         "key_exprs": [keys.node_all(node)]}
         for node in NODES
     ]
     subjects = [{"id": everyone, "cert_common_names": list(NODES)}] + [
