@@ -58,6 +58,10 @@ class NeuronConfig:
     d: float | None = None
     v_peak: float = 30.0
     dt: float = 1.0
+    # Heterogeneous neurons (the plant's): a, b, c, d of every neuron drawn
+    # uniformly within +-jitter of their value, relatively (0.1: +-10 %),
+    # seeded by the network seed.  0 is the paper's identical neurons.
+    jitter: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -203,6 +207,29 @@ class ClockConfig:
     step_timeout_s: float = 30.0
 
 
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Noise on the plant (``[noise]``), seeded by the network seed; 0 is off.
+
+    current_std: per-step process noise, N(0, current_std^2) added to the
+    input current of every neuron at every step (initialisation included).
+    v_std: measurement noise, N(0, v_std^2) added to the potentials the plant
+    publishes; the plant's own state stays exact.  Process and measurement
+    noise are drawn from separate streams (seed, seed_offset, 1 / 2).
+    """
+
+    current_std: float = 0.0
+    v_std: float = 0.0
+    seed_offset: int = 0x6E015E
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    # private: the plant publishes its RunInfo without the network and its
+    # neuron parameters; a controller facing it needs a model it was given.
+    private: bool = False
+
+
 CONTROLLER_LOST_POLICIES = ("stop", "open_loop", "wait")
 RECORDER_LOST_POLICIES = ("continue", "stop")
 
@@ -254,6 +281,8 @@ class Config:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     clock: ClockConfig = field(default_factory=ClockConfig)
     faults: FaultConfig = field(default_factory=FaultConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
 
     @property
     def n_steps(self) -> int:
@@ -283,6 +312,8 @@ _SECTIONS = {
     "controller": ControllerConfig,
     "clock": ClockConfig,
     "faults": FaultConfig,
+    "noise": NoiseConfig,
+    "plant": PlantConfig,
 }
 
 
@@ -403,7 +434,10 @@ _RULES: dict[str, dict[str, tuple]] = {
         "step_timeout_s": _POSITIVE,
     },
     "faults": {"controller_timeout_s": _POSITIVE, "wait_timeout_s": _POSITIVE},
+    "noise": {"current_std": _NONNEG, "v_std": _NONNEG, "seed_offset": _COUNT},
 }
+# jitter below 1: at +-100 % a parameter could be drawn as 0 or change sign.
+_RULES["neuron"]["jitter"] = (lambda x: _finite(x) and 0 <= x < 1, "in [0, 1)")
 
 
 def _whole_steps(t: float, dt: float) -> bool:

@@ -46,6 +46,7 @@ MINIMUM = {
     ("synapse", "tau"): 1, ("init", "steps"): 0, ("controller", "horizon"): 1, ("controller", "iterations"): 0,
     ("controller", "refine_iterations"): 0, ("controller", "candidates"): 1, ("controller", "search_rounds"): 0,
     ("controller", "first_search_rounds"): 0, ("controller", "steady_rounds"): 0, ("controller", "seed_offset"): 0,
+    ("noise", "seed_offset"): 0,
 }
 
 
@@ -80,6 +81,12 @@ MINIMUM = {
         ("controller.name=7", "controller.name"),
         ("controller.dtype=float16", "controller.dtype"),
         ("faults.controller_timeout_s=inf", "faults.controller_timeout_s"),
+        ("noise.current_std=-1", "noise.current_std"),
+        ("noise.v_std=nan", "noise.v_std"),
+        ("noise.seed_offset=1.5", "noise.seed_offset"),
+        ("neuron.jitter=1", "neuron.jitter"),
+        ("neuron.jitter=-0.1", "neuron.jitter"),
+        ("plant.private=2", "plant.private"),
     ],
 )
 def test_reported_values_are_refused_naming_the_field(override, field):
@@ -177,3 +184,33 @@ def test_valid_values_load_and_survive_the_json_round_trip(i_ex, i_in, sigma, st
     cfg = config.from_dict(data)
     assert (cfg.network.i_ex, cfg.synapse.sigma, cfg.init.steps, cfg.controller.horizon) == (i_ex, sigma, steps, horizon)
     assert config.from_json(cfg.to_json()) == cfg
+
+
+@SETTINGS
+@given(
+    current_std=st.floats(0, 100), v_std=st.floats(0, 100), jitter=st.floats(0, 1, exclude_max=True),
+    private=st.booleans(), offset=st.integers(0, 2**32),
+)
+def test_noise_jitter_and_private_load_and_survive_the_json_round_trip(current_std, v_std, jitter, private, offset):
+    data = with_field("noise", "current_std", current_std)
+    data["noise"].update(v_std=v_std, seed_offset=offset)
+    data["neuron"] = {**data["neuron"], "jitter": jitter}
+    data["plant"] = {"private": private}
+    cfg = config.from_dict(data)
+    assert (cfg.noise.current_std, cfg.noise.v_std, cfg.neuron.jitter, cfg.plant.private) == (current_std, v_std, jitter, private)
+    assert config.from_json(cfg.to_json()) == cfg
+
+
+@SETTINGS
+@given(value=st.one_of(st.floats(max_value=-1e-12), st.floats(min_value=1.0), st.just(math.nan)))
+def test_jitter_outside_its_range_is_refused(value):
+    rejects(with_field("neuron", "jitter", value), "neuron.jitter")
+
+
+def test_noise_and_private_default_off():
+    cfg = config.load("paper-n15")
+    assert (cfg.noise.current_std, cfg.noise.v_std, cfg.neuron.jitter, cfg.plant.private) == (0.0, 0.0, 0.0, False)
+    # a config written before [noise] and [plant] existed still loads, with them off
+    old = {k: v for k, v in cfg.to_dict().items() if k not in ("noise", "plant")}
+    old["neuron"] = {k: v for k, v in old["neuron"].items() if k != "jitter"}
+    assert config.from_dict(old) == cfg
