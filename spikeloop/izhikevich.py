@@ -57,6 +57,13 @@ def _where(cond, x, y):
     return np.where(cond, x, y)
 
 
+def _like(x, v):
+    """A per-neuron numpy parameter as a tensor of v's dtype and device when v is a tensor."""
+    if torch is not None and isinstance(x, np.ndarray) and isinstance(v, torch.Tensor):
+        return torch.as_tensor(x, dtype=v.dtype, device=v.device)
+    return x
+
+
 def fired(v, p: IzhikevichParams):
     """delta_i[k]: neuron i fires at step k iff v_i[k] >= v_peak."""
     return v >= p.v_peak
@@ -68,18 +75,23 @@ def step(v, u, current, p: IzhikevichParams):
     A neuron at or above v_peak is reset by subtracting (v_peak - c), not set to
     c, exactly as the paper writes it; an overshoot far above v_peak therefore
     fires again on the next step.
+
+    a, b, c, d may be scalars or per-neuron arrays (shape (n,), heterogeneous
+    neurons) that broadcast against v; numpy arrays also work with torch v.
     """
+    a, b, c, d = _like(p.a, v), _like(p.b, v), _like(p.c, v), _like(p.d, v)
     spike = fired(v, p)
     v_euler = v + (0.04 * v * v + 5.0 * v + 140.0 - u + current) * p.dt
-    u_euler = u + (p.a * (p.b * v - u)) * p.dt
-    v_next = _where(spike, v - (p.v_peak - p.c), v_euler)
-    u_next = _where(spike, u + p.d, u_euler)
+    u_euler = u + (a * (b * v - u)) * p.dt
+    v_next = _where(spike, v - (p.v_peak - c), v_euler)
+    u_next = _where(spike, u + d, u_euler)
     return v_next, u_next
 
 
 def step_u(v, u, p: IzhikevichParams):
     """The u half of the map: needs only v, which is how u is reconstructed."""
-    return _where(fired(v, p), u + p.d, u + (p.a * (p.b * v - u)) * p.dt)
+    a, b, d = _like(p.a, v), _like(p.b, v), _like(p.d, v)
+    return _where(fired(v, p), u + d, u + (a * (b * v - u)) * p.dt)
 
 
 def sigmoid_drive(v, syn: SoftSynapse, out: np.ndarray | None = None):
