@@ -21,6 +21,23 @@ from .config import Config
 from .network import Network, is_sparse
 
 
+# Stream tags: the jitter draw, and the process / measurement noise streams.
+JITTER_TAG = 0x717E5
+PROCESS_NOISE, MEASUREMENT_NOISE = 1, 2
+
+
+def jittered_params(cfg: Config, n: int, seed: int) -> izh.IzhikevichParams:
+    """The plant's neuron parameters: per-neuron a, b, c, d within +-neuron.jitter (relative) of
+    cfg's, drawn from the network seed; with jitter 0 exactly izhikevich.params_from(cfg)."""
+    p = izh.params_from(cfg)
+    j = cfg.neuron.jitter
+    if not j:
+        return p
+    rng = np.random.default_rng([int(seed), JITTER_TAG])
+    f = 1.0 + j * rng.uniform(-1.0, 1.0, size=(4, n))
+    return p._replace(a=p.a * f[0], b=p.b * f[1], c=p.c * f[2], d=p.d * f[3])
+
+
 @dataclass
 class PlantState:
     k: int  # simulation step index, counted from the start of initialisation
@@ -32,9 +49,17 @@ class PlantState:
 class Plant:
     """Steps the network; the control input is only ever applied to V_ctrl."""
 
-    def __init__(self, cfg: Config, net: Network, sparse: bool | None = None):
+    def __init__(self, cfg: Config, net: Network, sparse: bool | None = None, seed: int | None = None):
+        """seed: the network seed, which draws the jitter and the noise; needed only when they are on."""
         self.cfg, self.net = cfg, net
         self.p = izh.params_from(cfg)
+        self.seed = seed
+        noise = cfg.noise
+        self._current_std, self._v_std = float(noise.current_std), float(noise.v_std)
+        if seed is None and (cfg.neuron.jitter or self._current_std or self._v_std):
+            raise ValueError("a plant with neuron.jitter or [noise] needs the network seed (Plant(..., seed=))")
+        if cfg.neuron.jitter:
+            self.p = jittered_params(cfg, net.n, seed)
         self.syn = izh.synapse_from(cfg)
         self.hard = cfg.synapse.model == "hard"
         self.tau = cfg.synapse.tau
@@ -58,6 +83,8 @@ class Plant:
 
     def reset(self) -> PlantState:
         n = self.net.n
+        if self._current_std:
+            self._process_rng = np.random.default_rng([int(self.seed), self.cfg.noise.seed_offset, PROCESS_NOISE])
         self.state = PlantState(0, np.full(n, self.p.c), np.zeros(n), np.full(n, -(10**9), dtype=np.int64))
         return self.state
 
@@ -94,6 +121,8 @@ class Plant:
         np.putmask(s.last_fire, izh.fired(s.v, self.p), s.k)
         current = self._internal()
         current += external
+        if self._current_std:
+            current += self._process_rng.normal(0.0, self._current_std, current.shape)
         s.v, s.u = izh.step(s.v, s.u, current, self.p)
         s.k += 1
 
@@ -110,3 +139,16 @@ class Plant:
         ext = self._ext
         ext[self.net.ctrl] = i_ctrl
         self.advance(ext)
+
+    def measured_v(self) -> np.ndarray:
+        """The potentials v[k] as the plant publishes them: the true v plus N(0, noise.v_std^2).
+
+        The noise of step k is drawn from (seed, seed_offset, k) alone, so it is
+        the same however often or whenever it is asked for; the state stays exact.
+        Without measurement noise this is a copy of the true v.
+        """
+        s = self.state
+        if not self._v_std:
+            return s.v.copy()
+        rng = np.random.default_rng([int(self.seed), self.cfg.noise.seed_offset, MEASUREMENT_NOISE, int(s.k)])
+        return s.v + rng.normal(0.0, self._v_std, s.v.shape)
