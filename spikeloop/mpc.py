@@ -87,6 +87,11 @@ class Model:
         c = cfg.controller
         self.wide = izh.SoftSynapse(sigma=c.surrogate_sigma, v_half=c.surrogate_v_half)
         self.dtype, self.device = dtype, device
+        # a model network (spikeloop.model.ModelNetwork) brings its own neuron and synapse parameters
+        if getattr(net, "params", None) is not None:
+            self.p = net.params
+        if getattr(net, "synapse", None) is not None:
+            self.syn = net.synapse
         self.ctrl, self.v1, self.v2 = net.ctrl, net.v1, net.v2
         # The plant's rule (network.is_sparse): above it the CSR matrix, with
         # which the numpy rollout sums the synaptic currents as the plant does;

@@ -93,6 +93,8 @@ def stage_cost(v, v_next, target_v1, v1, v2, v_peak: float, c: float):
     """
     dv = v_next - v
     amp = v_peak - c
+    if hasattr(v, "detach") and isinstance(amp, np.ndarray):  # per-neuron c (a model's) against torch v
+        amp = v.new_tensor(amp)
     fired = (v >= v_peak).to(v.dtype) if hasattr(v, "detach") else (v >= v_peak).astype(v.dtype)
     drive = ((1 - fired) * (amp - dv))
     quiet = abs(dv)

@@ -1,0 +1,122 @@
+"""A network model a controller plans with: edges with their own weights, neuron parameters per neuron.
+
+The true network (spikeloop.network.Network) gives every out-edge of a neuron
+the same weight, I_ex or I_in, and every neuron the config's a, b, c, d.  An
+identified model (spikeloop.identify) has a weight per edge and may have
+parameters per neuron.  ``ModelNetwork`` is a Network with both, so everything
+that takes a Network (the controllers' exact and soft models, the u observer)
+takes it unchanged; spikeloop.mpc.Model uses its ``params`` and ``synapse``
+instead of the config's.
+
+Its dict form (MODEL.json) is the RunInfo ``network_json`` (Network.to_dict)
+plus ``weights`` (one per edge, in ``edges`` order), ``neuron`` (a, b, c, d:
+one value or one per neuron; v_peak, dt) and ``synapse`` (sigma, v_half), so
+a model and a true network compare field by field and Network.from_dict reads
+a model as a plain network.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import izhikevich as izh
+from .config import Config
+from .network import DENSE_LIMIT, Network
+
+
+@dataclass(frozen=True, eq=False)
+class ModelNetwork(Network):
+    weight: np.ndarray | None = None  # per edge, aligned with src / dst
+    params: izh.IzhikevichParams | None = None  # a, b, c, d scalars or (n,) arrays
+    synapse: izh.SoftSynapse | None = None
+
+    @cached_property
+    def weights(self):
+        w = self.presyn_weight[self.src] if self.weight is None else np.asarray(self.weight, dtype=np.float64)
+        if self.n <= DENSE_LIMIT:
+            m = np.zeros((self.n, self.n))
+            np.add.at(m, (self.dst, self.src), w)
+            return m
+        import scipy.sparse as sp
+
+        return sp.csr_matrix((w, (self.dst, self.src)), shape=(self.n, self.n))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = super().to_dict()
+        w = self.presyn_weight[self.src] if self.weight is None else self.weight
+        d["weights"] = [float(x) for x in w]
+        if self.params is not None:
+            p = self.params
+            d["neuron"] = {k: _plain(getattr(p, k)) for k in ("a", "b", "c", "d")}
+            d["neuron"].update(v_peak=float(p.v_peak), dt=float(p.dt))
+        if self.synapse is not None:
+            d["synapse"] = {"sigma": float(self.synapse.sigma), "v_half": float(self.synapse.v_half)}
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ModelNetwork":
+        base = Network.from_dict(d)
+        fields = {f: getattr(base, f) for f in ("n", "ctrl", "v1", "v2", "inhibitory", "src", "dst", "i_ex", "i_in")}
+        weight = None
+        if "weights" in d:
+            weight = np.asarray(d["weights"], dtype=np.float64)
+            if weight.shape != base.src.shape:
+                raise ValueError(f"a model needs one weight per edge: {weight.size} weights, {base.src.size} edges")
+        params = None
+        if "neuron" in d:
+            nd = d["neuron"]
+            vals = {}
+            for k in ("a", "b", "c", "d"):
+                x = np.asarray(nd[k], dtype=np.float64)
+                if x.ndim and x.shape != (base.n,):
+                    raise ValueError(f"neuron.{k} needs one value or one per neuron ({base.n})")
+                vals[k] = float(x) if x.ndim == 0 else x
+            params = izh.IzhikevichParams(v_peak=float(nd.get("v_peak", 30.0)), dt=float(nd.get("dt", 1.0)), **vals)
+        syn = None
+        if "synapse" in d:
+            syn = izh.SoftSynapse(sigma=float(d["synapse"]["sigma"]), v_half=float(d["synapse"]["v_half"]))
+        return cls(**fields, weight=weight, params=params, synapse=syn)
+
+
+def _plain(x):
+    x = np.asarray(x, dtype=np.float64)
+    return float(x) if x.ndim == 0 else [float(v) for v in x]
+
+
+def from_network(net: Network, cfg: Config | None = None, params: izh.IzhikevichParams | None = None) -> ModelNetwork:
+    """A true network as a model: its I_ex / I_in per edge, and cfg's (or the given) neuron parameters."""
+    if params is None and cfg is not None:
+        from .plant import neuron_params
+
+        params = neuron_params(cfg)
+    syn = izh.SoftSynapse(sigma=cfg.synapse.sigma, v_half=cfg.synapse.v_half) if cfg is not None else None
+    fields = {f: getattr(net, f) for f in ("n", "ctrl", "v1", "v2", "inhibitory", "src", "dst", "i_ex", "i_in")}
+    return ModelNetwork(**fields, weight=net.presyn_weight[net.src].astype(np.float64), params=params, synapse=syn)
+
+
+def load(path: str | Path) -> ModelNetwork:
+    """Read MODEL.json."""
+    return ModelNetwork.from_dict(json.loads(Path(path).read_text()))
+
+
+def save(model: ModelNetwork, path: str | Path, extra: dict[str, Any] | None = None) -> None:
+    """Write MODEL.json; `extra` (fit quality, ...) is stored beside the model's fields."""
+    d = model.to_dict()
+    if extra:
+        d.update(extra)
+    Path(path).write_text(json.dumps(d, indent=1, sort_keys=True) + "\n")
+
+
+def mismatch(model: Network, plant: Network) -> str | None:
+    """Why a controller must refuse `model` for `plant` (neuron count, control set), or None."""
+    if model.n != plant.n:
+        return f"the model has {model.n} neurons, the plant {plant.n}"
+    if not np.array_equal(np.sort(model.ctrl), np.sort(plant.ctrl)):
+        return f"the model's control set {model.ctrl.tolist()} is not the plant's {plant.ctrl.tolist()}"
+    return None
