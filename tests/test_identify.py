@@ -1,0 +1,118 @@
+"""Identification of the network and its neurons from a recording (spikeloop.identify)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from spikeloop import config, episode, identify, model as mdl, network, plant
+
+EXPLORE = ["task.t_e=400", "task.t_s=200"]
+NOISY = ["noise.current_std=1.0", "noise.v_std=0.5", "neuron.jitter=0.1"]
+
+
+def small_cfg(extra=()):
+    # 9 neurons, every one reached from V_ctrl, so every edge is identifiable
+    return config.load("paper-n15", [
+        "network.ctrl=[0, 1, 2]", "network.v1=[3, 4, 5]", "network.v2=[6, 7, 8]", "network.inhibitory=[4, 7]",
+        "network.p_in=0.8", "network.p_out=0.3", *EXPLORE, *extra,
+    ])
+
+
+def exploration(cfg, seed, plant_cfg=None):
+    return episode.run(cfg, seed, "random", plant_cfg=plant_cfg)
+
+
+def true_weights(net):
+    return np.asarray(net.weights)
+
+
+@pytest.fixture(scope="module")
+def noiseless():
+    cfg = small_cfg()
+    ep = exploration(cfg, 3)
+    assert (identify.detect_fires(ep.v_measured)[:-1].sum(0) >= 3).all()  # the premise: every neuron fires
+    return cfg, ep
+
+
+def test_known_neurons_recover_a_small_network_exactly(noiseless):
+    cfg, ep = noiseless
+    fit = identify.from_episode(ep, params=plant.neuron_params(cfg))
+    r = identify.compare(fit.model, ep.net)
+    assert (r["precision"], r["recall"], r["sign_errors"]) == (1.0, 1.0, 0)
+    np.testing.assert_allclose(true_weights(fit.model), true_weights(ep.net), atol=1e-6)
+
+
+def test_estimated_neurons_recover_the_network_and_the_parameters(noiseless):
+    cfg, ep = noiseless
+    fit = identify.from_episode(ep)
+    np.testing.assert_allclose(true_weights(fit.model), true_weights(ep.net), atol=1e-4)
+    p, t = fit.model.params, plant.neuron_params(cfg)
+    for k in ("a", "b", "c", "d"):
+        np.testing.assert_allclose(getattr(p, k), getattr(t, k), rtol=1e-4, err_msg=k)
+    assert np.array_equal(fit.model.inhibitory, ep.net.inhibitory)
+    assert (fit.model.i_ex, fit.model.i_in) == pytest.approx((15.0, -3.0), abs=1e-4)
+
+
+def test_the_noisy_jittered_plant_is_identified(noiseless):
+    cfg, _ = noiseless
+    pc = small_cfg(NOISY + ["task.t_e=1000", "task.t_s=500"])
+    ep = exploration(small_cfg(["task.t_e=1000", "task.t_s=500"]), 3, pc)
+    fit = identify.from_episode(ep, holdout=0.2)
+    r = identify.compare(fit.model, ep.net, plant.jittered_params(pc, ep.net.n, 3))
+    assert r["precision"] == 1.0 and r["recall"] == 1.0, r
+    assert r["weight_mae"] < 0.5 and r["a_rel_error"] < 0.1 and r["c_rel_error"] < 0.02, r
+    assert fit.quality["holdout_rmse_mv"] < 10 < fit.quality["holdout_rmse_hold_mv"], fit.quality
+
+
+def test_identification_uses_only_the_recorded_arrays(noiseless):
+    _, ep = noiseless
+    # the same arrays with a network the recording does not describe give the same model
+    a = identify.identify(ep.v_measured, ep.i_ext, ep.net.ctrl, ep.net.v1, ep.net.v2).model
+    b = identify.from_episode(ep).model
+    assert json.dumps(a.to_dict(), sort_keys=True) == json.dumps(b.to_dict(), sort_keys=True)
+
+
+def test_silent_neurons_are_reported_and_their_out_edges_are_not_guessed():
+    cfg = config.load("paper-n15", EXPLORE)
+    ep = exploration(cfg, 1)  # neurons 5, 7 and 8 are not reached from V_ctrl: they never fire
+    fit = identify.from_episode(ep)
+    assert set(fit.quality["silent_neurons"]) >= {5, 7, 8}
+    r = identify.compare(fit.model, ep.net, fires=fit.fires, min_fires=3)
+    assert r["precision"] == 1.0 and r["recall_identifiable"] == 1.0 and r["recall"] < 1.0, r
+    assert not np.isin(fit.model.src, [5, 7, 8]).any()
+
+
+def test_the_model_round_trips_through_model_json(noiseless, tmp_path):
+    _, ep = noiseless
+    fit = identify.from_episode(ep, holdout=0.2)
+    path = tmp_path / "MODEL.json"
+    mdl.save(fit.model, path, extra={"fit": fit.quality})
+    back = mdl.load(path)
+    assert np.array_equal(true_weights(back), true_weights(fit.model))
+    for k in ("a", "b", "c", "d"):
+        assert np.array_equal(getattr(back.params, k), getattr(fit.model.params, k))
+    d = json.loads(path.read_text())
+    assert {"n", "ctrl", "v1", "v2", "inhibitory", "edges", "i_ex", "i_in", "weights", "neuron", "synapse"} <= set(d)
+    # a model file read as a plain network: the RunInfo network_json fields
+    plain = network.Network.from_dict(d)
+    assert plain.n_edges == back.n_edges and np.array_equal(plain.ctrl, ep.net.ctrl)
+
+
+def test_a_controller_plans_with_an_identified_model(noiseless):
+    cfg, ep = noiseless
+    fit = identify.from_episode(ep)
+    task = small_cfg(["task.t_e=20", "task.t_s=10", "controller.first_search_rounds=8"])
+    with_truth = episode.run(task, 3, "default")
+    with_model = episode.run(task, 3, "default", model=fit.model)
+    # the identified model is the true one to 1e-4: the plans, hence the runs, agree
+    assert with_model.objective == with_truth.objective
+
+
+def test_a_model_for_another_plant_is_refused(noiseless):
+    cfg, ep = noiseless
+    fit = identify.from_episode(ep)
+    with pytest.raises(ValueError, match="neurons"):
+        episode.run(config.load("paper-n15"), 0, "default", model=fit.model)
