@@ -15,12 +15,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import controllers
+from . import izhikevich as izh
 from .config import Config
+from .model import mismatch
 from .network import Network, generate
 from .objective import Fires, fire_counts
 from .observer import UObserver
-from .model import mismatch
-from .plant import Plant, neuron_params
+from .plant import Plant
 
 
 @dataclass
@@ -103,7 +104,7 @@ def run(
     ctl.reset()
     params = getattr(ctl_net, "params", None)
     record: list = []
-    plant, obs = initialise(pcfg, net, seed, params if params is not None else neuron_params(cfg), record)
+    plant, obs = initialise(pcfg, net, seed, params if params is not None else izh.params_from(cfg), record)
     k0 = pcfg.init.steps
     vs, cur_log, times = [], [], []
     for k in range(cfg.n_steps):

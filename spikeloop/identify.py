@@ -416,5 +416,5 @@ def from_episode(ep, **kw) -> Fit:
     cfg = ep.plant_cfg or ep.cfg
     kw.setdefault("v_peak", cfg.neuron.v_peak)
     kw.setdefault("dt", cfg.neuron.dt)
-    kw.setdefault("synapse", izh.SoftSynapse(sigma=cfg.synapse.sigma, v_half=cfg.synapse.v_half))
+    kw.setdefault("synapse", izh.synapse_from(cfg))
     return identify(ep.v_measured, ep.i_ext, ep.net.ctrl, ep.net.v1, ep.net.v2, **kw)

@@ -92,10 +92,8 @@ def _plain(x):
 def from_network(net: Network, cfg: Config | None = None, params: izh.IzhikevichParams | None = None) -> ModelNetwork:
     """A true network as a model: its I_ex / I_in per edge, and cfg's (or the given) neuron parameters."""
     if params is None and cfg is not None:
-        from .plant import neuron_params
-
-        params = neuron_params(cfg)
-    syn = izh.SoftSynapse(sigma=cfg.synapse.sigma, v_half=cfg.synapse.v_half) if cfg is not None else None
+        params = izh.params_from(cfg)
+    syn = izh.synapse_from(cfg) if cfg is not None else None
     fields = {f: getattr(net, f) for f in ("n", "ctrl", "v1", "v2", "inhibitory", "src", "dst", "i_ex", "i_in")}
     return ModelNetwork(**fields, weight=net.presyn_weight[net.src].astype(np.float64), params=params, synapse=syn)
 

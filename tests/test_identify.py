@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from spikeloop import config, episode, identify, model as mdl, network, plant
+from spikeloop import config, episode, identify, izhikevich as izh, model as mdl, network, plant
 
 EXPLORE = ["task.t_e=400", "task.t_s=200"]
 NOISY = ["noise.current_std=1.0", "noise.v_std=0.5", "neuron.jitter=0.1"]
@@ -39,7 +39,7 @@ def noiseless():
 
 def test_known_neurons_recover_a_small_network_exactly(noiseless):
     cfg, ep = noiseless
-    fit = identify.from_episode(ep, params=plant.neuron_params(cfg))
+    fit = identify.from_episode(ep, params=izh.params_from(cfg))
     r = identify.compare(fit.model, ep.net)
     assert (r["precision"], r["recall"], r["sign_errors"]) == (1.0, 1.0, 0)
     np.testing.assert_allclose(true_weights(fit.model), true_weights(ep.net), atol=1e-6)
@@ -49,7 +49,7 @@ def test_estimated_neurons_recover_the_network_and_the_parameters(noiseless):
     cfg, ep = noiseless
     fit = identify.from_episode(ep)
     np.testing.assert_allclose(true_weights(fit.model), true_weights(ep.net), atol=1e-4)
-    p, t = fit.model.params, plant.neuron_params(cfg)
+    p, t = fit.model.params, izh.params_from(cfg)
     for k in ("a", "b", "c", "d"):
         np.testing.assert_allclose(getattr(p, k), getattr(t, k), rtol=1e-4, err_msg=k)
     assert np.array_equal(fit.model.inhibitory, ep.net.inhibitory)

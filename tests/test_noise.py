@@ -33,7 +33,7 @@ def test_noise_and_jitter_off_change_nothing():
     va, _, ma = drive(a, 200)
     vb, _, mb = drive(b, 200)
     assert np.array_equal(va, vb) and np.array_equal(ma, va) and np.array_equal(mb, vb)
-    assert pl.jittered_params(N15, net.n, 5) == pl.neuron_params(N15)
+    assert pl.jittered_params(N15, net.n, 5) == izh.params_from(N15)
 
 
 def test_a_plant_with_noise_needs_its_seed():
@@ -86,7 +86,7 @@ def test_measured_v_is_the_same_however_often_it_is_asked_for():
 
 def test_jitter_draws_per_neuron_within_its_spread_from_the_network_seed():
     cfg = config.load("paper-n15", ["neuron.jitter=0.1"])
-    nom = pl.neuron_params(cfg)
+    nom = izh.params_from(cfg)
     p = pl.jittered_params(cfg, 15, 0)
     for k in ("a", "b", "c", "d"):
         x, x0 = getattr(p, k), getattr(nom, k)
