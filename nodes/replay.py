@@ -36,7 +36,7 @@ from spikeloop.messages import decode, encode
 from spikeloop import config as sl_config
 
 from . import options, runtime
-from spikeloop.tools.recording import Record, Recording, RecordingError, open_recording
+from spikeloop.tools.recording import Record, RecordingError, RecordingReader, open_recording
 
 NODE = NodeName.REPLAY
 
@@ -86,14 +86,14 @@ def rewrite_prefix(topic: str, old: str, new: str) -> str:
     return topic
 
 
-def recorded_prefix(rec: Recording) -> str | None:
+def recorded_prefix(rec: RecordingReader) -> str | None:
     try:
         return rec.run().prefix
     except RecordingError:
         return None
 
 
-def select(rec: Recording, args: argparse.Namespace) -> list[Record]:
+def select(rec: RecordingReader, args: argparse.Namespace) -> list[Record]:
     if not rec.records:
         return []
     base = rec.records[0].log_time
@@ -202,7 +202,7 @@ def send(plan: list[Record], pub_of: list, encodings: list, args: argparse.Names
     return sent, rounds
 
 
-def replay(rec: Recording, args: argparse.Namespace) -> int:
+def replay(rec: RecordingReader, args: argparse.Namespace) -> int:
     log = runtime.Log(NODE)
     plan = select(rec, args)
     if not plan:
@@ -235,7 +235,7 @@ def replay(rec: Recording, args: argparse.Namespace) -> int:
 # --- --replace plant ------------------------------------------------------------
 
 
-def served_runinfo(rec: Recording, args: argparse.Namespace) -> RunInfo:
+def served_runinfo(rec: RecordingReader, args: argparse.Namespace) -> RunInfo:
     """The recorded RunInfo, with --controller / --set applied to its config."""
     meta = rec.run()
     info = None
@@ -293,7 +293,7 @@ def compare(recorded: dict[int, Currents], live: dict[int, Currents], k0: int, s
     }
 
 
-def plant_feed(rec: Recording, k_old: Keys) -> list[tuple[Record, Any]]:
+def plant_feed(rec: RecordingReader, k_old: Keys) -> list[tuple[Record, Any]]:
     """Everything the plant sent, in order (its events decoded); the controller's own samples come live."""
     plant_topics = {k_old.potentials, k_old.applied, k_old.diagnostics, k_old.runinfo}
     feed: list[tuple[Record, Any]] = []
@@ -351,7 +351,7 @@ def feed_lockstep(node: runtime.Node, feed, pubs: Publishers, k_old: Keys, info_
     return None
 
 
-def replace_plant(rec: Recording, args: argparse.Namespace) -> int:
+def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
     meta = rec.run()
     k0, n_steps = meta.config.init.steps, meta.config.n_steps
     k_old = Keys(meta.prefix)

@@ -3,6 +3,10 @@
 Duration, steps, every topic with its message count, rate and schema, the
 run's configuration in brief, the last real-time counters of each node, and
 whether the file was finished or is truncated (a recorder that was killed).
+
+The messages are streamed (one pass for the topic counts, one for the steps,
+one each for the counters and the end event): memory holds the set of recorded
+step numbers and the file's metadata, not its messages.
 """
 
 from __future__ import annotations
@@ -39,9 +43,9 @@ def summarize(path: str) -> dict[str, Any]:
         "lost_bytes": r.lost_bytes,
         "stopped": r.stopped,
         "library": r.header.library if r.header else None,
-        "messages": len(r.records),
+        "messages": r.message_count,
         "duration_s": r.duration_ns / 1e9,
-        "start_ns": r.records[0].log_time if r.records else None,
+        "start_ns": r.start_ns,
         "topics": topics,
         "metadata": sorted(r.metadata),
         "attachments": sorted(r.attachments),
@@ -73,7 +77,7 @@ def summarize(path: str) -> dict[str, Any]:
         "dt_ms": cfg.neuron.dt,
         "source": meta.source,
     }
-    steps = sorted({int(m.step) for _, m in r.decoded(Keys(meta.prefix).potentials, Potentials)})
+    steps = sorted({int(m.step) for _, m in r.iter_decoded(Keys(meta.prefix).potentials, Potentials)})
     k0 = cfg.init.steps
     control = [s - k0 for s in steps if s >= k0]
     out["steps"] = {

@@ -2,7 +2,7 @@
 
 A recorder that was killed leaves no summary and no footer, and the file may
 end inside a chunk. Every complete record is read front to back (see
-``nodes.recording.scan``) and written again, with its schemas, channels,
+``tools.recording.scan``) and written again, with its schemas, channels,
 metadata and attachments, into an indexed file that any MCAP reader opens.
 What was after the last complete record is lost and reported.
 
@@ -26,7 +26,7 @@ from .recording import RecordingError, Scan, scan
 
 
 def rewrite(s: Scan, out: Output) -> int:
-    """Write everything in ``s`` to ``out``; returns the number of messages written."""
+    """Write everything in ``s`` to ``out``, streaming its messages in file order; returns how many."""
     with out as f:
         w = Writer(f, compression=CompressionType.ZSTD)
         header = s.header
@@ -47,13 +47,13 @@ def rewrite(s: Scan, out: Output) -> int:
                 topic=ch.topic, message_encoding=ch.message_encoding, schema_id=schema_ids.get(ch.schema_id, 0),
                 metadata=dict(ch.metadata),
             )
-        for m in s.messages:
+        for m in s.iter_messages():
             w.add_message(
                 channel_id=channel_ids[m.channel_id], log_time=m.log_time, data=m.data,
                 publish_time=m.publish_time, sequence=m.sequence,
             )
         w.finish()
-    return len(s.messages)
+    return s.message_count
 
 
 def source(path: Path) -> Path:
@@ -99,9 +99,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"spikeloop recover: cannot write {dst}: {exc.strerror or exc}", file=sys.stderr)
         return 1
     per_topic: dict[str, int] = {}
-    for m in s.messages:
-        topic = s.channels[m.channel_id].topic
-        per_topic[topic] = per_topic.get(topic, 0) + 1
+    for cid, (count, _, _) in s.channel_stats.items():
+        topic = s.channels[cid].topic
+        per_topic[topic] = per_topic.get(topic, 0) + count
     state = "finished (footer present)" if s.footer else f"truncated: {s.stopped}"
     print(f"{src}: {s.size} bytes, {state}")
     print(
@@ -111,8 +111,8 @@ def main(args: argparse.Namespace) -> int:
     )
     for topic, count in sorted(per_topic.items()):
         print(f"  {topic}: {count}")
-    if s.messages:
-        print(f"last kept message: log_time {s.messages[-1].log_time} ns")
+    if s.last_log_time is not None:
+        print(f"last kept message: log_time {s.last_log_time} ns")
     print(f"wrote {dst}")
     return 0
 

@@ -27,7 +27,7 @@ from spikeloop.anytime import plan_age_stats, render_plan_age
 from spikeloop.objective import margins_text, period_success
 
 from .outputs import Output, OutputError, check
-from .recording import Recording, RecordingError, RunMeta, Trajectory, compact_ranges, open_recording
+from .recording import RecordingError, RecordingReader, RunMeta, Trajectory, compact_ranges, open_recording
 
 # File name -> (width, height) in pixels: figures are saved at a fixed size
 # (no tight bounding box) so callers can rely on it.
@@ -51,7 +51,7 @@ MODULE_COLOURS = ("tab:blue", "tab:green", "tab:red")
 MODULE_NAMES = ("V_ctrl", "V1", "V2")
 
 
-def analyse(r: Recording) -> dict[str, Any]:
+def analyse(r: RecordingReader) -> dict[str, Any]:
     meta = r.run()
     traj = r.trajectory(meta)
     fires = r.fires(meta, traj)
@@ -435,7 +435,7 @@ def plot_success(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) -
     return _save(fig, out, "success", formats)
 
 
-def plots(r: Recording, out: Path, formats: tuple[str, ...] = ("png",), overwrite: bool = False) -> list[str]:
+def plots(r: RecordingReader, out: Path, formats: tuple[str, ...] = ("png",), overwrite: bool = False) -> list[str]:
     """Write every figure into ``out``; OutputError (before any is written) if one exists and not ``overwrite``."""
     import matplotlib
 
