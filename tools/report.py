@@ -11,6 +11,16 @@ clipped at v_peak with the spikes marked, a spike raster coloured by module
 with T_s marked, the controller's solve times and, for runs of several
 schedule periods, the success of each period.  If any of them already exists
 in DIR, nothing is written unless --overwrite is given.
+
+Memory.  Table I and the statistics are accumulated in one streamed pass
+(:meth:`RecordingReader.stats`): no potential is kept, so a report of a long
+N = 10,000 run needs about what one of N = 15 does (``spikeloop bench --only
+recording`` measures it).  The figures hold what they draw
+(:class:`FigureData`, one more streamed pass): the traces of at most
+MAX_TRACES neurons per module and of as many V_ctrl inputs (evenly spaced over
+a larger module: beyond a few dozen overlaid lines a figure shows a band, not
+neurons), every spike as (step, neuron), and per-step fire counts and solve
+times.  Their memory grows with the run's length only by those per-step rows.
 """
 
 from __future__ import annotations
@@ -18,16 +28,18 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from spikeloop.anytime import plan_age_stats, render_plan_age
-from spikeloop.objective import margins_text, period_success
+from spikeloop.messages import Currents, Keys, Potentials
+from spikeloop.objective import Fires, margins_text
 
 from .outputs import Output, OutputError, check
-from .recording import RecordingError, RecordingReader, RunMeta, Trajectory, compact_ranges, open_recording
+from .recording import RecordingError, RecordingReader, RunMeta, StepFilter, Trajectory, compact_ranges, open_recording
 
 # File name -> (width, height) in pixels: figures are saved at a fixed size
 # (no tight bounding box) so callers can rely on it.
@@ -53,17 +65,17 @@ MODULE_NAMES = ("V_ctrl", "V1", "V2")
 
 def analyse(r: RecordingReader) -> dict[str, Any]:
     meta = r.run()
-    traj = r.trajectory(meta)
-    fires = r.fires(meta, traj)
+    st = r.stats(meta)
+    fires = st.fires
     cfg, net = meta.config, meta.network
-    solve = traj.solve_ms[~np.isnan(traj.solve_ms)]
-    end = r.end_summary()
+    solve = st.solve_ms[~np.isnan(st.solve_ms)]
+    end = st.end
     end_fires = end.get("fires") if end else None
     out: dict[str, Any] = {
         "path": str(r.path),
         "finished": r.finished,
-        "complete": traj.complete,
-        "missing_steps": traj.missing_potentials,
+        "complete": st.complete,
+        "missing_steps": st.missing_potentials,
         "preset": cfg.name,
         "seed": meta.seed,
         "controller": cfg.controller.name,
@@ -78,10 +90,10 @@ def analyse(r: RecordingReader) -> dict[str, Any]:
         "success": fires.success,
         "solve_ms": _stats(solve),
         # the fraction of schedule periods meeting Table I's criterion, from the potentials
-        "periods": period_success(traj.v, cfg, net.v1, net.v2),
+        "periods": st.periods,
         "latency_ms": (end or {}).get("latency_ms"),
-        "plan_age": plan_age_stats(r.counters().get("controller", {})),
-        "counters": r.counters(),
+        "plan_age": plan_age_stats(st.counters.get("controller", {})),
+        "counters": st.counters,
         "end_event": end,
         # None when the run recorded no end event (e.g. a truncated file)
         "end_event_agrees": None if end_fires is None else end_fires == fires.as_dict(),
@@ -167,6 +179,82 @@ FORMATS = ("png", "svg")
 # have no stated unit): axes say model units rather than pretend to mV and pA.
 V_UNIT = "v (model units)"
 I_UNIT = "I (model units)"
+
+
+# Traces drawn per module in the potentials figure, and V_ctrl inputs in the
+# inputs figure; a larger module is drawn by this many neurons evenly spaced.
+MAX_TRACES = 64
+
+
+@dataclass
+class FigureData:
+    """What the figures draw, gathered in one streamed pass (the same step rules as Trajectory).
+
+    ``v`` holds the potentials of the drawn neurons only (``cols``), every
+    spike is kept as (row, neuron), and V1/V2 fires are counted per step for
+    the per-period figure: no row of N potentials is held.
+    """
+
+    k0: int
+    shown: tuple[np.ndarray, np.ndarray, np.ndarray]  # the neurons whose traces are drawn, per module
+    cols: np.ndarray  # the neuron of each column of v
+    v: np.ndarray  # (k0 + n_steps + 1, cols.size): initialisation, then k = 0 .. n_steps; NaN where none
+    spike_rows: np.ndarray  # row of v (k0 + k) of every fire (v >= v_peak), every neuron
+    spike_neurons: np.ndarray
+    applied: np.ndarray  # (n_steps, shown[0].size) the currents applied to the drawn V_ctrl neurons
+    module_fires: np.ndarray  # (n_steps + 1, 2) fires of V1 and V2 at control step k
+    solve_ms: np.ndarray  # (n_steps,)
+
+
+def drawn_neurons(idx: np.ndarray, limit: int = MAX_TRACES) -> np.ndarray:
+    """All of ``idx`` when it has at most ``limit`` neurons, else ``limit`` of them evenly spaced."""
+    idx = np.asarray(idx)
+    if idx.size <= limit:
+        return idx
+    return idx[np.unique(np.linspace(0, idx.size - 1, limit).round().astype(np.int64))]
+
+
+def figure_data(r: RecordingReader, meta: RunMeta) -> FigureData:
+    cfg, net = meta.config, meta.network
+    k = Keys(meta.prefix)
+    k0, ns, vp = cfg.init.steps, cfg.n_steps, cfg.neuron.v_peak
+    shown = tuple(drawn_neurons(idx) for idx in (net.ctrl, net.v1, net.v2))
+    cols = np.concatenate(shown).astype(np.int64)
+    steps = StepFilter(cfg, net.n)
+    v = np.full((k0 + ns + 1, cols.size), np.nan)
+    spikes: dict[int, np.ndarray] = {}  # row -> neurons that fired
+    applied = np.full((ns, shown[0].size), np.nan)
+    taken = {k.currents: np.zeros(ns, dtype=bool), k.applied: np.zeros(ns, dtype=bool)}
+    solve = np.full(ns, np.nan)
+    mods = np.zeros((ns + 1, 2), dtype=np.int64)
+    in_v1, in_v2 = np.zeros(net.n, dtype=bool), np.zeros(net.n, dtype=bool)
+    in_v1[net.v1], in_v2[net.v2] = True, True
+    for rec, msg in r.iter_decoded([k.potentials, k.currents, k.applied]):
+        if rec.topic == k.potentials and isinstance(msg, Potentials):
+            at = steps.potential(msg)
+            if at is None:
+                continue
+            row = at[1] if at[0] == "init" else k0 + at[1]
+            v[row] = msg.v[cols]
+            with np.errstate(invalid="ignore"):
+                fired = np.flatnonzero(msg.v >= vp)
+            spikes[row] = fired
+            if at[0] == "control":
+                mods[at[1]] = in_v1[fired].sum(), in_v2[fired].sum()
+        elif rec.topic in taken and isinstance(msg, Currents):
+            at = steps.currents(msg, taken[rec.topic])
+            if at is None or at[0] == "init":
+                continue
+            if rec.topic == k.currents:
+                solve[at[1]] = msg.solve_ms
+            else:
+                full = np.zeros(net.n)
+                full[msg.neurons.astype(np.int64)] = msg.amplitude
+                applied[at[1]] = full[shown[0]]
+    rows = sorted(spikes)
+    spike_rows = np.concatenate([np.full(spikes[x].size, x, dtype=np.int64) for x in rows]) if rows else np.zeros(0, np.int64)
+    spike_neurons = np.concatenate([spikes[x] for x in rows]) if rows else np.zeros(0, np.int64)
+    return FigureData(k0, shown, cols, v, spike_rows, spike_neurons, applied, mods, solve)
 
 
 def _phases(meta: RunMeta):
@@ -265,19 +353,20 @@ def _mark_phases(ax, meta: RunMeta, shade: bool = True, label: bool = False) -> 
         ax.text(meta.config.task.t_s, 0.015, " T_s", transform=ax.get_xaxis_transform(), va="bottom", fontsize=8)
 
 
-def plot_inputs(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
+def plot_inputs(meta: RunMeta, data: FigureData, out: Path, formats=("png",)) -> list[str]:
     fig = _figure("inputs")
     dt = meta.config.neuron.dt
     # One value per step, held for dt: the last step is drawn to its end.
-    t = np.arange(traj.applied.shape[0] + 1) * dt
+    t = np.arange(data.applied.shape[0] + 1) * dt
     ctrl = meta.network.ctrl
+    drawn = data.shown[0]
     cc = meta.config.controller
     # A row per neuron while they stay readable; overlaid beyond that.
-    rows = ctrl.size if ctrl.size <= 12 else 1
+    rows = drawn.size if drawn.size <= 12 else 1
     axes = np.atleast_1d(fig.subplots(rows, 1, sharex=True, sharey=True))
-    for c, i in enumerate(ctrl):
+    for c, i in enumerate(drawn):
         ax = axes[c if rows > 1 else 0]
-        y = np.append(traj.applied[:, c], traj.applied[-1, c]) if traj.applied.shape[0] else np.zeros(1)
+        y = np.append(data.applied[:, c], data.applied[-1, c]) if data.applied.shape[0] else np.zeros(1)
         ax.step(t, y, where="post", color=MODULE_COLOURS[0], lw=1.0 if rows > 1 else 0.5, alpha=1.0 if rows > 1 else 0.4)
         if rows > 1:
             ax.fill_between(t, y, step="post", color=MODULE_COLOURS[0], alpha=0.25, lw=0)
@@ -290,41 +379,44 @@ def plot_inputs(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) ->
     axes[0].set_xlim(0, meta.config.task.t_e)
     axes[-1].set_xlabel("time (ms)")
     fig.supylabel(f"{I_UNIT}, per V_ctrl neuron" if rows > 1 else I_UNIT, fontsize=9)
-    fig.suptitle(f"currents applied to V_ctrl ({compact_ranges(ctrl)}), held for each {dt:g} ms step "
+    some = "" if drawn.size == ctrl.size else f"; {drawn.size} of {ctrl.size} drawn"
+    fig.suptitle(f"currents applied to V_ctrl ({compact_ranges(ctrl)}{some}), held for each {dt:g} ms step "
                  f"(bounds [{cc.u_min:g}, {cc.u_max:g}])", fontsize=10)
     fig.tight_layout(h_pad=0.2)
     return _save(fig, out, "inputs", formats)
 
 
-def plot_potentials(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
+def plot_potentials(meta: RunMeta, data: FigureData, out: Path, formats=("png",)) -> list[str]:
     fig = _figure("potentials")
     net, cfg = meta.network, meta.config
     dt, v_peak = cfg.neuron.dt, cfg.neuron.v_peak
-    k0 = traj.v_init.shape[0]
+    k0 = data.k0
     # Initialisation included: its random current is what the control starts from.
-    v = np.concatenate([traj.v_init, traj.v]) if k0 else traj.v
-    t = (np.arange(v.shape[0]) - k0) * dt
-    with np.errstate(invalid="ignore"):
-        fired = v >= v_peak
+    t = (np.arange(data.v.shape[0]) - k0) * dt
+    col_of = {int(i): c for c, i in enumerate(data.cols)}
     # The Euler map overshoots far above v_peak on the step it fires (hundreds
     # of units): the trace stops at v_peak and the spike is a mark above it.
-    clipped = np.minimum(v, v_peak)
-    dense = v.shape[0] > 80
+    clipped = np.minimum(data.v, v_peak)
+    dense = data.v.shape[0] > 80
+    spike_module = net.module_of[data.spike_neurons]
     axes = fig.subplots(3, 1, sharex=True)
     for m, (ax, idx) in enumerate(zip(axes, (net.ctrl, net.v1, net.v2))):
-        for i in idx:
-            ax.plot(t, clipped[:, i], lw=0.7, alpha=0.7, color=MODULE_COLOURS[m],
+        drawn = [col_of[int(i)] for i in data.shown[m]]
+        for c in drawn:
+            ax.plot(t, clipped[:, c], lw=0.7, alpha=0.7, color=MODULE_COLOURS[m],
                     marker=None if dense else ".", ms=2.5)
-        ks, cols = np.nonzero(fired[:, idx])
+        # every neuron's spikes are marked, drawn trace or not
+        ks = data.spike_rows[spike_module == m]
         ax.plot(t[ks], np.full(ks.size, v_peak + 6), ls="", marker="v", ms=5, color=MODULE_COLOURS[m], mec="k",
                 mew=0.4, label=f"spike (v >= v_peak = {v_peak:g}): {ks.size}")
         ax.axhline(v_peak, color="0.5", lw=0.6)
         if k0:
             ax.axvspan(t[0], 0, color="0.85", lw=0)
         _mark_phases(ax, meta, label=m == 0)
-        ax.set_ylim(min(-90.0, np.nanmin(clipped[:, idx]) - 5) if idx.size else -90, v_peak + 14)
+        ax.set_ylim(min(-90.0, np.nanmin(clipped[:, drawn]) - 5) if drawn else -90, v_peak + 14)
         ax.set_ylabel(V_UNIT, fontsize=8)
-        ax.set_title(f"membrane potentials of {MODULE_NAMES[m]} ({compact_ranges(idx)})", fontsize=9)
+        some = "" if len(drawn) == idx.size else f"; {len(drawn)} of {idx.size} traces drawn"
+        ax.set_title(f"membrane potentials of {MODULE_NAMES[m]} ({compact_ranges(idx)}{some})", fontsize=9)
         ax.legend(fontsize=7, loc="lower right")
     if k0:
         axes[0].text(t[0] + 0.3, 0.04, "initialisation\n(random current)", transform=axes[0].get_xaxis_transform(), fontsize=7)
@@ -334,13 +426,13 @@ def plot_potentials(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)
     return _save(fig, out, "potentials", formats)
 
 
-def plot_raster(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
+def plot_raster(meta: RunMeta, data: FigureData, out: Path, formats=("png",)) -> list[str]:
     fig = _figure("raster")
     ax = fig.add_subplot(111)
     net = meta.network
-    with np.errstate(invalid="ignore"):
-        fired = traj.v >= meta.config.neuron.v_peak
-    k, i = np.nonzero(fired)
+    # the control phase: k = 0 .. n_steps
+    sel = data.spike_rows >= data.k0
+    k, i = data.spike_rows[sel] - data.k0, data.spike_neurons[sel]
     mod = net.module_of[i]
     size = max(8.0, min(80.0, 2400.0 / max(net.n, 1)))
     for m in range(3):
@@ -367,10 +459,10 @@ def plot_raster(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) ->
     return _save(fig, out, "raster", formats)
 
 
-def plot_solve_time(traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
+def plot_solve_time(data: FigureData | Trajectory, out: Path, formats=("png",)) -> list[str]:
     fig = _figure("solve_time")
     ax = fig.add_subplot(111)
-    x = traj.solve_ms[~np.isnan(traj.solve_ms)]
+    x = data.solve_ms[~np.isnan(data.solve_ms)]
     if x.size:
         from matplotlib.ticker import MaxNLocator
 
@@ -392,29 +484,35 @@ def plot_solve_time(traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
     return _save(fig, out, "solve_time", formats)
 
 
-def period_fires(meta: RunMeta, traj: Trajectory) -> list[Any]:
-    """Table I's fire counts for each schedule period (V1 then V2 targeted, 2 T_s long)."""
-    from spikeloop.objective import Fires
-
+def module_fires(meta: RunMeta, data: FigureData | Trajectory) -> np.ndarray:
+    """(n_steps + 1, 2): the fires of V1 and V2 at each control step k."""
+    if isinstance(data, FigureData):
+        return data.module_fires
     cfg, net = meta.config, meta.network
-    ks, ne = cfg.switch_step, cfg.n_steps
     with np.errstate(invalid="ignore"):
-        f = np.nan_to_num(traj.v, nan=-np.inf)[: ne + 1] >= cfg.neuron.v_peak
+        f = np.nan_to_num(data.v, nan=-np.inf)[: cfg.n_steps + 1] >= cfg.neuron.v_peak
+    return np.stack([f[:, net.v1].sum(axis=1), f[:, net.v2].sum(axis=1)], axis=1)
+
+
+def period_fires(meta: RunMeta, data: FigureData | Trajectory) -> list[Fires]:
+    """Table I's fire counts for each schedule period (V1 then V2 targeted, 2 T_s long)."""
+    cfg = meta.config
+    ks, ne = cfg.switch_step, cfg.n_steps
+    c = module_fires(meta, data)
     out = []
     for a in range(0, ne, 2 * ks):
         # The run's last potential v[n_steps] closes the last interval, as in fire_counts.
         b = min(a + 2 * ks, ne)
-        i1 = f[a:min(a + ks, b)]
-        i2 = f[a + ks:b + 1 if b == ne else b]
-        out.append(Fires(int(i1[:, net.v1].sum()), int(i1[:, net.v2].sum()),
-                         int(i2[:, net.v1].sum()), int(i2[:, net.v2].sum())))
+        i1 = c[a:min(a + ks, b)].sum(axis=0)
+        i2 = c[a + ks:b + 1 if b == ne else b].sum(axis=0)
+        out.append(Fires(int(i1[0]), int(i1[1]), int(i2[0]), int(i2[1])))
     return out
 
 
-def plot_success(meta: RunMeta, traj: Trajectory, out: Path, formats=("png",)) -> list[str]:
+def plot_success(meta: RunMeta, data: FigureData, out: Path, formats=("png",)) -> list[str]:
     fig = _figure("success")
     ax, ax2 = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [2, 1]})
-    per = period_fires(meta, traj)
+    per = period_fires(meta, data)
     p = np.arange(len(per))
     ok = np.array([x.success for x in per], dtype=bool)
     obj = np.array([x.objective for x in per])
@@ -446,16 +544,16 @@ def plots(r: RecordingReader, out: Path, formats: tuple[str, ...] = ("png",), ov
             for fmt in formats:
                 check(out / f"{name}.{fmt}", overwrite)
     matplotlib.use("Agg")
-    traj = r.trajectory(meta)
+    data = figure_data(r, meta)
     paths = [
         *plot_network(meta, out, formats),
-        *plot_inputs(meta, traj, out, formats),
-        *plot_potentials(meta, traj, out, formats),
-        *plot_raster(meta, traj, out, formats),
-        *plot_solve_time(traj, out, formats),
+        *plot_inputs(meta, data, out, formats),
+        *plot_potentials(meta, data, out, formats),
+        *plot_raster(meta, data, out, formats),
+        *plot_solve_time(data, out, formats),
     ]
     if long_run:
-        paths += plot_success(meta, traj, out, formats)
+        paths += plot_success(meta, data, out, formats)
     return paths
 
 
