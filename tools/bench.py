@@ -15,6 +15,10 @@ Parts (``--only`` picks some):
 * soak: a real-time paper-n30 run through ``spikeloop run`` with the
   ``random`` controller (60 s, 10 s with --quick): lost messages, late and
   missing inputs, each node's RSS at start and end (benchmarks/soak.py).
+* recording: peak RSS of ``spikeloop report`` against the recording's size,
+  N = 10,000 for 0.5 / 1 / 2 s of simulation (about 40 / 80 / 160 MB; N =
+  1,000 and 0.05 - 0.2 s with --quick), beside the in-memory read of the same
+  files (benchmarks/recording_memory.py).
 * cuda: whether the controller could run with controller.device = cuda.
 * realtime: ``spikeloop run PRESET --clock realtime`` with the default policy
   (the anytime executor and its planner process) for --seconds of real time on
@@ -41,7 +45,7 @@ import numpy as np
 
 from spikeloop.nodes import console
 
-PARTS = ("controller", "loop", "plant", "recorder", "soak", "cuda", "view", "realtime")
+PARTS = ("controller", "loop", "plant", "recorder", "recording", "soak", "cuda", "view", "realtime")
 DEFAULT_PARTS = PARTS[:-1]
 # Aizawa et al., Sec. IV: mean computation time of one control input (1 ms of plant time).
 PAPER_SOLVE_S = {"paper-n15": 106.0, "paper-n30": 353.0}
@@ -118,6 +122,12 @@ def part_recorder(quick: bool, log) -> dict:
     return rt.bench(plan, 1.0 if quick else 3.0, log=log)
 
 
+def part_recording(quick: bool, log) -> dict:
+    from spikeloop.benchmarks import recording_memory
+
+    return recording_memory.bench(quick, log=log)
+
+
 def part_soak(quick: bool, log) -> dict:
     from spikeloop.benchmarks import soak
 
@@ -163,7 +173,7 @@ def check_args(args: argparse.Namespace) -> str | None:
 def main(args: argparse.Namespace) -> int:
     log = lambda m: console.err(f"[bench] {m}")  # noqa: E731
     funcs = {"controller": part_controller, "loop": part_loop, "plant": part_plant,
-             "recorder": part_recorder, "soak": part_soak, "cuda": part_cuda, "view": part_view,
+             "recorder": part_recorder, "recording": part_recording, "soak": part_soak, "cuda": part_cuda, "view": part_view,
              "realtime": lambda quick, log: part_realtime(quick, log, args.seeds, args.seconds)}
     result = {"machine": machine(), "quick": args.quick}
     t0 = time.monotonic()
@@ -234,6 +244,11 @@ def render(r: dict) -> str:
         else:
             lines.append(f"recorder throughput ({rc['seconds']:g} s per rate, BLOCK publisher; goals {rc['goals']}):")
             lines += ["  " + rt.format_row(x) for x in rc["rows"]]
+    if "recording" in r:
+        from spikeloop.benchmarks import recording_memory
+
+        rm = r["recording"]
+        lines.append(f"recording: skipped: {rm['skipped']}" if "skipped" in rm else recording_memory.format_result(rm))
     if "soak" in r:
         from spikeloop.benchmarks import soak
 
