@@ -15,7 +15,9 @@ this process's memory.  The baseline, in the same run and on the same files, is 
 in-memory read the report used before it streamed: every record held
 (``RecordingReader.records``), then the whole trajectory.
 
-Printed: peak RSS against file size for both, the ratio largest / smallest,
+``spikeloop info FILE --json`` is measured the same way.
+
+Printed: peak RSS against file size for each, the ratio largest / smallest,
 and the slope in MB of RSS per MB of file (a least-squares line).  Streamed,
 the slope should be about 0 and the ratio about 1; in memory, the slope is
 about 2 (the records, then the potentials again as a float array).
@@ -158,6 +160,11 @@ def bench(quick: bool = False, baseline: bool = True, log=lambda m: None, workdi
                 "report_peak_rss_mb": rss, "report_wall_s": wall,
                 "fires_agree": out["fires"] == made["fires"] and out["end_event_agrees"] is True,
             }
+            log(f"recording: {path.name}: spikeloop info")
+            rss_i, wall_i, rc_i = peak_rss([sys.executable, "-m", "spikeloop", "info", str(path), "--json"], text)
+            if rc_i != 0:
+                raise RuntimeError(f"spikeloop info {path.name} exited {rc_i}: {text.read_text()[-500:]}")
+            row.update(info_peak_rss_mb=rss_i, info_wall_s=wall_i)
             if baseline:
                 log(f"recording: {path.name}: the in-memory read (baseline)")
                 rss0, wall0, rc0 = peak_rss([sys.executable, "-c", IN_MEMORY, str(path)], text)
@@ -166,7 +173,8 @@ def bench(quick: bool = False, baseline: bool = True, log=lambda m: None, workdi
                 row.update(in_memory_peak_rss_mb=rss0, in_memory_wall_s=wall0)
             rows.append(row)
             path.unlink()
-    result = {"preset": plan["preset"], "rows": rows, "report": _fit(rows, "report_peak_rss_mb")}
+    result = {"preset": plan["preset"], "rows": rows, "report": _fit(rows, "report_peak_rss_mb"),
+              "info": _fit(rows, "info_peak_rss_mb")}
     if baseline:
         result["in_memory"] = _fit(rows, "in_memory_peak_rss_mb")
     return result
@@ -175,12 +183,12 @@ def bench(quick: bool = False, baseline: bool = True, log=lambda m: None, workdi
 def format_result(r: dict) -> str:
     lines = [f"recording memory, {r['preset']} (N = {r['rows'][0]['n']}): peak RSS of one process against file size"]
     base = "in_memory" in r
-    lines.append(f"  {'simulated':>9} {'steps':>6} {'file MB':>8} {'report MB':>10} {'report s':>9}"
+    lines.append(f"  {'simulated':>9} {'steps':>6} {'file MB':>8} {'report MB':>10} {'report s':>9} {'info MB':>8}"
                  + (f" {'in-memory MB':>13} {'in-memory s':>12}" if base else "") + "  Table I")
     for x in r["rows"]:
         lines.append(
             f"  {x['seconds']:>8g}s {x['steps']:>6} {x['size_mb']:>8.1f} {x['report_peak_rss_mb']:>10.1f} "
-            f"{x['report_wall_s']:>9.2f}"
+            f"{x['report_wall_s']:>9.2f} {x['info_peak_rss_mb']:>8.1f}"
             + (f" {x['in_memory_peak_rss_mb']:>13.1f} {x['in_memory_wall_s']:>12.2f}" if base else "")
             + f"  {'agrees' if x['fires_agree'] else 'DIFFERS'}"
         )
@@ -190,6 +198,7 @@ def format_result(r: dict) -> str:
         return f"  {name}: RSS largest / smallest {f['ratio_largest_smallest']:.2f}, slope {slope} MB per MB of file"
 
     lines.append(fit("spikeloop report (streamed)", r["report"]))
+    lines.append(fit("spikeloop info (streamed)", r["info"]))
     if base:
         lines.append(fit("in-memory read (baseline)", r["in_memory"]))
     return "\n".join(lines)

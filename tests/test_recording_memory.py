@@ -23,13 +23,13 @@ def test_quick_recording_part_reports_rss_against_size_for_each_file():
     assert set(r) == {"machine", "quick", "recording", "wall_s"} and r["quick"] is True
     rm = r["recording"]
     assert "skipped" not in rm, rm
-    assert set(rm) == {"preset", "rows", "report", "in_memory"}
+    assert set(rm) == {"preset", "rows", "report", "info", "in_memory"}
     assert [x["seconds"] for x in rm["rows"]] == list(recording_memory.QUICK["seconds"])
     for x in rm["rows"]:
         assert set(x) == {"seconds", "steps", "n", "size_mb", "report_peak_rss_mb", "report_wall_s", "fires_agree",
-                          "in_memory_peak_rss_mb", "in_memory_wall_s"}
+                          "info_peak_rss_mb", "info_wall_s", "in_memory_peak_rss_mb", "in_memory_wall_s"}
         assert x["fires_agree"] is True
-    for fit in (rm["report"], rm["in_memory"]):
+    for fit in (rm["report"], rm["info"], rm["in_memory"]):
         assert set(fit) == {"ratio_largest_smallest", "slope_mb_per_mb"}
     text = bench.render(r)
     assert "recording memory" in text and "slope" in text

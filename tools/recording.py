@@ -521,18 +521,16 @@ class RecordingReader:
         if self.scanned is not None:
             return self.scanned.channel_stats
         out: dict[int, list[int]] = {}
-        with open(self.path, "rb") as f:
-            try:
-                # file order: no merge needed for counts and bounds
-                for _, ch, m in SeekingReader(f).iter_messages(log_time_order=False):
-                    st = out.get(ch.id)
-                    if st is None:
-                        out[ch.id] = [1, m.log_time, m.log_time]
-                    else:
-                        st[0] += 1
-                        st[1], st[2] = min(st[1], m.log_time), max(st[2], m.log_time)
-            except Exception as exc:  # noqa: BLE001
-                raise RecordingError(f"{self.path}: unreadable chunk ({type(exc).__name__}: {exc})") from None
+        # In log-time order although counts and bounds need none: mcap's reader
+        # in file order queues every chunk before it yields a message (the whole
+        # file in memory), in log-time order it holds the overlapping ones only.
+        for ch, m, _ in self._stream(None, decode=False):
+            st = out.get(ch.id)
+            if st is None:
+                out[ch.id] = [1, m.log_time, m.log_time]
+            else:
+                st[0] += 1
+                st[2] = m.log_time
         return out
 
     def topics(self) -> dict[str, dict[str, Any]]:
