@@ -11,7 +11,7 @@ from mcap.writer import CompressionType, Writer
 from spikeloop import messages
 from spikeloop.messages import Potentials
 from spikeloop.tools import report as report_cmd
-from spikeloop.tools.recording import SpikeloopDecoderFactory, open_recording, scan
+from spikeloop.tools.recording import SpikeloopDecoderFactory, open_recording
 
 from .test_recordings import UNKNOWN_ENCODING, write_recording
 
