@@ -363,19 +363,17 @@ class Node:
         return self.inbox.drain()
 
     def close(self) -> None:
-        """Undeclare what the node holds and close its session (again: nothing)."""
+        """Close the session, and with it everything the node declared (again: nothing).
+
+        Not undeclared one by one first: a token undeclared before the session
+        closes can overtake the node's last puts still queued, and a peer would
+        see the node go away before its last message.
+        """
         if self.session is None:
             return
-        for held in reversed(self._held):
-            undeclare = getattr(held, "undeclare", None)
-            if undeclare is not None:
-                try:
-                    undeclare()
-                except Exception:  # noqa: BLE001  (the session goes next anyway)
-                    pass
-        self._held.clear()
         session, self.session = self.session, None
         session.close()
+        self._held.clear()
 
     def __enter__(self) -> "Node":
         return self
