@@ -34,7 +34,7 @@ import zenoh
 
 from spikeloop.messages import RUN_OVER, Currents, DecodeError, Event, EventKind, NodeName, Potentials, decode
 from spikeloop import config as cfgmod
-from spikeloop import controllers
+from spikeloop import controllers, model
 from spikeloop.anytime import AnytimeController, PlannerFailed, ProcessPlanner, plan_age_stats, render_plan_age
 from spikeloop.network import Network
 from spikeloop.observer import UObserver
@@ -53,6 +53,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     options.add_wait_timeout(p)
     p.add_argument("--controller", default=None, metavar="NAME", help="policy (default: the config's controller.name)")
     p.add_argument("--device", default=None, metavar="DEV", help="cpu or cuda (falls back to cpu); a local choice, not part of the run")
+    p.add_argument("--model", type=options.existing_file, default=None, metavar="MODEL.json",
+                   help="plan with this network model (spikeloop identify writes one) instead of the plant's network; "
+                   "needed for a private plant")
+
+
+# Policies that use no model of the network: they run against a private plant as they are.
+MODEL_FREE = frozenset({"none", "constant", "random"})
+
+
+def planning_network(args: argparse.Namespace, cfg, plant_net: Network) -> Network:
+    """The network the controller plans with: the plant's, or the model it was given (checked against the plant)."""
+    if args.model is None:
+        if cfg.plant.private and (args.controller or cfg.controller.name) not in MODEL_FREE:
+            raise cfgmod.ConfigError("the plant is private (it publishes no network): give --model MODEL.json "
+                                     "(`spikeloop identify REC.mcap --out MODEL.json` makes one)")
+        return plant_net
+    try:
+        m = model.load(args.model)
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
+        raise cfgmod.ConfigError(f"--model {args.model}: not a network model ({type(exc).__name__}: {exc})") from None
+    why = model.mismatch(m, plant_net)
+    if why:
+        raise cfgmod.ConfigError(f"--model {args.model}: {why}")
+    return m
 
 
 def make_policy(node: runtime.Node, cfg, net: Network, seed: int, closers: list):
@@ -76,7 +100,8 @@ class Loop:
     def __init__(self, node: runtime.Node, cfg, net: Network, ctl):
         self.node, self.cfg, self.net, self.ctl = node, cfg, net, ctl
         self.anytime = hasattr(ctl, "answer")
-        self.obs = UObserver(net.n, params_from(cfg))
+        params = getattr(net, "params", None) or params_from(cfg)  # a model's own, per neuron
+        self.obs = UObserver(net.n, params, v_std=cfg.noise.v_std)
         self.init_steps, self.n_steps = cfg.init.steps, cfg.n_steps
         self.ctrl = np.asarray(net.ctrl, dtype=np.uint32)
         self.out = node.publisher(node.keys.currents, Currents, express=True)
@@ -181,7 +206,11 @@ def main(args: argparse.Namespace) -> int:
                 cfg = runinfo.local_config(args, info, OWN)
                 if args.device:
                     cfg = cfg.replace(controller=dataclasses.replace(cfg.controller, device=args.device))
-                net = Network.from_dict(json.loads(info.network_json))
+                net = planning_network(args, cfg, Network.from_dict(json.loads(info.network_json)))
+                if args.model is not None:
+                    # A model is a soft-synapse network with its own parameters, whatever the plant runs.
+                    cfg = cfg.replace(synapse=dataclasses.replace(cfg.synapse, model="soft"))
+                    node.log(f"planning with the model {args.model} ({len(net.src)} edges), not the plant's network")
                 ctl = make_policy(node, cfg, net, int(info.seed), closers)
             except (cfgmod.ConfigError, KeyError, PlannerFailed) as exc:
                 node.log(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}")  # KeyError's str() adds quotes

@@ -26,7 +26,7 @@ from spikeloop.messages import zenoh_encoding
 from spikeloop import __version__
 from spikeloop import config as cfgmod
 from spikeloop import safety
-from spikeloop.network import generate
+from spikeloop.network import generate, public
 from spikeloop.objective import FireCounter, PeriodCounter
 from spikeloop.plant import Plant
 
@@ -75,13 +75,22 @@ def latency_stats(ms) -> dict[str, float | int]:
 STOP_GRACE_S = 0.3
 
 
+def run_info(cfg, net, seed: int) -> RunInfo:
+    """What the plant tells the bus it runs; a private plant (plant.private) withholds its network,
+    its neurons' parameters and its seed (see spikeloop.config.PRIVATE_FIELDS)."""
+    if not cfg.plant.private:
+        return RunInfo(cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), seed, __version__)
+    shown = public(net)
+    return RunInfo(cfgmod.public_json(cfg), json.dumps(shown.to_dict(), sort_keys=True), shown.fingerprint(), 0, __version__)
+
+
 class PlantNode:
     """The plant's side of the loop, on a node of the runtime (its counters go out at every change)."""
 
     def __init__(self, node: runtime.Node, cfg, net):
         self.node, self.cfg, self.net, self.args = node, cfg, net, node.args
         self.log, self.stop, self.keys = node.log, node.stop, node.keys
-        self.sim = Plant(cfg, net)
+        self.sim = Plant(cfg, net, seed=int(self.args.seed))
         self.spec = safety.InputSpec.of(cfg, net)
         self.dt = cfg.neuron.dt
         self.init_steps = cfg.init.steps
@@ -105,9 +114,7 @@ class PlantNode:
         self.published_at: dict[int, float] = {}  # recent steps only
         self.last: tuple[int, np.ndarray, float] | None = None  # the latest accepted input (realtime hold)
         self.step = 0
-        self.runinfo = RunInfo(
-            cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), int(self.args.seed), __version__
-        )
+        self.runinfo = run_info(cfg, net, int(self.args.seed))
         self.runinfo_bytes = encode(self.runinfo)
         node.subscribe(self.keys.currents, "currents")
         node.watch(self.keys.alive_all, "alive")
@@ -367,8 +374,8 @@ class PlantNode:
     def take_step(self, s: int, take_at: float | None, init_cur, counters) -> None:
         """Publish step s's potentials, get its input (init current or the controller's), apply it."""
         self.step = s
-        v = self.sim.state.v.copy()
-        self.current = Potentials(s, self.time_ms, v)
+        v = self.sim.state.v.copy()  # the truth, for the task's fire counts
+        self.current = Potentials(s, self.time_ms, self.sim.measured_v())
         self.out_pot.put(self.current)
         self.resend = False
         if s < self.init_steps:
@@ -412,7 +419,7 @@ class PlantNode:
         v = self.sim.state.v.copy()
         fires.add(cfg.n_steps, v)
         periods.add(cfg.n_steps, v)
-        self.out_pot.put(Potentials(total, self.time_ms, v))
+        self.out_pot.put(Potentials(total, self.time_ms, self.sim.measured_v()))
         summary = self.summary(fires.fires, periods, time.monotonic() - t0)
         self.publish_diagnostics()
         self.event(EventKind.END, json.dumps(summary, sort_keys=True))
@@ -433,8 +440,8 @@ class PlantNode:
             "init_steps": self.init_steps,
             "t_s": cfg.task.t_s,
             "t_e": cfg.task.t_e,
-            "seed": int(self.args.seed),
-            "fingerprint": self.net.fingerprint(),
+            "seed": int(self.runinfo.seed),  # a private plant's are withheld here too
+            "fingerprint": self.runinfo.fingerprint,
             "wall_s": wall_s,
         }
 
@@ -454,6 +461,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
     p.add_argument("--open-loop", action="store_true", help="no controller: lockstep applies zero input")
     p.add_argument("--progress", type=int, default=None, metavar="N", help="log progress every N control steps (0: never)")
+    p.add_argument("--private", action="store_true",
+                   help="publish no network, neuron parameters or seed (plant.private); controllers need --model")
 
 
 def step_through(plant: PlantNode) -> int:
@@ -485,6 +494,7 @@ def step_through(plant: PlantNode) -> int:
 def main(args: argparse.Namespace) -> int:
     try:
         sets = options.overrides(args) + ([f"clock.mode={args.clock}"] if args.clock else [])
+        sets += ["plant.private=true"] if args.private else []
         cfg = cfgmod.load(args.config, sets)
     except cfgmod.ConfigError as exc:
         runtime.Log(NODE)(f"error: {exc}")

@@ -43,7 +43,8 @@ def runinfo_problem(info: RunInfo, regenerate: bool = True) -> str | None:
     # Sizes first: generating the network of a config claiming millions of neurons is what must not happen.
     if net.n != (len(nc.ctrl) + len(nc.v1) + len(nc.v2) or sum(nc.module_sizes)):
         return "runinfo_mismatch"
-    if regenerate and generate(cfg, int(info.seed)).fingerprint() != info.fingerprint:
+    # A private plant's network cannot be drawn again: its config and seed are withheld.
+    if regenerate and not cfg.plant.private and generate(cfg, int(info.seed)).fingerprint() != info.fingerprint:
         return "runinfo_mismatch"
     return None
 
@@ -139,6 +140,8 @@ def check_runinfo(args: argparse.Namespace, info: RunInfo, own: tuple[str, ...] 
             return f"--set {text}: the plant runs {sec}.{key} = {theirs!r}, and only the plant {who} it"
     if getattr(args, "config", None) is None and getattr(args, "seed", None) is None:
         return None
+    if plant_cfg.plant.private:
+        return "the plant is private: its network cannot be checked against --config / --seed; leave them out"
     cfg = cfgmod.load(args.config, overrides(args)) if args.config is not None else plant_cfg
     seed = args.seed if args.seed is not None else int(info.seed)
     mine = generate(cfg, seed).fingerprint()

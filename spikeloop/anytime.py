@@ -246,6 +246,7 @@ class InlinePlanner:
 
 def _worker(conn, cfg_json: str, net_dict: dict, seed: int, nice: int) -> None:
     from . import config as cfgmod
+    from .model import ModelNetwork
 
     if nice:
         try:
@@ -253,7 +254,9 @@ def _worker(conn, cfg_json: str, net_dict: dict, seed: int, nice: int) -> None:
         except OSError:
             pass
     try:
-        search = PlanSearch(cfgmod.from_json(cfg_json), Network.from_dict(net_dict), seed)
+        # a model (per-edge weights, per-neuron parameters) crosses as its MODEL.json form
+        net = (ModelNetwork if "weights" in net_dict else Network).from_dict(net_dict)
+        search = PlanSearch(cfgmod.from_json(cfg_json), net, seed)
         conn.send(("ready", None))
         while True:
             req = conn.recv()

@@ -527,5 +527,30 @@ def load(spec: str, overrides: list[str] | tuple[str, ...] = ()) -> Config:
     return from_dict(data, name=name)
 
 
+# What a private plant withholds from its RunInfo, and so from the bus and its
+# recordings: every field that would tell its network or its neurons.  The
+# task's definition (module indices, v_peak, dt, the schedule, the input
+# bounds) stays public: a controller cannot work without it.
+PRIVATE_FIELDS = {
+    "network": ("inhibitory", "inhibitory_fraction", "p_in", "p_out", "in_degree", "out_fraction", "i_ex", "i_in"),
+    "neuron": ("type", "a", "b", "c", "d", "jitter"),
+    "synapse": ("model", "sigma", "v_half", "tau"),
+    "noise": ("current_std", "v_std", "seed_offset"),
+}
+
+
+def public_json(cfg: Config) -> str:
+    """The config as a private plant publishes it: PRIVATE_FIELDS left out.
+
+    Read back (from_json) the left-out fields take their defaults, which say
+    nothing about the plant; `plant.private` tells a reader so.
+    """
+    d = cfg.to_dict()
+    for sec, keys in PRIVATE_FIELDS.items():
+        for key in keys:
+            d.get(sec, {}).pop(key, None)
+    return json.dumps(d, sort_keys=True)
+
+
 def from_json(text: str) -> Config:
     return from_dict(json.loads(text))

@@ -168,6 +168,12 @@ def generate(cfg: Config, seed: int) -> Network:
     )
 
 
+def public(net: Network) -> Network:
+    """What a private plant tells of its network: the neurons and the task's modules, no edge, no weight."""
+    return Network(n=net.n, ctrl=net.ctrl, v1=net.v1, v2=net.v2, inhibitory=np.zeros(net.n, dtype=bool),
+                   src=np.zeros(0, dtype=np.int64), dst=np.zeros(0, dtype=np.int64), i_ex=0.0, i_in=0.0)
+
+
 def reachability(net: Network) -> dict[str, str]:
     """How V_ctrl reaches each target module through excitatory edges.
 

@@ -101,3 +101,15 @@ def test_json_marks_reachability_and_margins(capsys):
 def test_bad_arguments_exit_2(argv, capsys):
     assert cli.main(["evaluate", *argv]) == 2
     assert "spikeloop evaluate" in capsys.readouterr().err
+
+
+def test_plant_set_and_identify(capsys):
+    argv = ["evaluate", "paper-n15", "--seeds", "0:1", "--controller", "none", "--no-progress", "--json",
+            "--plant-set", "neuron.jitter=0.1", "--identify", "300"]
+    assert cli.main(argv) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["plant_differs"] == {"neuron.jitter": [0.0, 0.1]}
+    ident = res["identification"]
+    assert ident["explore_ms"] == 300 and len(ident["per_seed"]) == 1 and 0.9 <= ident["precision_mean"] <= 1.0
+    assert cli.main(["evaluate", "paper-n15", "--seeds", "0:1", "--identify", "5"]) == 2
+    assert "--identify 5" in capsys.readouterr().err

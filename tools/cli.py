@@ -28,6 +28,7 @@ COMMANDS = {
     "info": ("spikeloop.tools.info", "summarise a recording"),
     "report": ("spikeloop.tools.report", "Table I, statistics and figures from a recording"),
     "recover": ("spikeloop.tools.recover", "rewrite a truncated recording into a valid MCAP"),
+    "identify": ("spikeloop.tools.identify", "a network model from a recording's potentials and currents"),
     "layout": ("spikeloop.tools.layout", "write the Foxglove layout that fits a run's network"),
     "secure-config": ("spikeloop.tools.secure_config", "generate the TLS + ACL secure profile"),
     "bench": ("spikeloop.tools.bench", "speed benchmarks with same-run baselines"),

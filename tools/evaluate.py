@@ -79,14 +79,43 @@ def summarize(rows: list[dict[str, Any]], solve_ms: Iterable[np.ndarray]) -> dic
     }
 
 
-def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool = True) -> dict[str, Any]:
-    rows, times, base_rows, base_times = [], [], [], []
+def identified(cfg: config.Config, plant_cfg: config.Config, seed: int, explore_ms: float):
+    """A model identified from `explore_ms` of the random controller on the plant, and how it compares."""
+    from spikeloop import identify
+    from spikeloop.network import generate
+    from spikeloop.plant import jittered_params
+
+    sets = {"task": {"t_e": float(explore_ms), "t_s": float(explore_ms) / 2}}
+    explore = config.from_dict(_merge(plant_cfg.to_dict(), sets))
+    ep = episode.run(explore, seed, "random", plant_cfg=explore)
+    fit = identify.from_episode(ep)
+    truth = generate(plant_cfg, seed)
+    quality = identify.compare(fit.model, truth, jittered_params(plant_cfg, truth.n, seed), min_fires=3, fires=fit.fires)
+    return fit.model, quality
+
+
+def _merge(d: dict, sets: dict) -> dict:
+    for sec, vals in sets.items():
+        d.setdefault(sec, {}).update(vals)
+    return d
+
+
+def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool = True,
+             plant_cfg: config.Config | None = None, identify_ms: float | None = None) -> dict[str, Any]:
+    """Table I over `seeds`: the controller (planning with cfg, or with a model identified from
+    `identify_ms` of exploration) on the plant (plant_cfg, default cfg), beside no control."""
+    rows, times, base_rows, base_times, fits = [], [], [], [], []
+    pcfg = cfg if plant_cfg is None else plant_cfg
     bar = console.progress(total=len(seeds), desc=f"{cfg.name} {controller}", unit="seed") if progress else None
     for seed in seeds:
-        ep = episode.run(cfg, seed, controller)
+        model = None
+        if identify_ms is not None:
+            model, quality = identified(cfg, pcfg, seed, identify_ms)
+            fits.append(quality)
+        ep = episode.run(cfg, seed, controller, plant_cfg=plant_cfg, model=model)
         rows.append(seed_row(ep))
         times.append(ep.solve_ms)
-        base = episode.run(cfg, seed, "none", net=ep.net)
+        base = episode.run(cfg, seed, "none", net=ep.net, plant_cfg=plant_cfg)
         base_rows.append(seed_row(base))
         base_times.append(base.solve_ms)
         if bar is not None:
@@ -94,6 +123,11 @@ def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool =
     if bar is not None:
         bar.close()
     out = {"config": cfg.name, "controller": controller, "seed_range": [seeds.start, seeds.stop]}
+    if plant_cfg is not None:
+        out["plant_differs"] = plant_differences(cfg, plant_cfg)
+    if identify_ms is not None:
+        out["identification"] = {"explore_ms": identify_ms, "per_seed": fits, **{
+            f"{k}_mean": float(np.mean([f[k] for f in fits])) for k in ("precision", "recall", "recall_identifiable")}}
     out.update(summarize(rows, times))
     out["per_seed"] = rows
     out["baseline"] = summarize(base_rows, base_times)
@@ -104,6 +138,13 @@ def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool =
     return out
 
 
+def plant_differences(cfg: config.Config, plant_cfg: config.Config) -> dict[str, list]:
+    """FIELD -> [controller's value, plant's value] where the plant differs from the controller's model."""
+    a, b = cfg.to_dict(), plant_cfg.to_dict()
+    return {f"{sec}.{key}": [a[sec].get(key), val] for sec, vals in b.items() if isinstance(vals, dict)
+            for key, val in vals.items() if a[sec].get(key) != val}
+
+
 def _fmt_fires(f: dict[str, Any]) -> str:
     return f"{f['v1_i1']:>5g} {f['v2_i1']:>5g} {f['v1_i2']:>5g} {f['v2_i2']:>5g}"
 
@@ -111,6 +152,12 @@ def _fmt_fires(f: dict[str, Any]) -> str:
 def render(res: dict[str, Any]) -> str:
     lines = [
         f"{res['config']}  controller={res['controller']}  seeds {res['seed_range'][0]}:{res['seed_range'][1]}",
+        *(["  the plant differs from the controller's model in: " + ", ".join(
+            f"{k} {a!r} -> {b!r}" for k, (a, b) in res["plant_differs"].items())] if res.get("plant_differs") else []),
+        *([f"  planning with models identified from {res['identification']['explore_ms']:g} ms of random input: "
+           f"edge precision {res['identification']['precision_mean']:.3f}, recall {res['identification']['recall_mean']:.3f} "
+           f"(of identifiable edges {res['identification']['recall_identifiable_mean']:.3f}), means over seeds"]
+          if res.get("identification") else []),
         "",
         "                 I1: V1    V2  I2: V1    V2   obj  margins I1 I2  success  reachable           solve ms/step (median)",
     ]
@@ -157,7 +204,12 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("config", help="preset name (e.g. paper-n15) or TOML file")
     ap.add_argument("--seeds", default="0:20", help="seed range A:B (B exclusive), default 0:20")
     ap.add_argument("--controller", default=None, help="controller name (default: controller.name)")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a field for the plant and the controller's model alike (repeatable)")
+    ap.add_argument("--plant-set", dest="plant_sets", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a field of the plant only (a model mismatch, noise, jitter; repeatable)")
+    ap.add_argument("--identify", type=float, default=None, metavar="MS",
+                    help="plan with a model identified from MS ms of the random controller on the plant, not the true network")
     ap.add_argument("--device", default=None, help="controller device: cpu or cuda (falls back to cpu)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar (there is none anyway unless stderr is a terminal)")
@@ -165,7 +217,11 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     try:
-        cfg = config.load(args.config, args.overrides + ([f"controller.device={args.device}"] if args.device else []))
+        sets = args.overrides + ([f"controller.device={args.device}"] if args.device else [])
+        cfg = config.load(args.config, sets)
+        plant_cfg = config.load(args.config, sets + args.plant_sets) if args.plant_sets else None
+        if args.identify is not None and not args.identify >= 20:
+            raise ConfigError(f"--identify {args.identify:g}: needs at least 20 ms of exploration")
         seeds = parse_seeds(args.seeds)
         from spikeloop import controllers
 
@@ -175,7 +231,7 @@ def main(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"spikeloop evaluate: {exc}", file=sys.stderr)
         return 2
-    res = evaluate(cfg, seeds, name, progress=not args.no_progress)
+    res = evaluate(cfg, seeds, name, progress=not args.no_progress, plant_cfg=plant_cfg, identify_ms=args.identify)
     print(json.dumps(res) if args.json else render(res))
     return 0
 

@@ -27,10 +27,12 @@ import argparse
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -83,6 +85,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=port_arg, default=None, help="loopback port of the plant (default: a free one)")
     p.add_argument("--wait-timeout", type=float, default=60.0, metavar="S")
     p.add_argument("--progress", type=int, default=None, metavar="N", help="plant progress every N control steps")
+    p.add_argument("--model", type=options.existing_file, default=None, metavar="MODEL.json",
+                   help="the controller plans with this model (spikeloop identify) instead of the plant's network")
+    p.add_argument("--plant-set", dest="plant_sets", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a field of the plant only; the controller plans with the network and neurons "
+                   "without these (repeatable)")
+    p.add_argument("--private", action="store_true",
+                   help="the plant publishes no network, neuron parameters or seed (needs --model)")
 
 
 def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> bool:
@@ -211,6 +220,10 @@ def resolve(args: argparse.Namespace) -> tuple[cfgmod.Config, list[str], Path]:
     # the plant's resolved config names the policy, so the recording does too
     sets += [f"controller.name={args.controller}"] if args.controller else []
     cfg = cfgmod.load(args.spec, sets)
+    if args.plant_sets:
+        cfgmod.load(args.spec, sets + args.plant_sets)  # the plant's own config must load too
+    if args.private and args.model is None and cfg.controller.name not in ("none", "constant", "random"):
+        raise cfgmod.ConfigError("--private: the controller cannot learn the network from a private plant; give --model MODEL.json")
     # Checked here, not by the controller node once everything else has started.
     if cfg.controller.name not in controllers.REGISTRY and cfg.controller.name not in controllers.names():
         raise cfgmod.ConfigError(f"unknown controller {cfg.controller.name!r}; known: {', '.join(controllers.names())}")
@@ -225,15 +238,28 @@ def resolve(args: argparse.Namespace) -> tuple[cfgmod.Config, list[str], Path]:
     return cfg, sets, out
 
 
-def node_argvs(args: argparse.Namespace, sets: list[str], out: Path, port: int, progress: int | None) -> dict[str, list[str]]:
+def nominal_model(args: argparse.Namespace, cfg: cfgmod.Config, folder: Path) -> Path:
+    """MODEL.json of the network and neurons without --plant-set: what the controller plans with then."""
+    from spikeloop import model
+    from spikeloop.network import generate
+
+    path = folder / "nominal-model.json"
+    model.save(model.from_network(generate(cfg, args.seed), cfg), path)
+    return path
+
+
+def node_argvs(args: argparse.Namespace, sets: list[str], out: Path, port: int, progress: int | None,
+               model_path: Path | None) -> dict[str, list[str]]:
     bus = ["--prefix", args.prefix, "--wait-timeout", str(args.wait_timeout), *console.verbosity_args(args.verbosity)]
     here = ["--connect", f"tcp/127.0.0.1:{port}"]
-    cfg_args = ["--config", args.spec, "--seed", str(args.seed)] + [a for s in sets for a in ("--set", s)]
+    plant_sets = sets + list(args.plant_sets) + (["plant.private=true"] if args.private else [])
+    cfg_args = ["--config", args.spec, "--seed", str(args.seed)] + [a for s in plant_sets for a in ("--set", s)]
     return {
         NodeName.PLANT: ["--listen", f"tcp/127.0.0.1:{port}", *bus, *cfg_args]
         + (["--progress", str(progress)] if progress is not None else []),
         NodeName.RECORDER: [*here, "--out", str(out), *bus] + (["--overwrite"] if args.overwrite else []),
-        NodeName.CONTROLLER: [*here, *bus] + (["--device", args.device] if args.device else []),
+        NodeName.CONTROLLER: [*here, *bus] + (["--device", args.device] if args.device else [])
+        + (["--model", str(model_path)] if model_path else []),
     }
 
 
@@ -316,7 +342,9 @@ def main(args: argparse.Namespace) -> int:
     bar = console.progress(total=cfg.n_steps, desc="control steps", unit="step")
     bar = None if bar.disable else bar
     progress = args.progress if args.progress is not None or bar is None else max(1, cfg.n_steps // 200)
-    argvs = node_argvs(args, sets, out, port, progress)
+    scratch = Path(tempfile.mkdtemp(prefix="spikeloop-run-"))
+    model_path = args.model or (nominal_model(args, cfg, scratch) if args.plant_sets else None)
+    argvs = node_argvs(args, sets, out, port, progress, model_path)
     stop = runtime.stop_on_signals()
     name = Path(args.spec).stem
     print(f"run {name} seed {args.seed}, clock {cfg.clock.mode}, prefix {args.prefix}, port {port}, recording {out}")
@@ -331,6 +359,7 @@ def main(args: argparse.Namespace) -> int:
             nodes[n] = Child(n, argvs[n], summary, bar)
     supervise(nodes, failed, stop)
     wind_down(nodes)
+    shutil.rmtree(scratch, ignore_errors=True)
     if bar is not None:
         bar.close()
     return conclude(nodes, failed, summary, name, out, before, stop)
