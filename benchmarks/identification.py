@@ -1,0 +1,97 @@
+"""Identification and control with an identified model, measured (seeds 0:10, paper-n15 / paper-n30).
+
+    OMP_NUM_THREADS=1 python -m spikeloop.benchmarks.identification [--part ident|control|all] [--seeds 0:10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from spikeloop import config, episode, identify, plant
+
+NOISY = ["noise.current_std=1.0", "noise.v_std=0.5", "neuron.jitter=0.1"]
+
+
+def explore(preset, seed, ms, extra):
+    over = [f"task.t_e={ms}", f"task.t_s={ms / 2:g}"]
+    cfg = config.load(preset, over)
+    pc = config.load(preset, over + extra)
+    return episode.run(cfg, seed, "random", plant_cfg=pc), pc
+
+
+def ident_rows(presets, seeds):
+    cases = [("noiseless, known neurons", [], True, (50, 2000)),
+             ("noiseless, estimated", [], False, (50, 2000)),
+             ("noise + jitter, estimated", NOISY, False, (250, 500, 1000, 2000))]
+    rows = []
+    for preset in presets:
+        for name, extra, known, lengths in cases:
+            for ms in lengths:
+                rs, secs = [], []
+                for seed in seeds:
+                    ep, pc = explore(preset, seed, ms, extra)
+                    truth = plant.jittered_params(pc, ep.net.n, seed)
+                    t0 = time.perf_counter()
+                    fit = identify.from_episode(ep, params=truth if known else None)
+                    secs.append(time.perf_counter() - t0)
+                    rs.append(identify.compare(fit.model, ep.net, truth, min_fires=3, fires=fit.fires))
+                agg = {k: float(np.mean([r[k] for r in rs if k in r])) for k in rs[0] if isinstance(rs[0][k], float)}
+                agg.update(min_precision=min(r["precision"] for r in rs), min_recall=min(r["recall"] for r in rs),
+                           min_recall_identifiable=min(r["recall_identifiable"] for r in rs),
+                           seeds_all_edges=sum(r["recall"] == 1.0 and r["precision"] == 1.0 for r in rs),
+                           fit_s=float(np.median(secs)))
+                row = {"preset": preset, "case": name, "ms": ms, **agg}
+                print(json.dumps(row), flush=True)
+                rows.append(row)
+    return rows
+
+
+def control_rows(presets, seeds):
+    rows = []
+    for preset in presets:
+        cfg = config.load(preset)
+        plants = {
+            "nominal": cfg,
+            "neuron.jitter=0.1": config.load(preset, ["neuron.jitter=0.1"]),
+            "noise.current_std=1.0": config.load(preset, ["noise.current_std=1.0"]),
+            "noise + jitter (true network)": config.load(preset, NOISY),
+        }
+        res = {k: [] for k in list(plants) + ["noise + jitter (identified model, 2 s)", "noise + jitter, no control"]}
+        for seed in seeds:
+            for k, pc in plants.items():
+                res[k].append(episode.run(cfg, seed, "default", plant_cfg=pc))
+            ep, _ = explore(preset, seed, 2000, NOISY)
+            fit = identify.from_episode(ep)
+            noisy = plants["noise + jitter (true network)"]
+            res["noise + jitter (identified model, 2 s)"].append(
+                episode.run(cfg, seed, "default", plant_cfg=noisy, model=fit.model))
+            res["noise + jitter, no control"].append(episode.run(cfg, seed, "none", plant_cfg=noisy))
+        for k, eps in res.items():
+            row = {"preset": preset, "plant / model": k, "success": sum(e.success for e in eps), "of": len(eps),
+                   "median_objective": float(np.median([e.objective for e in eps])),
+                   "failed_seeds": [e.seed for e in eps if not e.success]}
+            print(json.dumps(row), flush=True)
+            rows.append(row)
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--part", default="all", choices=["ident", "control", "all"])
+    ap.add_argument("--seeds", default="0:10")
+    ap.add_argument("--presets", default="paper-n15,paper-n30")
+    a = ap.parse_args()
+    lo, hi = map(int, a.seeds.split(":"))
+    seeds, presets = range(lo, hi), a.presets.split(",")
+    if a.part in ("ident", "all"):
+        ident_rows(presets, seeds)
+    if a.part in ("control", "all"):
+        control_rows(presets, seeds)
+
+
+if __name__ == "__main__":
+    main()
