@@ -190,87 +190,85 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _controller_lines(c: dict) -> list[str]:
+    lines = ["controller solve time per step (baseline: the paper's published time, a constant):"]
+    for k, v in c.items():
+        if isinstance(v, dict) and "median_solve_ms" in v:
+            lines.append(
+                f"  {k:<20} median {v['median_solve_ms']:9.1f} ms  p99 {v['p99_solve_ms']:9.1f} ms  "
+                f"vs paper {v['paper_solve_ms'] / 1e3:.0f} s: {v['speedup_vs_paper']:,.0f}x faster; "
+                f"success {100 * v['success_rate']:.0f}%  median objective {v['median_objective']:g} "
+                f"({v['steps']} steps)"
+            )
+        elif isinstance(v, dict) and "skipped" in v:
+            lines.append(f"  skipped: {v['skipped']}")
+    return lines
+
+
+def _loop_lines(lp: dict) -> list[str]:
+    p = lp["pingpong"]
+    lines = [
+        f"closed loop over zenoh, N = {p['n']} ({p['trips']} round trips each):",
+        f"  raw ping-pong (baseline) median {p['raw']['median_us']:7.1f} us  p99 {p['raw']['p99_us']:7.1f} us",
+        f"  thin loop (codec+observer) median {p['thin']['median_us']:7.1f} us  p99 {p['thin']['p99_us']:7.1f} us"
+        f"  = {p['thin_over_raw_median']:.2f}x / {p['thin_over_raw_p99']:.2f}x raw",
+    ]
+    rl = lp.get("real", {})
+    if "mean_step_us" in rl:
+        lines.append(f"  real plant + none controller: mean {rl['mean_step_us']:.1f} us per step over {rl['steps']} steps"
+                     f" = {rl['over_raw_mean']:.2f}x raw mean")
+    else:
+        lines.append(f"  real nodes: {rl.get('skipped', 'not run')}")
+    return lines
+
+
+def _rows(title: str, module: str, fmt: str = "format_row"):
+    """Lines of a part whose benchmark module formats its rows."""
+    def lines(v: dict) -> list[str]:
+        import importlib
+
+        f = getattr(importlib.import_module(f"spikeloop.benchmarks.{module}"), fmt)
+        return [title.format(**v)] + ["  " + f(x) for x in v["rows"]]
+    return lines
+
+
+def _result(module: str):
+    """Lines of a part whose benchmark module formats its whole result."""
+    def lines(v: dict) -> list[str]:
+        import importlib
+
+        return [importlib.import_module(f"spikeloop.benchmarks.{module}").format_result(v)]
+    return lines
+
+
+def _realtime_lines(v: dict) -> list[str]:
+    from spikeloop.benchmarks import realtime
+
+    return ["real-time closed loop, default policy (baseline: lock-step, same controller and seed):"] + [
+        "  " + x for x in realtime.format_rows(v)]
+
+
+RENDER = {
+    "controller": _controller_lines,
+    "loop": _loop_lines,
+    "plant": _rows("plant step time (baselines: Brian2 on the same network; the plant's generic step):", "plant_vs_brian2"),
+    "recorder": _rows("recorder throughput ({seconds:g} s per rate, BLOCK publisher; goals {goals}):", "recorder_throughput"),
+    "recording": _result("recording_memory"),
+    "soak": _result("soak"),
+    "cuda": lambda v: ["cuda: " + json.dumps(v)],
+    "realtime": _realtime_lines,
+    "view": _result("view_overhead"),
+}
+
+
 def render(r: dict) -> str:
     m = r["machine"]
     lines = [f"machine: {m['cpu']}, {m['cores']} cores, python {m['python']}, numpy {m['numpy']}, torch {m['torch']}"]
-    if "controller" in r:
-        c = r["controller"]
-        lines.append("controller solve time per step (baseline: the paper's published time, a constant):")
-        for k, v in c.items():
-            if isinstance(v, dict) and "median_solve_ms" in v:
-                lines.append(
-                    f"  {k:<20} median {v['median_solve_ms']:9.1f} ms  p99 {v['p99_solve_ms']:9.1f} ms  "
-                    f"vs paper {v['paper_solve_ms'] / 1e3:.0f} s: {v['speedup_vs_paper']:,.0f}x faster; "
-                    f"success {100 * v['success_rate']:.0f}%  median objective {v['median_objective']:g} "
-                    f"({v['steps']} steps)"
-                )
-            elif isinstance(v, dict) and "skipped" in v:
-                lines.append(f"  skipped: {v['skipped']}")
-    if "loop" in r:
-        lp = r["loop"]
-        if "skipped" in lp:
-            lines.append(f"loop: skipped: {lp['skipped']}")
-        else:
-            p = lp["pingpong"]
-            lines.append(f"closed loop over zenoh, N = {p['n']} ({p['trips']} round trips each):")
-            lines.append(f"  raw ping-pong (baseline) median {p['raw']['median_us']:7.1f} us  p99 {p['raw']['p99_us']:7.1f} us")
-            lines.append(
-                f"  thin loop (codec+observer) median {p['thin']['median_us']:7.1f} us  p99 {p['thin']['p99_us']:7.1f} us"
-                f"  = {p['thin_over_raw_median']:.2f}x / {p['thin_over_raw_p99']:.2f}x raw"
-            )
-            rl = lp.get("real", {})
-            if "mean_step_us" in rl:
-                lines.append(
-                    f"  real plant + none controller: mean {rl['mean_step_us']:.1f} us per step over {rl['steps']} steps"
-                    f" = {rl['over_raw_mean']:.2f}x raw mean"
-                )
-            else:
-                lines.append(f"  real nodes: {rl.get('skipped', 'not run')}")
-    if "plant" in r:
-        from spikeloop.benchmarks import plant_vs_brian2 as pvb
-
-        pl = r["plant"]
-        if "skipped" in pl:
-            lines.append(f"plant: skipped: {pl['skipped']}")
-        else:
-            lines.append("plant step time (baselines: Brian2 on the same network; the plant's generic step):")
-            lines += ["  " + pvb.format_row(x) for x in pl["rows"]]
-    if "recorder" in r:
-        from spikeloop.benchmarks import recorder_throughput as rt
-
-        rc = r["recorder"]
-        if "skipped" in rc:
-            lines.append(f"recorder: skipped: {rc['skipped']}")
-        else:
-            lines.append(f"recorder throughput ({rc['seconds']:g} s per rate, BLOCK publisher; goals {rc['goals']}):")
-            lines += ["  " + rt.format_row(x) for x in rc["rows"]]
-    if "recording" in r:
-        from spikeloop.benchmarks import recording_memory
-
-        rm = r["recording"]
-        lines.append(f"recording: skipped: {rm['skipped']}" if "skipped" in rm else recording_memory.format_result(rm))
-    if "soak" in r:
-        from spikeloop.benchmarks import soak
-
-        sk = r["soak"]
-        lines.append(f"soak: skipped: {sk['skipped']}" if "skipped" in sk else soak.format_result(sk))
-    if "cuda" in r:
-        v = r["cuda"]
-        lines.append("cuda: " + (f"skipped: {v['skipped']}" if "skipped" in v else json.dumps(v)))
-    if "realtime" in r:
-        from spikeloop.benchmarks import realtime
-
-        v = r["realtime"]
-        if "skipped" in v:
-            lines.append(f"realtime: skipped: {v['skipped']}")
-        else:
-            lines.append("real-time closed loop, default policy (baseline: lock-step, same controller and seed):")
-            lines += ["  " + x for x in realtime.format_rows(v)]
-    if "view" in r:
-        from spikeloop.benchmarks import view_overhead
-
-        vw = r["view"]
-        lines.append(f"view: skipped: {vw['skipped']}" if "skipped" in vw else view_overhead.format_result(vw))
+    for name, part in RENDER.items():
+        if name not in r:
+            continue
+        v = r[name]
+        lines += [f"{name}: skipped: {v['skipped']}"] if "skipped" in v else part(v)
     lines.append(f"(bench took {r['wall_s']:.0f} s)")
     return "\n".join(lines)
 
