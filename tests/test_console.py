@@ -49,7 +49,7 @@ def test_quiet_and_verbose_are_options_of_every_command():
 REQUIRED = {
     "run": ["paper-n15"], "recorder": ["--out", "x.mcap"], "replay": ["x.mcap"], "evaluate": ["paper-n15"],
     "info": ["x.mcap"], "report": ["x.mcap"], "recover": ["a.mcap", "b.mcap"], "layout": ["--config", "paper-n15", "--out", "x.json"],
-    "secure-config": ["out"],
+    "secure-config": ["out"], "identify": ["x.mcap", "--out", "m.json"],
 }
 
 
