@@ -71,8 +71,8 @@ def planning_network(args: argparse.Namespace, cfg, plant_net: Network) -> Netwo
         return plant_net
     try:
         m = model.load(args.model)
-    except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
-        raise cfgmod.ConfigError(f"--model {args.model}: not a network model ({type(exc).__name__}: {exc})") from None
+    except ValueError as exc:
+        raise cfgmod.ConfigError(f"--model {args.model}: {exc}") from None
     why = model.mismatch(m, plant_net)
     if why:
         raise cfgmod.ConfigError(f"--model {args.model}: {why}")

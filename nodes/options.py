@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import sys
 from pathlib import Path
 
 from spikeloop.messages import DEFAULT_PREFIX, Keys
@@ -138,13 +139,15 @@ def run_verb(module, parser: argparse.ArgumentParser, argv: list[str]) -> int:
         parser.error(problem)
     console.setup(args.verbosity)
     console.survive_closed_pipe()
-    return int(module.main(args) or 0)
+    try:
+        return int(module.main(args) or 0)
+    except KeyboardInterrupt:  # a command without signal handling of its own (evaluate, identify, ...)
+        print(f"{parser.prog}: interrupted", file=sys.stderr)
+        return 130
 
 
 def script(module_name: str, command: str) -> int:
     """`python -m spikeloop.nodes.<name>`: the command, without the rest of the tree (how `run` starts nodes)."""
-    import sys
-
     module = sys.modules[module_name]
     parser = argparse.ArgumentParser(prog=f"spikeloop {command}", description=first_paragraph(module.__doc__))
     add_command(module, parser)

@@ -495,6 +495,12 @@ def _load_raw(spec: str) -> tuple[dict[str, Any], str]:
             return tomllib.loads(path.read_text()), path.stem
         except FileNotFoundError:
             raise ConfigError(f"config file not found: {spec}") from None
+        except IsADirectoryError:
+            raise ConfigError(f"{spec}: is a directory, not a preset name or TOML file") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{spec}: not a TOML file (not text; a recording? give a preset name or TOML file)") from None
+        except OSError as exc:
+            raise ConfigError(f"{spec}: cannot read: {exc.strerror or exc}") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{spec}: invalid TOML: {exc}") from None
     res = resources.files("spikeloop.presets") / f"{spec}.toml"
@@ -546,6 +552,7 @@ def public_json(cfg: Config) -> str:
     nothing about the plant; `plant.private` tells a reader so.
     """
     d = cfg.to_dict()
+    d["name"] = "private"  # a preset's name would tell what the preset fixes (e.g. its inhibitory neurons)
     for sec, keys in PRIVATE_FIELDS.items():
         for key in keys:
             d.get(sec, {}).pop(key, None)

@@ -62,12 +62,18 @@ class ModelNetwork(Network):
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ModelNetwork":
         base = Network.from_dict(d)
+        n = base.n
+        for what, idx in (("edges", np.concatenate([base.src, base.dst])), ("ctrl", base.ctrl), ("v1", base.v1), ("v2", base.v2)):
+            if idx.size and (idx.min() < 0 or idx.max() >= n):
+                raise ValueError(f"{what} name neurons outside 0..{n - 1}")
         fields = {f: getattr(base, f) for f in ("n", "ctrl", "v1", "v2", "inhibitory", "src", "dst", "i_ex", "i_in")}
         weight = None
         if "weights" in d:
             weight = np.asarray(d["weights"], dtype=np.float64)
             if weight.shape != base.src.shape:
                 raise ValueError(f"a model needs one weight per edge: {weight.size} weights, {base.src.size} edges")
+            if not np.isfinite(weight).all():
+                raise ValueError("weights must be finite numbers")
         params = None
         if "neuron" in d:
             nd = d["neuron"]
@@ -76,6 +82,8 @@ class ModelNetwork(Network):
                 x = np.asarray(nd[k], dtype=np.float64)
                 if x.ndim and x.shape != (base.n,):
                     raise ValueError(f"neuron.{k} needs one value or one per neuron ({base.n})")
+                if not np.isfinite(x).all():
+                    raise ValueError(f"neuron.{k} must be finite")
                 vals[k] = float(x) if x.ndim == 0 else x
             params = izh.IzhikevichParams(v_peak=float(nd.get("v_peak", 30.0)), dt=float(nd.get("dt", 1.0)), **vals)
         syn = None
@@ -99,8 +107,21 @@ def from_network(net: Network, cfg: Config | None = None, params: izh.Izhikevich
 
 
 def load(path: str | Path) -> ModelNetwork:
-    """Read MODEL.json."""
-    return ModelNetwork.from_dict(json.loads(Path(path).read_text()))
+    """Read MODEL.json (the model is the controller's configuration, read as a config is); ValueError says what is wrong."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read it: {getattr(exc, 'strerror', None) or exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"not JSON: {exc}") from None
+    if not isinstance(d, dict):
+        raise ValueError("not a network model: the file holds no JSON object")
+    try:
+        return ModelNetwork.from_dict(d)
+    except KeyError as exc:
+        raise ValueError(f"not a network model: no field {exc.args[0]!r}") from None
+    except (TypeError, IndexError, ValueError) as exc:
+        raise ValueError(f"not a network model: {exc}") from None
 
 
 def save(model: ModelNetwork, path: str | Path, extra: dict[str, Any] | None = None) -> None:

@@ -92,12 +92,22 @@ def test_controller_refuses_a_model_of_another_network(exploration, tmp_path):
     cfg = config.load("paper-n30")
     model_mod.save(model_mod.from_network(generate(cfg, 0), cfg), model)
     p = spikeloop("run", "paper-n15", "--t-end", "20", "--model", str(model), "--out", str(tmp_path / "x.mcap"))
-    assert p.returncode == 1, p.stderr
+    assert p.returncode == 2, p.stderr  # refused before any node starts
     assert "the model has 30 neurons, the plant 15" in p.stderr, p.stderr
     junk = tmp_path / "junk.json"
     junk.write_text("{}")
     p = spikeloop("run", "paper-n15", "--t-end", "20", "--model", str(junk), "--out", str(tmp_path / "y.mcap"))
-    assert p.returncode == 1 and "not a network model" in p.stderr, p.stderr
+    assert p.returncode == 2 and "not a network model: no field 'n'" in p.stderr, p.stderr
+    bad = json.loads(model.read_text())
+    bad["edges"][0] = [0, 99]
+    junk.write_text(json.dumps(bad))
+    p = spikeloop("run", "paper-n30", "--t-end", "20", "--model", str(junk), "--out", str(tmp_path / "z.mcap"))
+    assert p.returncode == 2 and "edges name neurons outside 0..29" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    bad["edges"][0] = [0, 1]
+    bad["weights"][0] = float("nan")
+    junk.write_text(json.dumps(bad))
+    p = spikeloop("run", "paper-n30", "--t-end", "20", "--model", str(junk), "--out", str(tmp_path / "z.mcap"))
+    assert p.returncode == 2 and "weights must be finite" in p.stderr, p.stderr
 
 
 def test_plant_set_changes_the_plant_and_not_the_controllers_model(tmp_path):

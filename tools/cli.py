@@ -54,15 +54,27 @@ def parser(command: str | None = None) -> tuple[argparse.ArgumentParser, object 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     console.survive_closed_pipe()
+    try:
+        return dispatch(argv)
+    except KeyboardInterrupt:  # Ctrl-C before a command installed its own handling (imports, start-up)
+        print(f"spikeloop{' ' + argv[0] if argv and argv[0] in COMMANDS else ''}: interrupted", file=sys.stderr)
+        return 130
+
+
+def dispatch(argv: list[str]) -> int:
+    # `spikeloop -v run ...` as well as `spikeloop run -v ...`: leading -v / -q go after the command
+    lead = 0
+    while lead < len(argv) and argv[lead] in ("-v", "-q", "--verbose", "--quiet"):
+        lead += 1
+    if lead and lead < len(argv):
+        argv = [argv[lead], *argv[:lead], *argv[lead + 1:]]
     if argv[:1] == ["--version"]:
         print(f"spikeloop {__version__}")
         return 0
-    if argv[:1] in (["-v"], ["-q"]) and len(argv) > 1:  # `spikeloop -v run ...` as well as `spikeloop run -v ...`
-        argv = [argv[1], argv[0], *argv[2:]]
     command = argv[0] if argv and argv[0] in COMMANDS else None
     if command is None:
         top, _ = parser()
-        if not argv or argv[0] in ("-h", "--help"):
+        if not argv or argv[0] in ("-h", "--help", "-v", "-q", "--verbose", "--quiet"):
             top.print_help()
             return 0 if argv else 2
         top.error(f"unknown command {argv[0]!r} (choose from {', '.join(COMMANDS)})")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from typing import Any, Iterable
 
@@ -85,7 +86,9 @@ def identified(cfg: config.Config, plant_cfg: config.Config, seed: int, explore_
     from spikeloop.network import generate
     from spikeloop.plant import jittered_params
 
-    sets = {"task": {"t_e": float(explore_ms), "t_s": float(explore_ms) / 2}}
+    dt = plant_cfg.neuron.dt
+    steps = max(2, int(explore_ms / dt))  # whole steps, and a schedule the config accepts
+    sets = {"task": {"t_e": steps * dt, "t_s": (steps // 2) * dt}}
     explore = config.from_dict(_merge(plant_cfg.to_dict(), sets))
     ep = episode.run(explore, seed, "random", plant_cfg=explore)
     fit = identify.from_episode(ep)
@@ -220,8 +223,8 @@ def main(args: argparse.Namespace) -> int:
         sets = args.overrides + ([f"controller.device={args.device}"] if args.device else [])
         cfg = config.load(args.config, sets)
         plant_cfg = config.load(args.config, sets + args.plant_sets) if args.plant_sets else None
-        if args.identify is not None and not args.identify >= 20:
-            raise ConfigError(f"--identify {args.identify:g}: needs at least 20 ms of exploration")
+        if args.identify is not None and not (math.isfinite(args.identify) and args.identify >= 20):
+            raise ConfigError(f"--identify {args.identify:g}: give a finite number of ms, at least 20 (the exploration's length)")
         seeds = parse_seeds(args.seeds)
         from spikeloop import controllers
 

@@ -38,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--holdout", type=float, default=0.2, metavar="F", help="fraction of the steps held out (default 0.2)")
     p.add_argument("--truth", default=None, metavar="REC_OR_PRESET", help="compare with this network (evaluation only)")
     p.add_argument("--seed", type=int, default=0, help="--truth PRESET: its network seed (default 0)")
+    p.add_argument("--truth-set", dest="truth_sets", action="append", default=[], metavar="FIELD=VALUE",
+                   help="--truth PRESET: the plant's --set overrides (e.g. neuron.jitter=0.1), so its neurons are the plant's")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
 
 
@@ -56,7 +58,7 @@ def measured(rec) -> tuple[np.ndarray, np.ndarray, object]:
     v = np.full((total + 1, n), np.nan)
     i_ext = np.full((total, n), np.nan)
     steps = StepFilter(cfg, n)
-    bar = console.progress(total=rec.message_count, desc="reading", unit="msg")
+    bar = console.progress(total=rec.message_count, desc="reading", unit="msg")  # every message is read past
     for r, msg in rec.iter_decoded([keys.potentials, keys.applied]):
         bar.update(1)
         if isinstance(msg, Potentials) and (at := steps.potential(msg)) is not None:
@@ -65,6 +67,7 @@ def measured(rec) -> tuple[np.ndarray, np.ndarray, object]:
             row = i_ext[int(msg.step)]
             row[:] = 0.0  # the plant applies nothing to a neuron a Currents message does not name
             row[msg.neurons.astype(np.int64)] = msg.amplitude
+    bar.n = bar.total or bar.n
     bar.close()
     complete = np.isfinite(v).all(1)[:-1] & np.isfinite(i_ext).all(1) & np.isfinite(v).all(1)[1:]
     end = int(np.argmin(complete)) if not complete.all() else total
@@ -82,7 +85,7 @@ def truth_of(args: argparse.Namespace, n: int):
             raise RecordingError(f"{args.truth}: a private plant's recording holds no network; give --truth PRESET --seed S")
         cfg, net, seed = meta.config, meta.network, int(meta.seed)
     else:
-        cfg, seed = config.load(args.truth), args.seed
+        cfg, seed = config.load(args.truth, args.truth_sets), args.seed
         net = generate(cfg, seed)
     if net.n != n:
         raise config.ConfigError(f"--truth {args.truth}: {net.n} neurons, the recording {n}")
@@ -93,7 +96,11 @@ def render(out: dict) -> str:
     q = out["fit"]
     lines = [f"model of {out['n']} neurons from {out['steps']} steps: {q['edges']} edges "
              f"(fitted on {q['fit_steps']} steps), written to {out['model']}"]
-    if "holdout_rmse_mv" in q:
+    if "holdout_rmse_mv" not in q:
+        why = ("--holdout 0" if "holdout_steps" not in q else
+               f"its {q['holdout_steps']} held-out steps are too few: the model's u needs 100 to settle")
+        lines.append(f"held-out one-step prediction of v: none ({why})")
+    else:
         lines.append(f"held-out one-step prediction of v over {q['holdout_steps']} steps: RMSE {q['holdout_rmse_mv']:.3g}, "
                      f"median |error| {q['holdout_median_abs_mv']:.3g} (holding v instead: RMSE {q['holdout_rmse_hold_mv']:.3g})")
     if q["silent_neurons"]:
@@ -109,6 +116,8 @@ def render(out: dict) -> str:
 
 def main(args: argparse.Namespace) -> int:
     try:
+        if Path(args.out).resolve() == Path(args.recording).resolve():
+            raise OutputError("--out must not be the recording it reads")
         output = Output(args.out, args.overwrite)
         v, i_ext, meta = measured(open_recording(args.recording))
         cfg, net = meta.config, meta.network

@@ -57,20 +57,22 @@ def summarize(path: str) -> dict[str, Any]:
         out["run_error"] = str(exc)
         return out
     cfg, net = meta.config, meta.network
+    private = cfg.plant.private  # its network, neurons and seed were withheld: say so, not their placeholders
     out["run"] = {
+        "private": private,
         "preset": cfg.name,
         "n": net.n,
         "ctrl": len(net.ctrl),
         "v1": len(net.v1),
         "v2": len(net.v2),
-        "edges": net.n_edges,
-        "seed": meta.seed,
+        "edges": None if private else net.n_edges,
+        "seed": None if private else meta.seed,
         "prefix": meta.prefix,
         "fingerprint": meta.fingerprint,
         "version": meta.version,
         "started_at": meta.started_at,
         "controller": cfg.controller.name,
-        "synapse": cfg.synapse.model,
+        "synapse": None if private else cfg.synapse.model,
         "clock": cfg.clock.mode if cfg.clock.mode == "lockstep" else f"{cfg.clock.mode} x{cfg.clock.speed:g}",
         "t_s_ms": cfg.task.t_s,
         "t_e_ms": cfg.task.t_e,
@@ -103,11 +105,17 @@ def render(s: dict[str, Any]) -> str:
         lines.append(f"file: TRUNCATED ({s['stopped']}; {s['lost_bytes']} bytes unreadable) - `spikeloop recover` rewrites it")
     run = s.get("run")
     if run:
-        lines.append(
-            f"run: preset {run['preset']}, N={run['n']} (ctrl {run['ctrl']} / V1 {run['v1']} / V2 {run['v2']}, "
-            f"{run['edges']} edges), seed {run['seed']}, controller {run['controller']}, "
-            f"clock {run['clock']}, synapse {run['synapse']}"
-        )
+        if run.get("private"):
+            lines.append(
+                f"run: PRIVATE plant (network, neuron parameters and seed withheld), N={run['n']} (ctrl {run['ctrl']} / "
+                f"V1 {run['v1']} / V2 {run['v2']}), controller {run['controller']}, clock {run['clock']}"
+            )
+        else:
+            lines.append(
+                f"run: preset {run['preset']}, N={run['n']} (ctrl {run['ctrl']} / V1 {run['v1']} / V2 {run['v2']}, "
+                f"{run['edges']} edges), seed {run['seed']}, controller {run['controller']}, "
+                f"clock {run['clock']}, synapse {run['synapse']}"
+            )
         lines.append(
             f"     T_s {run['t_s_ms']:g} ms, T_e {run['t_e_ms']:g} ms, dt {run['dt_ms']:g} ms, "
             f"prefix {run['prefix']}, fingerprint {run['fingerprint']}, version {run['version']}"

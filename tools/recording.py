@@ -767,7 +767,7 @@ def open_recording(path: str | Path) -> RecordingReader:
             raise RecordingError(
                 f"{path}: no such file; {part} is an unfinished recording (spikeloop recover {path} FIXED.mcap)"
             )
-        raise RecordingError(f"{path}: no such file")
+        raise RecordingError(f"{path}: is a directory, not a recording" if path.is_dir() else f"{path}: no such file")
     rec = _open_indexed(path)
     if rec is not None:
         return rec

@@ -77,7 +77,10 @@ def analyse(r: RecordingReader) -> dict[str, Any]:
         "complete": st.complete,
         "missing_steps": st.missing_potentials,
         "preset": cfg.name,
-        "seed": meta.seed,
+        "private": cfg.plant.private,
+        "seed": None if cfg.plant.private else meta.seed,
+        # the recorded potentials carry the plant's measurement noise; its own fire counts do not
+        "measurement_noise": bool(cfg.noise.v_std) and not cfg.plant.private,
         "controller": cfg.controller.name,
         "n": net.n,
         "modules": {"ctrl": compact_ranges(net.ctrl), "v1": compact_ranges(net.v1), "v2": compact_ranges(net.v2)},
@@ -143,7 +146,8 @@ def render(a: dict[str, Any]) -> str:
     w0 = max(len(mods["v1"]), len(mods["v2"]), len("Neuron No.")) + 2
     w1, w2 = max(len(cols[0]), 6) + 2, max(len(cols[1]), 6) + 2
     lines = [
-        f"{a['path']}: preset {a['preset']}, N={a['n']}, seed {a['seed']}, controller {a['controller']}"
+        (f"{a['path']}: PRIVATE plant (network, neurons and seed withheld), N={a['n']}, controller {a['controller']}"
+         if a.get("private") else f"{a['path']}: preset {a['preset']}, N={a['n']}, seed {a['seed']}, controller {a['controller']}")
         + ("" if a["complete"] else f"  [INCOMPLETE: {len(a['missing_steps'])} steps missing]"),
         "",
         "Numbers of fires in each of the modules (Table I)",
@@ -166,7 +170,9 @@ def render(a: dict[str, Any]) -> str:
         lines.append(f"period success: {per['success']}/{per['n']} schedule periods ({100 * per['rate']:.1f} %)")
     lines += realtime_lines(a["latency_ms"], a["counters"])
     if a["end_event_agrees"] is False:
-        lines.append(f"WARNING: the end event reports fires {a['end_event'].get('fires')}, the potentials give {f}")
+        why = (" (the recorded potentials carry measurement noise, the plant counted its true fires)"
+               if a.get("measurement_noise") or a.get("private") else "")
+        lines.append(f"WARNING: the end event reports fires {a['end_event'].get('fires')}, the potentials give {f}{why}")
     for p in a["plots"]:
         lines.append(f"wrote {p}")
     return "\n".join(lines)
@@ -336,7 +342,9 @@ def plot_network(meta: RunMeta, out: Path, formats=("png",)) -> list[str]:
         Line2D([], [], color="tab:purple", lw=1, ls="--", label=f"inhibitory synapse ({n_inh}), I_in = {net.i_in:g}"),
     ]
     ax.legend(handles=handles, loc="upper left", fontsize=7, frameon=False)
-    ax.set_title(f"network: N={net.n}, {net.n_edges} directed edges j -> i", fontsize=9)
+    title = (f"network: N={net.n}, a private plant: its edges were withheld" if meta.config.plant.private
+             else f"network: N={net.n}, {net.n_edges} directed edges j -> i")
+    ax.set_title(title, fontsize=9)
     ax.set_aspect("equal")
     ax.axis("off")
     return _save(fig, out, "network", formats)

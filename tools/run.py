@@ -91,7 +91,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="override a field of the plant only; the controller plans with the network and neurons "
                    "without these (repeatable)")
     p.add_argument("--private", action="store_true",
-                   help="the plant publishes no network, neuron parameters or seed (needs --model)")
+                   help="the plant publishes no network, neuron parameters or seed (a controller other than "
+                   "none, constant or random needs --model)")
 
 
 def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> bool:
@@ -106,6 +107,10 @@ def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> bool:
     return False
 
 
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class Child:
     """A node started as a child process, its output passed through (and the plant's summary line read)."""
 
@@ -118,6 +123,11 @@ class Child:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", f"spikeloop.nodes.{name}", *argv],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+            # A terminal's Ctrl-C reaches the whole process group; a node still
+            # importing would die of it with a traceback.  It starts with SIGINT
+            # ignored until its own handler is installed; the launcher stops it
+            # with SIGTERM meanwhile.
+            preexec_fn=_ignore_sigint,
         )
         self.readers = [
             threading.Thread(target=self._pump, args=(self.proc.stdout, sys.stdout, summary), daemon=True),
@@ -224,6 +234,8 @@ def resolve(args: argparse.Namespace) -> tuple[cfgmod.Config, list[str], Path]:
         cfgmod.load(args.spec, sets + args.plant_sets)  # the plant's own config must load too
     if args.private and args.model is None and cfg.controller.name not in ("none", "constant", "random"):
         raise cfgmod.ConfigError("--private: the controller cannot learn the network from a private plant; give --model MODEL.json")
+    if args.model is not None:
+        check_model(args, cfg)
     # Checked here, not by the controller node once everything else has started.
     if cfg.controller.name not in controllers.REGISTRY and cfg.controller.name not in controllers.names():
         raise cfgmod.ConfigError(f"unknown controller {cfg.controller.name!r}; known: {', '.join(controllers.names())}")
@@ -236,6 +248,20 @@ def resolve(args: argparse.Namespace) -> tuple[cfgmod.Config, list[str], Path]:
     except outputs.OutputError as exc:
         raise cfgmod.ConfigError(str(exc)) from None
     return cfg, sets, out
+
+
+def check_model(args: argparse.Namespace, cfg: cfgmod.Config) -> None:
+    """--model is read and compared with the plant's network here, before any node starts."""
+    from spikeloop import model
+    from spikeloop.network import generate
+
+    try:
+        m = model.load(args.model)
+    except ValueError as exc:
+        raise cfgmod.ConfigError(f"--model {args.model}: {exc}") from None
+    why = model.mismatch(m, generate(cfg, args.seed))
+    if why:
+        raise cfgmod.ConfigError(f"--model {args.model}: {why}")
 
 
 def nominal_model(args: argparse.Namespace, cfg: cfgmod.Config, folder: Path) -> Path:
@@ -338,6 +364,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     before = outputs.identity(out)
     port = args.port or runtime.free_port()
+    name = Path(args.spec).stem
+    print(f"run {name} seed {args.seed}, clock {cfg.clock.mode}, prefix {args.prefix}, port {port}, recording {out}",
+          flush=True)
     # On a terminal the plant's progress lines become a bar, so it may send them often.
     bar = console.progress(total=cfg.n_steps, desc="control steps", unit="step")
     bar = None if bar.disable else bar
@@ -346,8 +375,6 @@ def main(args: argparse.Namespace) -> int:
     model_path = args.model or (nominal_model(args, cfg, scratch) if args.plant_sets else None)
     argvs = node_argvs(args, sets, out, port, progress, model_path)
     stop = runtime.stop_on_signals()
-    name = Path(args.spec).stem
-    print(f"run {name} seed {args.seed}, clock {cfg.clock.mode}, prefix {args.prefix}, port {port}, recording {out}")
     summary: dict = {}
     failed: list[str] = []
     nodes = {NodeName.PLANT: Child(NodeName.PLANT, argvs[NodeName.PLANT], summary, bar)}
@@ -362,6 +389,8 @@ def main(args: argparse.Namespace) -> int:
     shutil.rmtree(scratch, ignore_errors=True)
     if bar is not None:
         bar.close()
+    if summary:
+        summary["seed"] = args.seed  # a private plant withholds it; the launcher knows it
     return conclude(nodes, failed, summary, name, out, before, stop)
 
 
