@@ -7,6 +7,7 @@ Channels (see :class:`Keys`, prefix ``spikeloop`` by default)::
 
     <prefix>/plant/potentials     Potentials   plant -> controller, every step
     <prefix>/controller/currents  Currents     controller -> plant
+    <prefix>/controller/plans     Plan         controller -> the plant's executor
     <prefix>/plant/applied        Currents     what the plant applied
     <prefix>/plant/diagnostics    Diagnostics  plant counters
     <prefix>/<node>/diagnostics   Diagnostics  any other node's counters
@@ -56,7 +57,7 @@ from .codec import (
 )
 from .keys import DEFAULT_PREFIX, Keys
 from .names import MESSAGE_ENCODING, RUN_METADATA, RUN_OVER, SUMMARY_TAG, EventKind, NodeName
-from .types import ALL_TYPES, BY_SCHEMA_NAME, Currents, Diagnostics, Event, Potentials, RunInfo
+from .types import ALL_TYPES, BY_SCHEMA_NAME, Currents, Diagnostics, Event, Plan, Potentials, RunInfo
 
 __all__ = [
     "ALL_TYPES",
@@ -78,6 +79,7 @@ __all__ = [
     "Diagnostics",
     "Event",
     "Keys",
+    "Plan",
     "Potentials",
     "RunInfo",
     "decode",

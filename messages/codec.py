@@ -75,7 +75,7 @@ class DecodeError(ValueError):
     above MAX_ELEMENTS), ``utf8`` (a string that is not NUL-terminated UTF-8
     without interior NULs), ``oversized`` (bytes after the last field other
     than up to 7 zero padding bytes), ``mismatch`` (paired sequences of
-    different lengths), ``schema`` (unknown schema name), ``encoding`` (the
+    different lengths, or a Plan whose amplitudes are not steps x neurons), ``schema`` (unknown schema name), ``encoding`` (the
     transport encoding names another type or is not CDR).
     """
 
@@ -353,6 +353,7 @@ class _Layout(NamedTuple):
     writers: tuple[_Writer, ...]
     readers: tuple[_Reader, ...]
     same_length: tuple[str, ...]
+    shape_problem: Callable[[dict[str, Any]], str | None] | None
 
 
 def _build_layout(cls: type) -> _Layout:
@@ -368,7 +369,7 @@ def _build_layout(cls: type) -> _Layout:
         else:
             writers.append(_array_writer(f) if f.is_sequence else _scalar_writer(f))
             readers.append(_array_reader(f) if f.is_sequence else _scalar_reader(f))
-    return _Layout(parsed, tuple(writers), tuple(readers), cls.SAME_LENGTH)
+    return _Layout(parsed, tuple(writers), tuple(readers), cls.SAME_LENGTH, cls.shape_problem)
 
 
 _LAYOUTS = {cls: _build_layout(cls) for cls in ALL_TYPES}
@@ -385,6 +386,8 @@ def _same_length_problem(cls: type, layout: _Layout, values: dict[str, Any]) -> 
     lengths = {name: len(values[name]) for name in layout.same_length}
     if len(set(lengths.values())) > 1:
         return f"{cls.__name__} needs equal lengths, got {lengths}"
+    if layout.shape_problem is not None:
+        return layout.shape_problem(values)
     return None
 
 
@@ -405,7 +408,7 @@ def encode(msg: Any) -> bytes:
     for f, write in zip(layout.fields, layout.writers):
         pos = write(out, pos, values[f.name])
     # After the writers, so every sequence is known to be one-dimensional.
-    if layout.same_length:
+    if layout.same_length or layout.shape_problem is not None:
         problem = _same_length_problem(type(msg), layout, values)
         if problem:
             raise ValueError(problem)
@@ -443,7 +446,7 @@ def decode(data: bytes | bytearray | memoryview, cls: type, *, encoding: Any = N
     trailing = buf[pos:end]
     if len(trailing) > _MAX_TRAILING_PADDING or any(trailing):
         raise DecodeError("oversized", f"{len(trailing)} unexpected bytes after the last field")
-    if layout.same_length:
+    if layout.same_length or layout.shape_problem is not None:
         problem = _same_length_problem(cls, layout, dict(zip((f.name for f in layout.fields), values)))
         if problem:
             raise DecodeError("mismatch", problem)

@@ -30,6 +30,7 @@ class Keys:
 
     potentials   plant -> controller: Potentials, every step
     currents     controller -> plant: Currents requested for a step
+    plans        controller -> plant: Plan, for the plant's executor (clock.executor = "plant")
     applied      plant: Currents actually applied at a step
     diagnostics  plant: Diagnostics counters (diagnostics_of(node) for any node's)
     events       any node: Event (the node name is inside the message)
@@ -41,6 +42,7 @@ class Keys:
         "prefix",
         "potentials",
         "currents",
+        "plans",
         "applied",
         "diagnostics",
         "events",
@@ -56,6 +58,7 @@ class Keys:
         self.prefix = prefix
         self.potentials = f"{prefix}/plant/potentials"
         self.currents = f"{prefix}/controller/currents"
+        self.plans = f"{prefix}/controller/plans"
         self.applied = f"{prefix}/plant/applied"
         self.diagnostics = f"{prefix}/plant/diagnostics"
         self.events = f"{prefix}/events"

@@ -23,6 +23,9 @@ class _Message:
     # Sequences that must have the same length for the message to make sense
     # at all; a mismatch is a structural error, not a semantic one.
     SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
+    # A structural check beyond equal lengths, given the field values by name:
+    # a reason (text) when they do not fit together, else None.
+    shape_problem: ClassVar = None
 
     # The generated dataclass __eq__ compares arrays with ==, which is
     # ambiguous for numpy arrays; compare element-wise instead. As with
@@ -172,5 +175,52 @@ class RunInfo(_Message):
     version: str
 
 
-ALL_TYPES: tuple[type[_Message], ...] = (Potentials, Currents, Diagnostics, Event, RunInfo)
+@dataclass(eq=False)
+class Plan(_Message):
+    """Inputs for a run of consecutive plant steps, for an executor next to the plant to apply step by step."""
+
+    SCHEMA_NAME: ClassVar[str] = "spikeloop_msgs/msg/Plan"
+    MSG_DEFINITION: ClassVar[str] = (
+        "# A controller's plan: the input currents of plant steps first_step .. first_step + steps - 1.\n"
+        "# The plant applies, at every step, the entry of the newest valid plan covering it; a plan that\n"
+        "# arrives after first_step was taken is discarded, and one with steps = 0 withdraws every\n"
+        "# earlier plan (zero current from then on).\n"
+        "# The plant step of the observation (Potentials) the plan was predicted from.\n"
+        "uint64 made_at\n"
+        "# The plant step of the first entry; steps count from the start of initialisation.\n"
+        "uint64 first_step\n"
+        "# Number of steps the plan covers (its rows).\n"
+        "uint64 steps\n"
+        "# Stimulated neuron ids, the columns of amplitudes; neurons not listed receive no input.\n"
+        "uint32[] neurons\n"
+        "# Current per step and listed neuron, row by row: steps x len(neurons) values.\n"
+        "float64[] amplitudes\n"
+        "# Wall time the planner spent making this plan, in ms.\n"
+        "float64 solve_ms\n"
+        "# The sender's plan counter, increasing.\n"
+        "uint64 plan_id\n"
+    )
+
+    made_at: int
+    first_step: int
+    steps: int = 0
+    neurons: np.ndarray = field(default_factory=_empty_u4)
+    amplitudes: np.ndarray = field(default_factory=_empty_f8)
+    solve_ms: float = 0.0
+    plan_id: int = 0
+
+    @staticmethod
+    def shape_problem(values: dict) -> str | None:
+        """amplitudes must hold steps x len(neurons) values."""
+        steps, n, size = int(values["steps"]), len(values["neurons"]), len(values["amplitudes"])
+        if steps * n != size:
+            return f"Plan needs steps x len(neurons) = {steps} x {n} amplitudes, got {size}"
+        return None
+
+    def rows(self) -> np.ndarray:
+        """The amplitudes as (steps, len(neurons))."""
+        return np.asarray(self.amplitudes, dtype=np.float64).reshape(int(self.steps), len(self.neurons))
+
+
+ALL_TYPES: tuple[type[_Message], ...] = (Potentials, Currents, Diagnostics, Event, RunInfo, Plan)
 BY_SCHEMA_NAME: dict[str, type[_Message]] = {t.SCHEMA_NAME: t for t in ALL_TYPES}

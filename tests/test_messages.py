@@ -69,6 +69,14 @@ SAMPLES = {
             version="0.1.0",
         ),
     ],
+    m.Plan: [
+        m.Plan(made_at=0, first_step=0),
+        m.Plan(made_at=300, first_step=310, steps=2, neurons=np.array([0, 4]), amplitudes=np.array([1.0, 2.0, 3.0, 40.0]),
+               solve_ms=12.5, plan_id=3),
+        m.Plan(made_at=2**64 - 1, first_step=2**64 - 1, steps=3, neurons=np.zeros(0, dtype=np.uint32),
+               amplitudes=np.zeros(0), solve_ms=np.nan, plan_id=2**64 - 1),
+        m.Plan(made_at=1, first_step=2, steps=120, neurons=np.arange(5), amplitudes=rng.normal(size=600), plan_id=1),
+    ],
 }
 ALL_SAMPLES = [(cls, msg) for cls, msgs in SAMPLES.items() for msg in msgs]
 SAMPLE_IDS = [f"{cls.__name__}-{i}" for cls, msgs in SAMPLES.items() for i in range(len(msgs))]
@@ -173,6 +181,15 @@ def test_schema_texts_match_the_contract():
             ("string", "fingerprint"),
             ("uint64", "seed"),
             ("string", "version"),
+        ],
+        m.Plan: [
+            ("uint64", "made_at"),
+            ("uint64", "first_step"),
+            ("uint64", "steps"),
+            ("uint32[]", "neurons"),
+            ("float64[]", "amplitudes"),
+            ("float64", "solve_ms"),
+            ("uint64", "plan_id"),
         ],
     }
     for cls, field_list in expected.items():
@@ -337,6 +354,15 @@ def test_reason_mismatch():
     _, ref_encode = REFERENCE[m.Diagnostics]
     data = ref_encode({"step": 1, "time_ms": 0.0, "node": "p", "names": ["a"], "counts": []})
     assert reason_of(data, m.Diagnostics) == "mismatch"
+    # a Plan's amplitudes are steps x len(neurons), or nothing fits together
+    _, ref_encode = REFERENCE[m.Plan]
+    plan = {"made_at": 1, "first_step": 2, "steps": 3, "neurons": [0, 1], "amplitudes": [1.0] * 5, "solve_ms": 0.0,
+            "plan_id": 1}
+    assert reason_of(ref_encode(plan), m.Plan) == "mismatch"
+    assert reason_of(ref_encode(dict(plan, steps=2**63)), m.Plan) == "mismatch"
+    assert m.decode(ref_encode(dict(plan, amplitudes=[1.0] * 6)), m.Plan).rows().shape == (3, 2)
+    with pytest.raises(ValueError, match="steps x len"):
+        m.encode(m.Plan(1, 2, 3, np.array([0, 1]), np.ones(5)))
 
 
 def test_reason_encoding():
@@ -430,6 +456,7 @@ def test_default_keys():
     assert m.DEFAULT_PREFIX == "spikeloop" and k.prefix == "spikeloop"
     assert k.potentials == "spikeloop/plant/potentials"
     assert k.currents == "spikeloop/controller/currents"
+    assert k.plans == "spikeloop/controller/plans"
     assert k.applied == "spikeloop/plant/applied"
     assert k.diagnostics == "spikeloop/plant/diagnostics"
     assert k.events == "spikeloop/events"
@@ -463,7 +490,7 @@ def test_invalid_node_name(node):
 def test_keys_are_valid_zenoh_key_expressions():
     zenoh = pytest.importorskip("zenoh")
     k = m.Keys("lab/run7")
-    literal = [k.potentials, k.currents, k.applied, k.diagnostics, k.events, k.runinfo, k.alive("plant")]
+    literal = [k.potentials, k.currents, k.plans, k.applied, k.diagnostics, k.events, k.runinfo, k.alive("plant")]
     for key in literal + [k.all, k.alive_all]:
         assert str(zenoh.KeyExpr(key)) == key
     assert zenoh.KeyExpr(k.all).intersects(zenoh.KeyExpr(k.alive("plant")))

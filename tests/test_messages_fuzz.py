@@ -45,6 +45,20 @@ def diagnostics(draw):
     )
 
 
+@st.composite
+def plans(draw):
+    steps, n = draw(st.integers(0, 12)), draw(st.integers(0, 6))
+    return m.Plan(
+        made_at=draw(U64),
+        first_step=draw(U64),
+        steps=steps,
+        neurons=draw(arrays(np.uint32, n)),
+        amplitudes=draw(arrays(np.float64, steps * n, elements=F64)),
+        solve_ms=draw(F64),
+        plan_id=draw(U64),
+    )
+
+
 MESSAGES = {
     m.Potentials: st.builds(m.Potentials, step=U64, time_ms=F64, v=f64_arrays()),
     m.Currents: currents(),
@@ -53,6 +67,7 @@ MESSAGES = {
     m.RunInfo: st.builds(
         m.RunInfo, config_json=TEXT, network_json=TEXT, fingerprint=TEXT, seed=U64, version=TEXT
     ),
+    m.Plan: plans(),
 }
 ANY_MESSAGE = st.one_of(*MESSAGES.values())
 TYPES = st.sampled_from(m.ALL_TYPES)
@@ -135,3 +150,7 @@ def test_decode_any_with_any_schema_name(msg, schema):
     except m.DecodeError as exc:
         assert exc.reason in m.DecodeError.REASONS
         assert schema in m.BY_SCHEMA_NAME or exc.reason == "schema"
+
+
+def test_every_type_of_the_contract_is_generated():
+    assert set(MESSAGES) == set(m.ALL_TYPES)
