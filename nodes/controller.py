@@ -32,10 +32,10 @@ import time
 import numpy as np
 import zenoh
 
-from spikeloop.messages import RUN_OVER, Currents, DecodeError, Event, EventKind, NodeName, Potentials, decode
+from spikeloop.messages import RUN_OVER, Currents, DecodeError, Event, EventKind, NodeName, Plan, Potentials, decode
 from spikeloop import config as cfgmod
 from spikeloop import controllers
-from spikeloop.anytime import AnytimeController, PlannerFailed, ProcessPlanner, plan_age_stats, render_plan_age
+from spikeloop.anytime import PLAN_TRANSIT, AnytimeController, PlannerFailed, ProcessPlanner, plan_age_stats, render_plan_age
 from spikeloop.network import Network
 from spikeloop.observer import UObserver
 from spikeloop.izhikevich import params_from
@@ -66,6 +66,8 @@ def make_policy(node: runtime.Node, cfg, net: Network, seed: int, closers: list)
         node.log(f"planner process ready; a first plan takes {took * 1e3:.0f} ms here, so it is made for "
                  f"{ctl.first_delay} steps ahead")
         ctl.on_count = node.count  # plan ages and plan swaps go out with the node's diagnostics
+        if cfgmod.plant_executes(cfg):
+            ctl.transit = PLAN_TRANSIT  # its plans go to the plant's executor, over the bus
         return ctl
     return controllers.make(cfg, net, seed, name)
 
@@ -170,6 +172,60 @@ class Loop:
         return 0
 
 
+# After a planner failure, the withdrawal is sent again this often (s): the
+# plant's watchdog sees a controller that is there and applies zero current.
+WITHDRAW_EVERY_S = 1.0
+
+
+class PlanLoop(Loop):
+    """With the executor next to the plant (clock.executor = "plant"): publish Plans, answer nothing.
+
+    The anytime controller observes every Potentials and publishes each plan
+    it installs; the plant applies them under the same swap rule.  Any other
+    policy answers a step with a one-step plan for that step (the same
+    deadline as Currents).  A failed planner is answered with a withdrawal (a
+    plan of zero steps), so the plant applies zero current rather than the
+    stale plan.
+    """
+
+    def __init__(self, node: runtime.Node, cfg, net: Network, ctl):
+        super().__init__(node, cfg, net, ctl)
+        self.plans = node.publisher(node.keys.plans, Plan, express=True)
+        self.plan_id = 0
+        self.withdrawn_at: float | None = None
+        self.nc = self.ctrl.size
+
+    def publish(self, made_at: int, first_step: int, rows: np.ndarray, solve_ms: float) -> None:
+        lo, hi = self.cfg.controller.u_min, self.cfg.controller.u_max
+        self.plan_id += 1
+        rows = np.clip(np.asarray(rows, dtype=np.float64).reshape(-1, self.nc), lo, hi)
+        self.plans.put(Plan(made_at, first_step, rows.shape[0], self.ctrl, rows.ravel(), solve_ms, self.plan_id))
+        self.node.count("plans_published", notify=False)
+
+    def answer(self, step: int, v, u_hat) -> None:
+        kc = step - self.init_steps
+        self.acted += 1
+        if not self.anytime:
+            t0 = time.perf_counter()
+            cur = np.asarray(self.ctl.act(kc, v, u_hat), dtype=np.float64)
+            self.publish(step, step, cur, (time.perf_counter() - t0) * 1e3)
+            return
+        for plan in self.ctl.observe_ahead(kc, v, u_hat):
+            self.publish(plan.k_obs + self.init_steps, plan.s0 + self.init_steps, plan.currents, plan.solve_s * 1e3)
+        if self.ctl.failed is None:
+            return
+        if not self.planner_failed:
+            self.planner_failed = True
+            self.node.log(f"error: planner failed at step {step}: {self.ctl.failed}; the plant's plans are withdrawn "
+                          "(zero current from now on)")
+            self.events.put(Event(step, kc * self.cfg.neuron.dt, NODE, EventKind.PLANNER_FAILED, self.ctl.failed))
+        now = time.monotonic()
+        if self.withdrawn_at is None or now - self.withdrawn_at >= WITHDRAW_EVERY_S:
+            self.withdrawn_at = now
+            self.publish(step, step, np.zeros((0, self.nc)), 0.0)
+            self.node.count("plans_withdrawn")
+
+
 def main(args: argparse.Namespace) -> int:
     closers: list = []
     with runtime.Node(NODE, args) as node:
@@ -187,7 +243,7 @@ def main(args: argparse.Namespace) -> int:
                 node.log(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}")  # KeyError's str() adds quotes
                 return 1
             ctl.reset()
-            loop = Loop(node, cfg, net, ctl)
+            loop = (PlanLoop if cfgmod.plant_executes(cfg) else Loop)(node, cfg, net, ctl)
             node.subscribe(node.keys.potentials, "potentials")
             node.subscribe(node.keys.events, "events")
             node.watch(node.keys.alive(NodeName.PLANT), "plant")

@@ -21,11 +21,12 @@ import time
 import numpy as np
 import zenoh
 
-from spikeloop.messages import SUMMARY_TAG, Currents, DecodeError, Event, EventKind, NodeName, Potentials, RunInfo, decode, encode
+from spikeloop.messages import SUMMARY_TAG, Currents, DecodeError, Event, EventKind, NodeName, Plan, Potentials, RunInfo, decode, encode
 from spikeloop.messages import zenoh_encoding
 from spikeloop import __version__
 from spikeloop import config as cfgmod
 from spikeloop import safety
+from spikeloop.executor import PlanExecutor
 from spikeloop.network import generate
 from spikeloop.objective import FireCounter, PeriodCounter
 from spikeloop.plant import Plant
@@ -109,7 +110,14 @@ class PlantNode:
             cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), int(self.args.seed), __version__
         )
         self.runinfo_bytes = encode(self.runinfo)
-        node.subscribe(self.keys.currents, "currents")
+        self.executor: PlanExecutor | None = None
+        self.ctrl_u32 = self.spec.ctrl.astype(np.uint32)  # once, not per step
+        self.idle_s = 0.0  # time spent waiting in the inbox (the rest of a step is work)
+        self.busy_ms = array("d")  # per control step: wall time not spent waiting, ms
+        if cfgmod.plant_executes(cfg):
+            self.start_executor()
+        else:
+            node.subscribe(self.keys.currents, "currents")
         node.watch(self.keys.alive_all, "alive")
         # The answer never changes, so replying inside Zenoh's callback keeps
         # the queryable working while the loop blocks waiting for a step.
@@ -166,6 +174,8 @@ class PlantNode:
         # Nothing the lost controller sent may be applied later, not even by the realtime hold.
         self.pending.clear()
         self.last = None
+        if self.executor is not None:
+            self.executor.clear()
         self.count("controller_lost")
         self.log(f"controller lost at step {self.step}: {why}; applying zero current (faults.on_controller_lost={policy})")
         self.event(EventKind.CONTROLLER_LOST, json.dumps({"why": why, "policy": policy}))
@@ -215,6 +225,9 @@ class PlantNode:
                     else:
                         self.log(f"{node} went away at step {self.step}")
             return
+        if m.tag == "plans":
+            self.handle_plan(m)
+            return
         try:
             msg = decode(m.payload, Currents, encoding=m.encoding)
         except DecodeError as exc:
@@ -237,7 +250,9 @@ class PlantNode:
     def pump(self, until: float, done=None) -> None:
         """Handle inbox messages until the monotonic time `until`, or until done() holds."""
         while not (done and done()):
-            m = self.node.get(max(0.0, until - time.monotonic()))
+            t = time.monotonic()
+            m = self.node.get(max(0.0, until - t))
+            self.idle_s += time.monotonic() - t
             if self.stop.is_set() or (m is not None and m.tag == runtime.STOP):
                 raise Stopped
             if m is not None:
@@ -275,7 +290,7 @@ class PlantNode:
             return np.zeros(self.spec.ctrl.size), 0.0
         if take_at is not None:
             self.pump(take_at)
-            return self.realtime_input(s)
+            return self.executor_input(s) if self.executor is not None else self.realtime_input(s)
         timeout = self.cfg.clock.step_timeout_s
         deadline = time.monotonic() + timeout
         while s not in self.pending:
@@ -324,6 +339,10 @@ class PlantNode:
             self.solve_ms.append(ms)
             self.last = (s, cur, ms)
             return cur, ms
+        return self.without_input(s, now)
+
+    def without_input(self, s: int, now: float) -> tuple[np.ndarray, float]:
+        """Realtime, a step with no input of its own: counted missing, then lost / held / zeroed."""
         self.count("missing")
         if self.ctl_lost is None and now - self.last_input_at > self.faults.controller_timeout_s:
             self.controller_lost(f"no valid currents for {now - self.last_input_at:.1f} s "
@@ -342,6 +361,65 @@ class PlantNode:
             return last[1], last[2]
         self.count("zeroed")
         return np.zeros(self.spec.ctrl.size), 0.0
+
+    # -- the executor next to the plant (clock.executor = "plant") ------------
+
+    def start_executor(self) -> None:
+        """Take Plans instead of Currents: inputs for steps ahead, applied here step by step."""
+        self.executor = PlanExecutor()
+        self.last_step = self.init_steps + self.cfg.n_steps - 1
+        # per applied control step: how many steps before its first step the
+        # plan in use arrived (plan lead), and how old its observation was (plan age)
+        self.plan_lead = array("l")
+        self.plan_age = array("l")
+        for name in ("plans_installed", "plans_withdrawn"):
+            self.node.counters.counts.setdefault(name, 0)
+        self.node.subscribe(self.keys.plans, "plans")
+
+    def handle_plan(self, m: runtime.Received) -> None:
+        """Judge one Plan by spikeloop.safety and hand a valid one to the executor."""
+        try:
+            msg = decode(m.payload, Plan, encoding=m.encoding)
+        except DecodeError as exc:
+            self.reject(m.key, f"decode_{exc.reason}", None)
+            return
+        verdict = safety.validate_plan(msg, self.spec, self.step, self.last_step)
+        if isinstance(verdict, str):
+            if verdict == "past_step":
+                self.count("late")  # arrived after its first step was taken: discarded, never shifted
+            else:
+                self.reject(m.key, f"plan_{verdict}", int(msg.first_step))
+            return
+        self.last_input_at = time.monotonic()  # the watchdog: a controller that sends valid plans is there
+        held = self.executor.install(int(msg.first_step), verdict, int(msg.made_at), self.step,
+                                     float(msg.solve_ms), int(msg.plan_id))
+        if held is None:
+            self.last = None  # a withdrawal: the hold must not bring the withdrawn plan back either
+            self.count("plans_withdrawn")
+        else:
+            self.count("plans_installed", notify=False)
+            self.controller_back("valid plans again")
+
+    def executor_input(self, s: int) -> tuple[np.ndarray, float]:
+        """Step s's row of the newest valid plan covering it, else as a step without input."""
+        got = self.executor.entry(s)
+        if got is None:
+            return self.without_input(s, time.monotonic())
+        held, row = got
+        self.last_input_at = time.monotonic()
+        self.count("accepted", notify=False)
+        self.solve_ms.append(held.solve_ms)
+        self.plan_lead.append(held.lead)
+        self.plan_age.append(s - held.made_at)
+        self.last = (s, row, held.solve_ms)
+        return row, held.solve_ms
+
+    def executor_summary(self) -> dict:
+        return {
+            "executor": "plant",
+            "plan_lead_steps": latency_stats(self.plan_lead),
+            "plan_age_steps": latency_stats(self.plan_age),
+        }
 
     def begin(self) -> None:
         """Wait for the peers, refuse a second plant, and announce the run."""
@@ -383,7 +461,7 @@ class PlantNode:
         if s == self.init_steps:
             self.last_input_at = time.monotonic()
         cur, ms = self.control_input(s, take_at)
-        self.out_applied.put(Currents(s, self.spec.ctrl.astype(np.uint32), cur, ms))
+        self.out_applied.put(Currents(s, self.ctrl_u32, cur, ms))
         self.sim.apply_control(cur)
 
     def run(self) -> dict:
@@ -403,7 +481,10 @@ class PlantNode:
                 take_at = t0 + (s + 1) * period
                 if time.monotonic() > take_at:
                     self.count("overrun")  # the plant itself fell behind its clock
+            t_step, idle = time.monotonic(), self.idle_s
             self.take_step(s, take_at, init_cur, (fires, periods))
+            if s >= self.init_steps:
+                self.busy_ms.append((time.monotonic() - t_step - (self.idle_s - idle)) * 1e3)
             k = s - self.init_steps + 1
             if s >= self.init_steps and every and (k % every == 0 or k == cfg.n_steps):
                 self.log(f"progress {k}/{cfg.n_steps} steps (t = {k * self.dt:g} ms)")
@@ -426,6 +507,8 @@ class PlantNode:
             "success": fires.success,
             "solve_ms": solve_stats(self.solve_ms),
             "latency_ms": latency_stats(self.latency_ms),
+            "step_busy_ms": latency_stats(self.busy_ms),
+            **(self.executor_summary() if self.executor is not None else {}),
             "periods": periods.summary(),
             "counters": dict(sorted(self.node.counters.counts.items())),
             "clock": cfg.clock.mode,

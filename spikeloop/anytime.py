@@ -356,6 +356,11 @@ LOOKAHEAD = 1
 # and so the next plan: uncapped, that loop diverged on a loaded machine
 # (paper-n15, 8 s real time: 6 plans, plan ages over 2,000 steps).
 MAX_PERIODS = 3
+# Executor next to the plant (clock.executor = "plant"): steps the plant may
+# take between the controller's latest observation and a plan's arrival there
+# (Potentials and Plan in flight, the controller's backlog).  A plan for a step
+# that close is not published, and the delay includes it.
+PLAN_TRANSIT = 2
 
 
 class AnytimeController:
@@ -374,6 +379,9 @@ class AnytimeController:
         self.tol = cfg.controller.event_tolerance
         self.p = izh.params_from(cfg)
         self.on_count = None  # optional callback(name) for a node's counters
+        # 0: this object answers every step (answer).  PLAN_TRANSIT: it publishes
+        # its plans to the plant's executor (observe_ahead) and answers nothing.
+        self.transit = 0
         self.reset()
 
     def reset(self) -> None:
@@ -438,7 +446,7 @@ class AnytimeController:
             return self.first_delay  # the first search is the large one
         if not self.plan_times:
             return self.period
-        return int(math.ceil(DELAY_FACTOR * max(self.plan_times) / self.step_s)) + DELAY_MARGIN
+        return int(math.ceil(DELAY_FACTOR * max(self.plan_times) / self.step_s)) + DELAY_MARGIN + self.transit
 
     def calibrate(self) -> float:
         """Time one full search from rest (before the plant starts) to set the first plan's delay."""
@@ -456,14 +464,16 @@ class AnytimeController:
         self.first_delay = int(math.ceil(2 * took / self.step_s)) + DELAY_MARGIN
         return took
 
-    def collect(self) -> None:
+    def collect(self) -> list[Plan]:
+        """Swap in the plans the planner finished; returns those installed."""
+        done: list[Plan] = []
         if self.failed is not None:
-            return
+            return done
         try:
             plans = self.planner.poll()
         except PlannerFailed as exc:
             self.fail(str(exc))
-            return
+            return done
         for plan in plans:
             if self.outstanding is None or plan.rid != self.outstanding[0]:
                 continue
@@ -474,7 +484,9 @@ class AnytimeController:
             else:
                 self.plan_times.append(took)
             self.outstanding = None
-            self.install(plan)
+            if self.install(plan):
+                done.append(plan)
+        return done
 
     def install(self, plan: Plan) -> bool:
         if plan.s0 <= self.answered:
@@ -585,6 +597,30 @@ class AnytimeController:
         """Once step k is answered: ask for the next plan if one is due."""
         if not self.sync:
             self.maybe_request(k)
+
+    def observe_ahead(self, k: int, v: np.ndarray, u: np.ndarray) -> list[Plan]:
+        """With the executor next to the plant: observe step k, return the plans to publish now.
+
+        Nothing is answered here; the plant applies the published plans under
+        the same swap rule as install(), so the schedule held here is what the
+        plant applies, provided a plan arrives before its first step is taken:
+        a plan for a step within `transit` of the latest observation counts as
+        late already.  Where the plant's executor did otherwise (a plan lost
+        or late after all), the observations leave the predicted path and the
+        deviation triggers a new plan.
+        """
+        self.observe(k, v, u)
+        self.answered = k + self.transit  # the steps the plant may have taken before a plan sent now arrives
+        done = self.collect()
+        e = self.schedule.get(k)  # what the plant's executor applies at k, as far as this side knows
+        if e is None:
+            self.last_age = None
+            self.count("unplanned")
+        else:
+            self.last_age = k - e[1]
+            self.count(f"plan_age.{self.last_age}")
+        self.maybe_request(k)
+        return done
 
     def act(self, k: int, v: np.ndarray, u: np.ndarray) -> np.ndarray:
         cur = self.answer(k, v, u)

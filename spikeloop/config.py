@@ -187,6 +187,11 @@ class ControllerConfig:
     constant: float = 20.0
 
 
+def plant_executes(cfg: "Config") -> bool:
+    """The plant applies published Plans itself (clock.executor = "plant" on the real-time clock)."""
+    return cfg.clock.mode == "realtime" and cfg.clock.executor == "plant"
+
+
 @dataclass(frozen=True)
 class ClockConfig:
     # "lockstep": the plant takes step k only once the currents for step k have
@@ -205,6 +210,13 @@ class ClockConfig:
     # Lockstep: how long the plant waits for valid currents for one step
     # before it gives up (exit non-zero) rather than hang forever.
     step_timeout_s: float = 30.0
+    # Realtime: where the inputs are taken step by step.  "controller": the
+    # controller answers every step's Potentials with Currents for that step.
+    # "plant": the controller publishes Plans (inputs for steps ahead) and the
+    # plant's own executor applies, at each step, the entry of the newest
+    # valid plan covering it, so no step waits for a round trip over the bus.
+    # Lockstep waits for every step's Currents whatever this says.
+    executor: str = "controller"
 
 
 @dataclass(frozen=True)
@@ -230,6 +242,8 @@ class PlantConfig:
     private: bool = False
 
 
+# clock.executor: who applies the inputs step by step on the real-time clock
+EXECUTORS = ("controller", "plant")
 CONTROLLER_LOST_POLICIES = ("stop", "open_loop", "wait")
 RECORDER_LOST_POLICIES = ("continue", "stop")
 
@@ -431,7 +445,7 @@ _RULES: dict[str, dict[str, tuple]] = {
     },
     "clock": {
         "mode": _one_of("lockstep", "realtime"), "speed": _POSITIVE, "staleness_ms": _NONNEG,
-        "step_timeout_s": _POSITIVE,
+        "step_timeout_s": _POSITIVE, "executor": _one_of(*EXECUTORS),
     },
     "faults": {"controller_timeout_s": _POSITIVE, "wait_timeout_s": _POSITIVE},
     "noise": {"current_std": _NONNEG, "v_std": _NONNEG, "seed_offset": _COUNT},

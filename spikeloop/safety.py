@@ -110,3 +110,64 @@ class RecentSteps:
     def __len__(self) -> int:
         return len(self._order)
 
+
+
+# -- plans (clock.executor = "plant") ------------------------------------------
+
+# The longest plan the plant takes (steps): a plan is held whole until its
+# steps are taken, so its size is bounded by this, not by the payload.
+MAX_PLAN_STEPS = 100_000
+
+# Every reason validate_plan() can return, in the order the checks are made.
+PLAN_REASONS = (
+    "past_step",  # its first step was already taken: discarded, never shifted (a late plan)
+    "future_step",  # it starts past the run's last step
+    "future_observation",  # made from an observation the plant has not published, or after its first step
+    "too_long",  # more than MAX_PLAN_STEPS steps
+    "length_mismatch",  # amplitudes are not steps x len(neurons)
+    "neuron_out_of_range",
+    "neuron_not_ctrl",
+    "neuron_repeated",
+    "non_finite",
+    "out_of_bounds",
+)
+
+
+def validate_plan(msg, spec: InputSpec, awaited: int, last_step: int) -> np.ndarray | str:
+    """The (steps, len(V_ctrl)) inputs a Plan asks for from its first_step on, or why it is refused.
+
+    `awaited` is the step the plant takes next, `last_step` the run's last
+    step.  The checks of a plan's values are those of a Currents message
+    (validate), on every row at once: one plan is judged once, not per step.
+    A plan with steps = 0 is valid (it withdraws the plans before it) and so
+    is one without neurons (zero current).
+    """
+    first, steps = int(msg.first_step), int(msg.steps)
+    if first < awaited and steps > 0:
+        return "past_step"
+    if first > last_step:
+        return "future_step"
+    if int(msg.made_at) > awaited or int(msg.made_at) > first:
+        return "future_observation"
+    if steps > MAX_PLAN_STEPS:
+        return "too_long"
+    neurons = np.asarray(msg.neurons).reshape(-1)
+    amp = np.asarray(msg.amplitudes, dtype=np.float64).reshape(-1)
+    if amp.size != steps * neurons.size:
+        return "length_mismatch"
+    ids = neurons.astype(np.int64)
+    if ids.size and (ids.min() < 0 or ids.max() >= spec.n):
+        return "neuron_out_of_range"
+    slot = spec.slot_of[ids]
+    if (slot < 0).any():
+        return "neuron_not_ctrl"
+    if np.unique(ids).size != ids.size:
+        return "neuron_repeated"
+    if not np.isfinite(amp).all():
+        return "non_finite"
+    if ((amp < spec.u_min) | (amp > spec.u_max)).any():
+        return "out_of_bounds"
+    out = np.zeros((steps, spec.ctrl.size))
+    if ids.size:
+        out[:, slot] = amp.reshape(steps, ids.size)
+    return out

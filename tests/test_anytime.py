@@ -291,3 +291,231 @@ def test_planner_error_in_the_worker_is_reported(monkeypatch):
                 planner.conn.poll(0.1)
     finally:
         planner.close()
+
+
+# -- the executor next to the plant (clock.executor = "plant") -----------------
+
+from spikeloop import safety  # noqa: E402
+from spikeloop.executor import PlanExecutor  # noqa: E402
+from spikeloop.messages import Plan as PlanMsg  # noqa: E402
+
+
+def rows_marked(first, steps, nc=5, plus=0.0):
+    """Rows whose entries carry their own step, so a shifted row shows."""
+    return np.repeat((np.arange(first, first + steps, dtype=float) % 40 + plus)[:, None], nc, 1)
+
+
+def test_the_plant_executor_applies_a_plan_only_to_the_steps_it_was_made_for():
+    ex = PlanExecutor()
+    assert ex.entry(3) is None
+    held = ex.install(10, rows_marked(10, 5), made_at=4, awaited=6, solve_ms=2.5, plan_id=1)
+    assert held.lead == 4 and held.first == 10 and held.end == 15
+    for s in range(6, 20):
+        got = ex.entry(s)
+        if 10 <= s < 15:
+            np.testing.assert_array_equal(got[1], s % 40)
+            assert got[0] is held
+        else:
+            assert got is None  # before it nothing, after it nothing: no stale entry
+
+
+def test_a_newer_plan_replaces_the_older_from_its_first_step_on():
+    ex = PlanExecutor()
+    ex.install(10, rows_marked(10, 20), made_at=0, awaited=1)
+    ex.entry(10)
+    ex.install(14, rows_marked(14, 3, plus=0.5), made_at=9, awaited=11)
+    for s in range(10, 32):
+        got = ex.entry(s)
+        if s < 14:
+            np.testing.assert_array_equal(got[1], s % 40)  # the old plan keeps the steps before
+        elif s < 17:
+            np.testing.assert_array_equal(got[1], s % 40 + 0.5)
+        else:
+            assert got is None  # the old plan's tail past the new one is gone too (the controller's swap rule)
+    assert ex.plans == []
+
+
+def test_a_withdrawal_means_zero_from_its_first_step_or_at_once():
+    ex = PlanExecutor()
+    ex.install(10, rows_marked(10, 30), made_at=0, awaited=1)
+    assert ex.install(20, np.zeros((0, 5)), made_at=12, awaited=15) is None
+    assert ex.entry(19) is not None and ex.entry(20) is None
+    ex.install(30, rows_marked(30, 30), made_at=20, awaited=21)
+    assert ex.entry(32) is not None
+    ex.install(5, np.zeros((0, 5)), made_at=5, awaited=33)  # its first step is past: takes effect at once
+    assert all(ex.entry(s) is None for s in range(33, 70)) and ex.withdrawn == 2
+
+
+def test_the_plant_executor_allocates_nothing_per_step():
+    import tracemalloc
+
+    ex = PlanExecutor()
+    for p in range(3):
+        ex.install(100 * p, rows_marked(100 * p, 100), made_at=0, awaited=0)
+    ex.entry(0)
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    for s in range(1, 300):
+        ex.entry(s)
+    grown = sum(d.size_diff for d in tracemalloc.take_snapshot().compare_to(before, "filename") if d.size_diff > 0)
+    tracemalloc.stop()
+    assert grown < 4096, grown
+
+
+SPEC15 = safety.InputSpec(n=15, ctrl=np.arange(5), u_min=0.0, u_max=40.0)
+
+
+def plan_msg(first=20, steps=3, made_at=10, neurons=(0, 1, 2, 3, 4), amp=None):
+    neurons = np.asarray(neurons)
+    amp = np.full(steps * neurons.size, 5.0) if amp is None else np.asarray(amp, dtype=float)
+    return PlanMsg(made_at, first, steps, neurons, amp, 1.0, 1)
+
+
+@pytest.mark.parametrize(
+    "msg, reason",
+    [
+        (plan_msg(first=11), "past_step"),  # the plant is about to take step 12: a late plan
+        (plan_msg(first=10**6), "future_step"),
+        (plan_msg(made_at=13), "future_observation"),  # an observation not yet published
+        (plan_msg(first=12, made_at=12, steps=safety.MAX_PLAN_STEPS + 1, neurons=()), "too_long"),
+        (plan_msg(amp=np.ones(14)), "length_mismatch"),
+        (plan_msg(neurons=(0, 1, 2, 3, 15)), "neuron_out_of_range"),
+        (plan_msg(neurons=(0, 1, 2, 3, 5)), "neuron_not_ctrl"),
+        (plan_msg(neurons=(0, 1, 2, 3, 3)), "neuron_repeated"),
+        (plan_msg(amp=[1.0] * 14 + [np.nan]), "non_finite"),
+        (plan_msg(amp=[1.0] * 14 + [40.5]), "out_of_bounds"),
+        (plan_msg(amp=[1.0] * 14 + [-1e-9]), "out_of_bounds"),
+    ],
+)
+def test_every_plan_rejection_reason(msg, reason):
+    assert safety.validate_plan(msg, SPEC15, awaited=12, last_step=1000) == reason
+    assert reason in safety.PLAN_REASONS
+
+
+def test_a_valid_plan_maps_onto_ctrl_order_and_a_withdrawal_is_valid_late():
+    out = safety.validate_plan(plan_msg(steps=2, neurons=(4, 0), amp=[1, 2, 3, 4]), SPEC15, 12, 1000)
+    np.testing.assert_array_equal(out, [[2, 0, 0, 0, 1], [4, 0, 0, 0, 3]])
+    assert safety.validate_plan(plan_msg(first=3, made_at=3, steps=0, neurons=()), SPEC15, 12, 1000).shape == (0, 5)
+    assert all(r.isidentifier() for r in safety.PLAN_REASONS)
+
+
+def test_config_executor_is_validated_and_off_by_default():
+    assert config.load("paper-n15").clock.executor == "controller"
+    assert not config.plant_executes(config.load("paper-n15", ["clock.mode=realtime"]))
+    assert config.plant_executes(config.load("paper-n15", ["clock.mode=realtime", "clock.executor=plant"]))
+    assert not config.plant_executes(config.load("paper-n15", ["clock.executor=plant"]))  # lock-step waits anyway
+    with pytest.raises(config.ConfigError, match="clock.executor must be one of"):
+        config.load("paper-n15", ["clock.executor=both"])
+
+
+def plant_side(ctl, cfg, plans, awaited):
+    """What the plant's executor does with the plans the controller publishes (arriving at `awaited`)."""
+    ex = plant_side.ex
+    for p in plans:
+        ex.install(p.s0, np.clip(p.currents, cfg.controller.u_min, cfg.controller.u_max), p.k_obs, awaited)
+
+
+def test_published_plans_are_what_the_controller_holds_as_committed():
+    """observe_ahead's schedule is what the plant's executor applies, step by step, under the same swap rule."""
+    cfg, net = setup(event_tolerance=1e300)
+    sp = ScriptedPlanner()
+    ctl = AnytimeController(cfg, net, 1, planner=sp, step_s=1e-3)
+    ctl.transit, ctl.first_delay = anytime.PLAN_TRANSIT, 6
+    ex = plant_side.ex = PlanExecutor()
+    v, u = np.full(net.n, -65.0), np.full(net.n, -13.0)
+    published, covered = [], 0
+    for k in range(0, 120):
+        if sp.requests and not sp.out and ctl.outstanding is not None and k > sp.requests[-1].k_obs + 1:
+            req = sp.requests[-1]  # the planner takes two steps
+            sp.out.append(marked_plan(req, hz=min(req.horizon, 30)))
+        plans = ctl.observe_ahead(k, v, u)
+        published += plans
+        plant_side(ctl, cfg, plans, k + 1)  # they reach the plant one step later
+        e, got = ctl.schedule.get(k), ex.entry(k)
+        assert (e is None) == (got is None), k
+        if e is not None:
+            covered += 1
+            np.testing.assert_array_equal(e[0], got[1])
+            np.testing.assert_array_equal(got[1], k % 40)  # and never a shifted entry
+    assert covered >= 80 and len(published) >= 3 and all(p.s0 > p.k_obs + anytime.PLAN_TRANSIT for p in published)
+    assert ctl.delay() >= anytime.DELAY_MARGIN + anytime.PLAN_TRANSIT
+
+
+class CrashingPlanner(ScriptedPlanner):
+    """Hands back the scripted plans, then dies."""
+
+    def __init__(self):
+        super().__init__()
+        self.dead = False
+
+    def poll(self):
+        if self.dead:
+            raise anytime.PlannerFailed("the planner process exited (status -9)")
+        return super().poll()
+
+
+class FakeNode:
+    """Just enough of runtime.Node for the controller's loops: what they publish is kept."""
+
+    def __init__(self):
+        from spikeloop.messages import Keys
+
+        self.keys, self.sent, self.counts, self.lines = Keys("t"), [], {}, []
+        self.step, self.time_ms = 0, 0.0
+
+    def publisher(self, key, cls, express=False):
+        node = self
+
+        class Out:
+            def put(self, msg):
+                node.sent.append((key, msg))
+
+        return Out()
+
+    def count(self, name, notify=True):
+        self.counts[name] = self.counts.get(name, 0) + 1
+
+    def log(self, line):
+        self.lines.append(line)
+
+
+def test_a_planner_crash_withdraws_the_plants_plan_so_it_applies_zero_not_stale_stimulation():
+    from spikeloop.nodes.controller import PlanLoop
+
+    cfg, net = setup(event_tolerance=1e300)
+    cfg = cfg.replace(clock=dataclasses.replace(cfg.clock, mode="realtime", executor="plant"))
+    sp = CrashingPlanner()
+    ctl = AnytimeController(cfg, net, 1, planner=sp, step_s=1e-3)
+    ctl.transit, ctl.first_delay = anytime.PLAN_TRANSIT, 6
+    node = FakeNode()
+    loop = PlanLoop(node, cfg, net, ctl)
+    init = cfg.init.steps
+    ex, spec = PlanExecutor(), safety.InputSpec.of(cfg, net)
+    v, u = np.full(net.n, -65.0), np.full(net.n, -13.0)
+    applied = {}
+    for k in range(60):
+        s = init + k
+        if k == 1:
+            req = sp.requests[-1]
+            p = marked_plan(req, hz=req.horizon)
+            p.currents = p.currents * 0 + 8.0  # a plan that stimulates
+            sp.out.append(p)
+        if k == 20:
+            sp.dead = True
+        loop.answer(s, v, u)
+        for key, msg in node.sent:  # the bus: each plan reaches the plant before it takes step s + 1
+            if key == node.keys.events:
+                assert msg.kind == "planner_failed" and "exited" in msg.detail
+                continue
+            assert key == node.keys.plans
+            rows = safety.validate_plan(msg, spec, s + 1, init + cfg.n_steps - 1)
+            assert not isinstance(rows, str), rows
+            ex.install(int(msg.first_step), rows, int(msg.made_at), s + 1)
+        node.sent.clear()
+        got = ex.entry(s + 1)
+        applied[k + 1] = np.zeros(net.ctrl.size) if got is None else got[1]
+    assert any(applied[k].any() for k in range(10, 21)), "the plan stimulated before the crash"
+    assert ctl.failed is not None and loop.planner_failed and node.counts["plans_withdrawn"] == 1
+    for k in range(22, 61):
+        np.testing.assert_array_equal(applied[k], 0.0)  # withdrawn at once: zero, not the stale plan
+    assert any("planner failed" in line for line in node.lines)
