@@ -394,7 +394,6 @@ class PlantNode:
         held = self.executor.install(int(msg.first_step), verdict, int(msg.made_at), self.step,
                                      float(msg.solve_ms), int(msg.plan_id))
         if held is None:
-            self.last = None  # a withdrawal: the hold must not bring the withdrawn plan back either
             self.count("plans_withdrawn")
         else:
             self.count("plans_installed", notify=False)
@@ -404,6 +403,8 @@ class PlantNode:
         """Step s's row of the newest valid plan covering it, else as a step without input."""
         got = self.executor.entry(s)
         if got is None:
+            if self.last is not None and self.executor.withdrawn_since(self.last[0], s):
+                self.last = None  # the hold must not bring a withdrawn plan back
             return self.without_input(s, time.monotonic())
         held, row = got
         self.last_input_at = time.monotonic()

@@ -42,6 +42,7 @@ class PlanExecutor:
         self.plans: list[Held] = []  # oldest first; their step ranges do not overlap
         self.installed = 0
         self.withdrawn = 0
+        self.cut = -1  # the step from which the latest withdrawal applies
 
     def install(self, first: int, rows: np.ndarray, made_at: int, awaited: int, solve_ms: float = 0.0,
                 plan_id: int = 0) -> Held | None:
@@ -59,6 +60,7 @@ class PlanExecutor:
         self.plans = kept
         if rows.shape[0] == 0:
             self.withdrawn += 1
+            self.cut = max(self.cut, start)
             return None
         held = Held(first, first + rows.shape[0], rows, made_at, first - awaited, float(solve_ms), int(plan_id))
         self.plans.append(held)
@@ -75,6 +77,10 @@ class PlanExecutor:
                 return p, p.rows[s - p.first]
         return None
 
+    def withdrawn_since(self, since: int, s: int) -> bool:
+        """A withdrawal took effect after step `since` and by step s (no hold may bridge it)."""
+        return since < self.cut <= s
+
     def clear(self) -> None:
         """Drop every plan (the controller is lost: nothing it sent may be applied later)."""
         self.plans = []
@@ -82,3 +88,27 @@ class PlanExecutor:
     def covered_until(self) -> int:
         """The first step past every plan held (0 when none)."""
         return max((p.end for p in self.plans), default=0)
+
+
+def render(summary: dict) -> list[str]:
+    """The plant's executor figures of a run's summary (none for the controller executor)."""
+    lines = []
+    lead, age, busy = (summary.get(k) or {} for k in ("plan_lead_steps", "plan_age_steps", "step_busy_ms"))
+    if summary.get("executor") == "plant":
+        if lead.get("n"):
+            lines.append(
+                f"plan lead [steps] over {lead['n']} applied steps (plant: plan arrived -> its first step): "
+                f"p50 {lead['p50']:g}, p90 {lead['p90']:g}, p99 {lead['p99']:g}, max {lead['max']:g}"
+            )
+            lines.append(
+                f"plan age at the plant [steps] (observation -> applied step): p50 {age['p50']:g}, "
+                f"p90 {age['p90']:g}, p99 {age['p99']:g}, max {age['max']:g}"
+            )
+        else:
+            lines.append("plan lead [steps]: no step applied from a plan")
+    if busy.get("n"):
+        lines.append(
+            f"plant step work [ms] (a step's wall time less its waiting): p50 {busy['p50']:.3f}, "
+            f"p90 {busy['p90']:.3f}, p99 {busy['p99']:.3f}, max {busy['max']:.2f}"
+        )
+    return lines

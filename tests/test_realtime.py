@@ -89,3 +89,106 @@ def test_lockstep_anytime_over_the_bus_is_the_in_process_run(tmp_path):
     np.testing.assert_array_equal(traj.applied, ep.i_ctrl)
     np.testing.assert_array_equal(traj.v, ep.v)
     assert r.fires(meta, traj) == ep.fires and ep.i_ctrl.any()
+
+
+# -- the executor next to the plant (clock.executor = "plant") -----------------
+
+
+def test_the_plants_executor_applies_plans_to_their_steps_only(spawn, port, prefix):
+    """This process plays the controller: plans on time, a newer one, a late one, invalid ones, a withdrawal."""
+    import json
+    import time
+
+    import zenoh
+
+    from spikeloop.messages import SUMMARY_TAG, Currents, Keys, Plan, Potentials, decode
+    from spikeloop.nodes import runtime
+
+    k = Keys(prefix)
+    cfg = config.load("paper-n15")
+    init, n_steps, ctrl = cfg.init.steps, 30, np.arange(5)
+    ses = zenoh.open(runtime.zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        inbox = runtime.Inbox()
+        subs = [inbox.subscribe(ses, k.potentials, "pot"), inbox.subscribe(ses, k.applied, "applied")]  # noqa: F841
+        out = runtime.Out(ses, k.plans, Plan)
+        plant = spawn.node(
+            "plant", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder", "--clock", "realtime",
+            "--set", f"task.t_e={n_steps}", "--set", "clock.executor=plant", "--set", "clock.speed=0.05",
+            "--wait-timeout", "60", "--progress", "0",
+        )
+        token = ses.liveliness().declare_token(k.alive("controller"))  # noqa: F841
+        applied = {}
+        s0 = init
+        a = np.repeat(1.0 + np.arange(10)[:, None], 5, 1)  # plan A: steps s0+5 .. s0+14, row j = 1 + j
+        deadline = time.monotonic() + 120
+        while plant.popen.poll() is None and time.monotonic() < deadline:
+            m = inbox.get(0.2)
+            if m is None:
+                continue
+            if m.tag == "applied":
+                c = decode(m.payload, Currents)
+                applied[int(c.step)] = c
+                continue
+            if int(decode(m.payload, Potentials).step) != s0:
+                continue
+            out.put(Plan(s0, s0 + 5, 10, ctrl, a.ravel(), 3.0, 1))
+            out.put(Plan(s0, s0 + 10, 5, ctrl, np.full(25, 30.0), 4.0, 2))  # newer: from s0+10 on
+            out.put(Plan(s0, s0 - 1, 3, ctrl, np.full(15, 7.0), 1.0, 3))  # its first step is taken: late
+            out.put(Plan(s0, s0 + 2, 1, ctrl, np.array([1.0, np.nan, 1, 1, 1]), 1.0, 4))
+            out.put(Plan(s0, s0 + 2, 1, ctrl, np.array([1.0, 1, 1, 1, 40.5]), 1.0, 5))
+            out.put(Plan(s0, s0 + 2, 1, np.array([0, 1, 2, 3, 5]), np.ones(5), 1.0, 6))
+            out.put(Plan(s0, s0 + 12, 0, ctrl, np.zeros(0), 0.0, 7))  # withdrawn from s0+12 on
+        assert plant.wait(30) == 0, plant.err[-3000:]
+    finally:
+        ses.close()
+    line = [ln for ln in plant.out.splitlines() if ln.startswith(SUMMARY_TAG)][-1]
+    summary = json.loads(line.split(" ", 1)[1])
+    for s in range(init, init + n_steps):
+        amp = applied[s].amplitude
+        if s0 + 5 <= s < s0 + 10:
+            np.testing.assert_array_equal(amp, 1.0 + (s - s0 - 5))  # plan A, each row on its own step
+        elif s0 + 10 <= s < s0 + 12:
+            np.testing.assert_array_equal(amp, 30.0)  # plan B took over at its first step
+        else:
+            np.testing.assert_array_equal(amp, 0.0)  # no plan, the late one not shifted, withdrawn: zero
+    c = summary["counters"]
+    assert c["accepted"] == 7 and c["missing"] == n_steps - 7 and c["zeroed"] == n_steps - 7 and c["held"] == 0
+    assert c["late"] == 1 and c["plans_installed"] == 2 and c["plans_withdrawn"] == 1
+    for reason in ("non_finite", "out_of_bounds", "neuron_not_ctrl"):
+        assert c[f"rejected.plan_{reason}"] == 1, (reason, c)
+    assert summary["executor"] == "plant" and summary["latency_ms"] == {"n": 0}
+    lead = summary["plan_lead_steps"]
+    assert lead["n"] == 7 and lead["p50"] == 5 and lead["max"] == 10
+    assert summary["plan_age_steps"]["max"] == 11 and summary["step_busy_ms"]["n"] == n_steps
+
+
+def test_realtime_run_with_the_plant_executor_covers_or_counts_every_step(tmp_path):
+    from spikeloop.messages import Plan
+
+    out = tmp_path / "pe.mcap"
+    p = subprocess.run(
+        [sys.executable, "-m", "spikeloop", "run", "paper-n15", "--clock", "realtime", "--t-end", "3000",
+         "--seed", "1", "--out", str(out), "--progress", "0", "--set", "clock.executor=plant",
+         "--set", "faults.on_controller_lost=open_loop"],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "plan lead [steps] over" in p.stdout and "period success:" in p.stdout
+    r = open_recording(out)
+    end = r.end_summary()
+    c = end["counters"]
+    assert c["accepted"] + c["missing"] == end["n_steps"] == 3000
+    assert c["missing"] == c["held"] + c["zeroed"]
+    assert c["plans_installed"] >= 1 and end["plan_lead_steps"]["n"] == c["accepted"]
+    assert end["plan_lead_steps"]["p50"] >= 0 and not any(k.startswith("rejected.") for k in c)
+    ctl = r.counters()["controller"]
+    assert ctl["plans_published"] >= c["plans_installed"]
+    plans = r.decoded(r.keys().plans, Plan)  # recorded like every other key of the contract
+    assert len(plans) == ctl["plans_published"] and all(p.first_step > p.made_at for _, p in plans)
+    rep = subprocess.run([sys.executable, "-m", "spikeloop", "report", str(out)], cwd=REPO, capture_output=True,
+                         text=True, timeout=120)
+    assert rep.returncode == 0 and "plan lead [steps]" in rep.stdout
+    info = subprocess.run([sys.executable, "-m", "spikeloop", "info", str(out)], cwd=REPO, capture_output=True,
+                          text=True, timeout=120)
+    assert info.returncode == 0 and "plan lead [steps]" in info.stdout

@@ -14,6 +14,7 @@ from typing import Any
 
 from spikeloop.messages import Keys, Potentials
 
+from spikeloop import executor
 from spikeloop.anytime import plan_age_stats
 
 from .recording import RecordingError, open_recording
@@ -125,6 +126,7 @@ def render(s: dict[str, Any]) -> str:
     per = end.get("periods") or {}
     if per.get("n", 0) > 1:
         lines.append(f"period success: {per['success']}/{per['n']} schedule periods ({100 * per['rate']:.1f} %)")
+    lines += executor.render(end)
     lines += realtime_lines(end.get("latency_ms"), s.get("counters") or {})
     if s.get("end"):
         lines.append(f"end: {json.dumps(s['end'], sort_keys=True)}")

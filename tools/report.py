@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from spikeloop import executor
 from spikeloop.anytime import plan_age_stats, render_plan_age
 from spikeloop.objective import margins_text, period_success
 
@@ -80,6 +81,8 @@ def analyse(r: Recording) -> dict[str, Any]:
         # the fraction of schedule periods meeting Table I's criterion, from the potentials
         "periods": period_success(traj.v, cfg, net.v1, net.v2),
         "latency_ms": (end or {}).get("latency_ms"),
+        # the plant's executor (clock.executor = "plant"): plan lead, plan age, step work
+        **{k: (end or {}).get(k) for k in ("executor", "plan_lead_steps", "plan_age_steps", "step_busy_ms")},
         "plan_age": plan_age_stats(r.counters().get("controller", {})),
         "counters": r.counters(),
         "end_event": end,
@@ -152,6 +155,7 @@ def render(a: dict[str, Any]) -> str:
     per = a["periods"]
     if per["n"] > 1:
         lines.append(f"period success: {per['success']}/{per['n']} schedule periods ({100 * per['rate']:.1f} %)")
+    lines += executor.render(a)
     lines += realtime_lines(a["latency_ms"], a["counters"])
     if a["end_event_agrees"] is False:
         lines.append(f"WARNING: the end event reports fires {a['end_event'].get('fires')}, the potentials give {f}")

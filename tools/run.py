@@ -37,6 +37,7 @@ from pathlib import Path
 
 from spikeloop.messages import DEFAULT_PREFIX, SUMMARY_TAG, NodeName
 from spikeloop import config as cfgmod
+from spikeloop import executor
 from spikeloop.objective import margins_text
 from spikeloop import controllers
 
@@ -194,6 +195,7 @@ def table(summary: dict, spec_name: str) -> str:
             f"  answer latency over {lat['n']} answers [ms] (plant: potentials out -> currents in): "
             f"p50 {lat['p50']:.3f}  p90 {lat['p90']:.3f}  p99 {lat['p99']:.3f}  max {lat['max']:.2f}"
         )
+    lines += ["  " + x for x in executor.render(summary)]
     c = summary.get("counters", {})
     if summary.get("clock") == "realtime" and summary.get("n_steps"):
         bad = c.get("late", 0) + c.get("missing", 0)
