@@ -11,7 +11,14 @@ Goals (the acceptance of real-time control): exit 0, late + missing inputs at
 most 0.1 % of steps, answer latency p99 at most 1 ms (measured by the plant),
 period success within 10 points of lock-step.
 
-    python -m spikeloop.benchmarks.realtime --seeds 0:5 --seconds 60
+``--executor plant`` runs the same with ``clock.executor = "plant"``: the
+controller publishes plans and the plant applies them itself, so there is no
+answer per step and no answer latency.  Its goal in place of the latency is
+the plant's own step work (a step's wall time less its waiting) at p99 at most
+1 ms, i.e. the plant keeps its clock; the row shows the plan lead (steps a
+plan arrived before its first step) and the plan age at the plant.
+
+    python -m spikeloop.benchmarks.realtime --seeds 0:5 --seconds 60 [--executor plant]
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ from pathlib import Path
 
 PRESETS = ("paper-n15", "paper-n30")
 GOALS = {"late_missing_pct": 0.1, "latency_p99_ms": 1.0, "period_gap_points": 10.0}
+EXECUTORS = ("controller", "plant")
 
 
 def lockstep_baseline(preset: str, seed: int, t_end_ms: float) -> dict:
@@ -38,14 +46,19 @@ def lockstep_baseline(preset: str, seed: int, t_end_ms: float) -> dict:
     return period_success(ep.v, cfg, ep.net.v1, ep.net.v2)
 
 
-def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None) -> dict:
+def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, executor: str = "controller",
+                 controller: str | None = None) -> dict:
     from spikeloop.anytime import plan_age_stats
     from spikeloop.tools.recording import open_recording
 
     cmd = [sys.executable, "-m", "spikeloop", "run", preset, "--clock", "realtime", "--t-end", f"{seconds * 1e3:g}",
            "--seed", str(seed), "--out", str(out), "--progress", "0"]
+    if executor != "controller":
+        cmd += ["--set", f"clock.executor={executor}"]
+    if controller:
+        cmd += ["--controller", controller]
     t0 = time.monotonic()
-    row: dict = {"preset": preset, "seed": seed, "command": " ".join(["spikeloop run", *cmd[3:]])}
+    row: dict = {"preset": preset, "seed": seed, "executor": executor, "command": " ".join(["spikeloop run", *cmd[3:]])}
     # A run that hangs must cost one row, not the whole benchmark: the launcher
     # leads its own process group, so the nodes go with it.
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -76,27 +89,33 @@ def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None) ->
         overrun=c.get("overrun", 0),
         late_missing_pct=100.0 * (c.get("late", 0) + c.get("missing", 0)) / n if n else None,
         latency_ms=end.get("latency_ms", {}),
+        step_busy_ms=end.get("step_busy_ms", {}),
+        plan_lead=end.get("plan_lead_steps", {}),
         periods=end.get("periods", {}),
         plan_age=plan_age_stats(r.counters().get("controller", {})),
         controller=r.counters().get("controller", {}),
     )
     row["controller"] = {k: v for k, v in row["controller"].items() if not k.startswith("plan_age.")}
+    if executor == "plant" and end.get("plan_age_steps"):
+        row["plan_age"] = end["plan_age_steps"]  # measured where the plan is applied
     return row
 
 
-def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRESETS, log=None) -> dict:
+def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRESETS, log=None,
+          executor: str = "controller", controller: str | None = None) -> dict:
     rows = []
     with tempfile.TemporaryDirectory(prefix="spikeloop-rt-") as tmp:
         for preset in presets:
             for seed in seeds:
                 if log:
                     log(f"realtime: {preset} seed {seed}, {seconds:g} s real time, then lock-step {baseline_ms:g} ms")
-                row = realtime_run(preset, seed, seconds, Path(tmp) / f"{preset}-{seed}.mcap", log)
+                row = realtime_run(preset, seed, seconds, Path(tmp) / f"{preset}-{seed}.mcap", log, executor, controller)
                 row["lockstep_periods"] = lockstep_baseline(preset, seed, baseline_ms)
                 rows.append(row)
     for row in rows:
         rt, ls = (row.get("periods") or {}).get("rate"), row["lockstep_periods"].get("rate")
-        lat = (row.get("latency_ms") or {}).get("p99")
+        # the plant executor answers nothing: what must fit the step is the plant's own work
+        lat = (row.get("step_busy_ms" if row.get("executor") == "plant" else "latency_ms") or {}).get("p99")
         row["gap_points"] = None if rt is None or ls is None else 100.0 * (ls - rt)
         row["meets"] = bool(
             row["exit"] == 0 and row.get("late_missing_pct") is not None
@@ -104,7 +123,7 @@ def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRE
             and lat is not None and lat <= GOALS["latency_p99_ms"]
             and row["gap_points"] is not None and row["gap_points"] <= GOALS["period_gap_points"]
         )
-    return {"seconds": seconds, "baseline_ms": baseline_ms, "goals": GOALS, "rows": rows}
+    return {"seconds": seconds, "baseline_ms": baseline_ms, "goals": GOALS, "executor": executor, "rows": rows}
 
 
 def _f(x, fmt):
@@ -112,23 +131,32 @@ def _f(x, fmt):
 
 
 def format_rows(r: dict) -> list[str]:
-    head = (f"{'preset':<10} {'seed':>4} {'exit':>4} {'late+miss %':>11} {'lat p50':>8} {'lat p99':>8} "
-            f"{'age p50':>7} {'age p99':>7} {'periods RT':>10} {'LS':>6} {'gap':>6}  goals")
+    plant = r.get("executor") == "plant"
+    head = (f"{'preset':<10} {'seed':>4} {'exit':>4} {'late+miss %':>11} "
+            + (f"{'work p50':>8} {'work p99':>8} {'lead p50':>8} " if plant else f"{'lat p50':>8} {'lat p99':>8} ")
+            + f"{'age p50':>7} {'age p99':>7} {'periods RT':>10} {'LS':>6} {'gap':>6}  goals")
     lines = [head]
     for x in r["rows"]:
         lat, per, age = x.get("latency_ms") or {}, x.get("periods") or {}, x.get("plan_age") or {}
+        if plant:
+            lat = x.get("step_busy_ms") or {}
         rt = per.get("rate")
         ls = x["lockstep_periods"].get("rate")
         lines.append(
             f"{x['preset']:<10} {x['seed']:>4} {x['exit']:>4} {_f(x.get('late_missing_pct'), '11.3f')} "
-            f"{_f(lat.get('p50'), '8.3f')} {_f(lat.get('p99'), '8.3f')} {_f(age.get('p50'), '7.0f')} "
+            f"{_f(lat.get('p50'), '8.3f')} {_f(lat.get('p99'), '8.3f')} "
+            + (f"{_f((x.get('plan_lead') or {}).get('p50'), '8.0f')} " if plant else "")
+            + f"{_f(age.get('p50'), '7.0f')} "
             f"{_f(age.get('p99'), '7.0f')} {_f(None if rt is None else 100 * rt, '9.1f')}% "
             f"{_f(None if ls is None else 100 * ls, '5.1f')}% {_f(x.get('gap_points'), '6.1f')}  "
             f"{'met' if x['meets'] else 'MISSED'}" + (f"  ({x['error']})" if x.get("error") else "")
         )
     lines.append(
-        f"(real time: {r['seconds']:g} s per run; LS: lock-step anytime, {r['baseline_ms']:g} ms, same seed; "
-        f"lat: plant-measured answer latency in ms; age: plan age in steps; goals {r['goals']})"
+        f"(real time: {r['seconds']:g} s per run, executor {r.get('executor', 'controller')}; LS: lock-step anytime, "
+        f"{r['baseline_ms']:g} ms, same seed; "
+        + ("work: the plant's step work in ms (goal: p99 in place of the latency's); lead: plan lead in steps; "
+           if plant else "lat: plant-measured answer latency in ms; ")
+        + f"age: plan age in steps; goals {r['goals']})"
     )
     return lines
 
@@ -148,8 +176,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 5), metavar="A:B")
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--presets", nargs="+", default=list(PRESETS))
+    ap.add_argument("--executor", choices=EXECUTORS, default="controller", help="clock.executor of the runs")
+    ap.add_argument("--controller", default=None, help="policy (default: the config's)")
     args = ap.parse_args(argv)
-    r = bench(args.seeds, args.seconds, presets=args.presets, log=lambda m: print(m, file=sys.stderr, flush=True))
+    r = bench(args.seeds, args.seconds, presets=args.presets, log=lambda m: print(m, file=sys.stderr, flush=True),
+              executor=args.executor, controller=args.controller)
     print("\n".join(format_rows(r)))
     return 0 if all(x["meets"] for x in r["rows"]) else 1
 

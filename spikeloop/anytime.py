@@ -399,6 +399,8 @@ class AnytimeController:
         self.answered = -1
         self.latest = -1
         self.plan_times: deque[float] = deque(maxlen=RECENT_PLANS)
+        # wall time of one search round for one step of horizon (s), recent plans: the budget's measure
+        self.round_step_s: deque[float] = deque(maxlen=RECENT_PLANS)
         self.failed: str | None = None
         self.counts: dict[str, int] = {}
         self.last_age: int | None = None
@@ -462,6 +464,7 @@ class AnytimeController:
             time.sleep(0.005)
         took = time.monotonic() - t0
         self.first_delay = int(math.ceil(2 * took / self.step_s)) + DELAY_MARGIN
+        self.round_step_s.append(took / (hz * (c.anytime_rounds + 1)))
         return took
 
     def collect(self) -> list[Plan]:
@@ -479,6 +482,8 @@ class AnytimeController:
                 continue
             rid, at, first, _ = self.outstanding
             took = time.monotonic() - at
+            # the warm candidates cost about one round
+            self.round_step_s.append(took / (max(1, plan.currents.shape[0]) * (plan.rounds + 1)))
             if first:  # it had no measured delay of its own; the next first plan gets one
                 self.first_delay = max(self.first_delay, int(math.ceil(DELAY_FACTOR * took / self.step_s)) + DELAY_MARGIN)
             else:
@@ -526,6 +531,18 @@ class AnytimeController:
 
     # -- requests out -------------------------------------------------------
 
+    def rounds_for(self, hz: int, commit: int, warm: bool) -> int:
+        """Search rounds for a plan of hz steps committing `commit` (controller.anytime_budget)."""
+        c = self.cfg.controller
+        if self.sync or not c.anytime_budget or not self.round_step_s:
+            return c.anytime_rounds
+        per_round = float(np.median(self.round_step_s)) * hz  # wall time of one round of this plan, as recently measured
+        fit = int(c.anytime_budget * commit * self.step_s / per_round) - 1  # less the warm candidates' round
+        r = min(c.anytime_rounds, max(fit, 0 if warm else 1))  # without warm candidates, at least one round
+        if r < c.anytime_rounds:
+            self.count("plans_cut")
+        return r
+
     def maybe_request(self, k: int) -> None:
         if self.failed is not None or self.outstanding is not None:
             return
@@ -566,7 +583,8 @@ class AnytimeController:
         v, u = self.obs[k]
         self.rid += 1
         c = self.cfg.controller
-        req = Request(self.rid, k, v, u, committed, seen, s0, hz, warm, c.anytime_candidates, c.anytime_rounds)
+        req = Request(self.rid, k, v, u, committed, seen, s0, hz, warm, c.anytime_candidates,
+                      self.rounds_for(hz, self.commit_end - s0, bool(warm)))
         self.outstanding = (self.rid, time.monotonic(), first, k)
         self.count("plans_requested")
         try:

@@ -180,6 +180,12 @@ class ControllerConfig:
     # gets no larger search, so lock-step and real time run the same planner.
     anytime_candidates: int = 128
     anytime_rounds: int = 8
+    # Real time: 0 lets every plan search up to anytime_rounds rounds.  > 0
+    # cuts a plan's rounds so that its expected wall time (from the measured
+    # time per round and step of the recent plans, contention included) is at
+    # most anytime_budget x the real time of the steps it commits: a plan must
+    # be ready before the one in use runs out, or steps go without input.
+    anytime_budget: float = 0.0
     dtype: str = "float64"
     device: str = "cpu"
     seed_offset: int = 1_000_003
@@ -439,7 +445,7 @@ _RULES: dict[str, dict[str, tuple]] = {
         "surrogate_sigma": _POSITIVE, "surrogate_v_half": _FINITE,
         "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT,
         "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),
-        "violation_weight": _NONNEG, "event_tolerance": _FINITE, "steady_rounds": _COUNT,
+        "violation_weight": _NONNEG, "anytime_budget": _NONNEG, "event_tolerance": _FINITE, "steady_rounds": _COUNT,
         "dtype": _one_of("float32", "float64"), "device": (lambda x: bool(x.strip()), "a device name such as cpu or cuda"),
         "seed_offset": _COUNT, "constant": _FINITE,
     },

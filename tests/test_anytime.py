@@ -519,3 +519,20 @@ def test_a_planner_crash_withdraws_the_plants_plan_so_it_applies_zero_not_stale_
     for k in range(22, 61):
         np.testing.assert_array_equal(applied[k], 0.0)  # withdrawn at once: zero, not the stale plan
     assert any("planner failed" in line for line in node.lines)
+
+
+def test_the_budget_cuts_a_plans_rounds_to_what_fits_the_steps_it_commits():
+    cfg, net = setup(anytime_budget=0.5, anytime_rounds=8)
+    ctl = AnytimeController(cfg, net, 1, planner=ScriptedPlanner(), step_s=1e-3)
+    assert ctl.rounds_for(80, 60, True) == 8  # nothing measured yet
+    ctl.round_step_s.extend([1e-4] * 3)  # one round of one step of horizon: 0.1 ms
+    # 80 steps: 8 ms a round; 0.5 x 60 ms committed = 30 ms: 3 rounds, less the warm candidates' one
+    assert ctl.rounds_for(80, 60, True) == 2 and ctl.counts["plans_cut"] == 1
+    assert ctl.rounds_for(80, 1, True) == 0 and ctl.rounds_for(80, 1, False) == 1  # a search needs a round
+    assert ctl.rounds_for(8, 600, True) == 8  # never more than anytime_rounds
+    off, _ = setup(anytime_budget=0.0)
+    ctl = AnytimeController(off, net, 1, planner=ScriptedPlanner(), step_s=1e-3)
+    ctl.round_step_s.append(1.0)
+    assert ctl.rounds_for(80, 60, True) == off.controller.anytime_rounds  # 0: the budget is off
+    with pytest.raises(config.ConfigError, match="anytime_budget"):
+        config.load("paper-n15", ["controller.anytime_budget=-1"])
