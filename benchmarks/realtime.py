@@ -47,7 +47,7 @@ def lockstep_baseline(preset: str, seed: int, t_end_ms: float) -> dict:
 
 
 def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, executor: str = "controller",
-                 controller: str | None = None) -> dict:
+                 controller: str | None = None, sets: tuple[str, ...] = ()) -> dict:
     from spikeloop.anytime import plan_age_stats
     from spikeloop.tools.recording import open_recording
 
@@ -57,6 +57,8 @@ def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, ex
         cmd += ["--set", f"clock.executor={executor}"]
     if controller:
         cmd += ["--controller", controller]
+    for s in sets:
+        cmd += ["--set", s]
     t0 = time.monotonic()
     row: dict = {"preset": preset, "seed": seed, "executor": executor, "command": " ".join(["spikeloop run", *cmd[3:]])}
     # A run that hangs must cost one row, not the whole benchmark: the launcher
@@ -102,14 +104,14 @@ def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, ex
 
 
 def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRESETS, log=None,
-          executor: str = "controller", controller: str | None = None) -> dict:
+          executor: str = "controller", controller: str | None = None, sets: tuple[str, ...] = ()) -> dict:
     rows = []
     with tempfile.TemporaryDirectory(prefix="spikeloop-rt-") as tmp:
         for preset in presets:
             for seed in seeds:
                 if log:
                     log(f"realtime: {preset} seed {seed}, {seconds:g} s real time, then lock-step {baseline_ms:g} ms")
-                row = realtime_run(preset, seed, seconds, Path(tmp) / f"{preset}-{seed}.mcap", log, executor, controller)
+                row = realtime_run(preset, seed, seconds, Path(tmp) / f"{preset}-{seed}.mcap", log, executor, controller, sets)
                 row["lockstep_periods"] = lockstep_baseline(preset, seed, baseline_ms)
                 rows.append(row)
     for row in rows:
@@ -123,7 +125,8 @@ def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRE
             and lat is not None and lat <= GOALS["latency_p99_ms"]
             and row["gap_points"] is not None and row["gap_points"] <= GOALS["period_gap_points"]
         )
-    return {"seconds": seconds, "baseline_ms": baseline_ms, "goals": GOALS, "executor": executor, "rows": rows}
+    return {"seconds": seconds, "baseline_ms": baseline_ms, "goals": GOALS, "executor": executor, "sets": list(sets),
+            "rows": rows}
 
 
 def _f(x, fmt):
@@ -152,7 +155,8 @@ def format_rows(r: dict) -> list[str]:
             f"{'met' if x['meets'] else 'MISSED'}" + (f"  ({x['error']})" if x.get("error") else "")
         )
     lines.append(
-        f"(real time: {r['seconds']:g} s per run, executor {r.get('executor', 'controller')}; LS: lock-step anytime, "
+        f"(real time: {r['seconds']:g} s per run, executor {r.get('executor', 'controller')}"
+        + "".join(f", --set {x}" for x in r.get("sets", [])) + "; LS: lock-step anytime, "
         f"{r['baseline_ms']:g} ms, same seed; "
         + ("work: the plant's step work in ms (goal: p99 in place of the latency's); lead: plan lead in steps; "
            if plant else "lat: plant-measured answer latency in ms; ")
@@ -178,9 +182,11 @@ def main(argv=None) -> int:
     ap.add_argument("--presets", nargs="+", default=list(PRESETS))
     ap.add_argument("--executor", choices=EXECUTORS, default="controller", help="clock.executor of the runs")
     ap.add_argument("--controller", default=None, help="policy (default: the config's)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
+                    help="config override for every run, e.g. controller.anytime_budget=0.5")
     args = ap.parse_args(argv)
     r = bench(args.seeds, args.seconds, presets=args.presets, log=lambda m: print(m, file=sys.stderr, flush=True),
-              executor=args.executor, controller=args.controller)
+              executor=args.executor, controller=args.controller, sets=tuple(args.sets))
     print("\n".join(format_rows(r)))
     return 0 if all(x["meets"] for x in r["rows"]) else 1
 

@@ -23,7 +23,7 @@ import threading
 import time
 from pathlib import Path
 
-from spikeloop.messages import BY_SCHEMA_NAME, DEFAULT_PREFIX, NodeName, Currents, Diagnostics, Event, Keys, Potentials, RunInfo
+from spikeloop.messages import BY_SCHEMA_NAME, DEFAULT_PREFIX, NodeName, Currents, Diagnostics, Event, Keys, Plan, Potentials, RunInfo
 from spikeloop.messages import schema_from_encoding, schema_record
 
 from . import options, runtime
@@ -124,8 +124,9 @@ def serve_live(foxglove, args) -> int:
         # channel created while a client is connected is advertised to it before
         # the server accepts subscriptions to it ("Unknown channel ID"), and a
         # client that subscribes at once would never receive it.
-        for key, cls in ((keys.potentials, Potentials), (keys.currents, Currents), (keys.applied, Currents),
-                         (keys.diagnostics, Diagnostics), (keys.events, Event), (keys.runinfo, RunInfo)):
+        for key, cls in ((keys.potentials, Potentials), (keys.currents, Currents), (keys.plans, Plan),
+                         (keys.applied, Currents), (keys.diagnostics, Diagnostics), (keys.events, Event),
+                         (keys.runinfo, RunInfo)):
             bridge.channel(key, cls.SCHEMA_NAME)
         # A ring buffer, not a Python callback: Zenoh's receive path never waits
         # for this process, and when the forwarder falls behind the oldest samples

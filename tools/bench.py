@@ -132,11 +132,12 @@ def part_cuda(quick: bool, log) -> dict:
     return {"available": True, "device": torch.cuda.get_device_name(0), "note": "run with --device cuda (spikeloop run / evaluate / controller)"}
 
 
-def part_realtime(quick: bool, log, seeds: range, seconds: float | None, executor: str = "controller") -> dict:
+def part_realtime(quick: bool, log, seeds: range, seconds: float | None, executor: str = "controller",
+                  sets: tuple[str, ...] = ()) -> dict:
     from spikeloop.benchmarks import realtime
 
     return realtime.bench(seeds, seconds if seconds is not None else (10.0 if quick else 60.0), log=log,
-                          executor=executor)
+                          executor=executor, sets=sets)
 
 
 def part_view(quick: bool, log) -> dict:
@@ -155,6 +156,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--seconds", type=float, default=None, metavar="S", help="realtime part: real time per run (60; 10 with --quick)")
     ap.add_argument("--executor", choices=("controller", "plant"), default="controller",
                     help="realtime part: clock.executor of the runs (plant: the controller publishes plans, the plant applies them)")
+    ap.add_argument("--set", dest="rt_sets", action="append", default=[], metavar="FIELD=VALUE",
+                    help="realtime part: a config override for every run (e.g. controller.anytime_budget=0.5)")
 
 
 def check_args(args: argparse.Namespace) -> str | None:
@@ -167,7 +170,8 @@ def main(args: argparse.Namespace) -> int:
     log = lambda m: console.err(f"[bench] {m}")  # noqa: E731
     funcs = {"controller": part_controller, "loop": part_loop, "plant": part_plant,
              "recorder": part_recorder, "soak": part_soak, "cuda": part_cuda, "view": part_view,
-             "realtime": lambda quick, log: part_realtime(quick, log, args.seeds, args.seconds, args.executor)}
+             "realtime": lambda quick, log: part_realtime(quick, log, args.seeds, args.seconds, args.executor,
+                                                             tuple(args.rt_sets))}
     result = {"machine": machine(), "quick": args.quick}
     t0 = time.monotonic()
     for name in console.progress(args.only or DEFAULT_PARTS, desc="bench", unit="part"):
