@@ -233,3 +233,54 @@ def test_a_runinfo_whose_config_does_not_give_its_network_is_refused():
     info = RunInfo(CFG.to_json(), json.dumps(NET.to_dict()), NET.fingerprint(), 1, "x")  # another seed
     assert runinfo.runinfo_problem(info) == "runinfo_mismatch"
     assert runinfo.runinfo_problem(RunInfo(CFG.to_json(), json.dumps(NET.to_dict()), NET.fingerprint(), 0, "x")) is None
+
+
+# -- plans (clock.executor = "plant") -------------------------------------------
+
+LAST = 1000  # the run's last step in these tests
+
+
+def check_plan_rows(rows, msg) -> None:
+    """What validate_plan accepted: rows the executor applies, each as a Currents message would be."""
+    steps = int(msg.steps)
+    assert isinstance(rows, np.ndarray) and rows.shape == (steps, SPEC.ctrl.size) and rows.dtype == np.float64
+    assert np.isfinite(rows).all() and ((rows >= SPEC.u_min) & (rows <= SPEC.u_max)).all()
+    amps = np.asarray(msg.amplitudes, dtype=np.float64).reshape(steps, -1) if steps else np.zeros((0, 0))
+    for j in range(steps):
+        check_applied(rows[j], Currents(0, msg.neurons, amps[j] if amps.size else np.zeros(0)))
+
+
+@FAST
+@given(
+    st.integers(0, 60), st.integers(0, 60) | st.integers(0, 2**64 - 1), st.integers(0, 6),
+    st.lists(neuron_id, max_size=6), st.lists(edgy_float, max_size=36), st.integers(0, 40), st.data(),
+)
+def test_structured_plans_never_apply_an_invalid_value(made_at, first, steps, neurons, amps, awaited, data):
+    from spikeloop.messages import Plan
+
+    if data.draw(st.booleans()):  # mostly well-formed, so the value checks get exercised
+        neurons = list(dict.fromkeys(x % SPEC.n for x in neurons))
+        amps = (amps * (steps * len(neurons) + 1))[: steps * len(neurons)]
+    msg = Plan(made_at, first, steps, np.array(neurons, dtype=np.uint64), np.array(amps, dtype=np.float64), 0.0, 1)
+    out = safety.validate_plan(msg, SPEC, awaited, LAST)
+    if isinstance(out, str):
+        assert out in safety.PLAN_REASONS
+        return
+    assert first >= awaited or steps == 0, "a late plan was let through"
+    assert first <= LAST and made_at <= min(awaited, first)
+    check_plan_rows(out, msg)
+
+
+@FAST
+@given(st.binary(max_size=200), encodings, st.integers(0, 100))
+def test_garbage_bytes_on_the_plans_key(data, encoding, awaited):
+    from spikeloop.messages import Plan
+
+    try:
+        msg = decode(data, Plan, encoding=encoding)
+    except DecodeError as exc:
+        assert exc.reason in DecodeError.REASONS
+        return
+    out = safety.validate_plan(msg, SPEC, awaited, LAST)
+    if not isinstance(out, str):
+        check_plan_rows(out, msg)
