@@ -8,6 +8,7 @@ and a liveliness token; :class:`Node` holds them together.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import queue
 import re
@@ -123,6 +124,9 @@ def stop_on_signals(on_stop=None) -> threading.Event:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    # `kill -USR1 <pid>`: every thread's Python stack on stderr (a node that stopped stepping says where)
+    if hasattr(signal, "SIGUSR1"):
+        faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
     return stop
 
 
