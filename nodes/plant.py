@@ -345,7 +345,7 @@ class PlantNode:
         """Realtime, a step with no input of its own: counted missing, then lost / held / zeroed."""
         self.count("missing")
         if self.ctl_lost is None and now - self.last_input_at > self.faults.controller_timeout_s:
-            self.controller_lost(f"no valid currents for {now - self.last_input_at:.1f} s "
+            self.controller_lost(f"no valid {'plans' if self.executor is not None else 'currents'} for {now - self.last_input_at:.1f} s "
                                  f"(faults.controller_timeout_s={self.faults.controller_timeout_s:g})")
         if self.ctl_lost is not None:
             if self.faults.on_controller_lost == "wait" and now >= self.ctl_lost_at + self.faults.wait_timeout_s:
