@@ -180,11 +180,22 @@ class ControllerConfig:
     # gets no larger search, so lock-step and real time run the same planner.
     anytime_candidates: int = 128
     anytime_rounds: int = 8
+    # Real time: 0 lets every plan search up to anytime_rounds rounds.  > 0
+    # cuts a plan's rounds so that its expected wall time (from the measured
+    # time per round and step of the recent plans, contention included) is at
+    # most anytime_budget x the real time of the steps it commits: a plan must
+    # be ready before the one in use runs out, or steps go without input.
+    anytime_budget: float = 0.0
     dtype: str = "float64"
     device: str = "cpu"
     seed_offset: int = 1_000_003
     # constant / random baselines
     constant: float = 20.0
+
+
+def plant_executes(cfg: "Config") -> bool:
+    """The plant applies published Plans itself (clock.executor = "plant" on the real-time clock)."""
+    return cfg.clock.mode == "realtime" and cfg.clock.executor == "plant"
 
 
 @dataclass(frozen=True)
@@ -205,6 +216,13 @@ class ClockConfig:
     # Lockstep: how long the plant waits for valid currents for one step
     # before it gives up (exit non-zero) rather than hang forever.
     step_timeout_s: float = 30.0
+    # Realtime: where the inputs are taken step by step.  "controller": the
+    # controller answers every step's Potentials with Currents for that step.
+    # "plant": the controller publishes Plans (inputs for steps ahead) and the
+    # plant's own executor applies, at each step, the entry of the newest
+    # valid plan covering it, so no step waits for a round trip over the bus.
+    # Lockstep waits for every step's Currents whatever this says.
+    executor: str = "controller"
 
 
 @dataclass(frozen=True)
@@ -230,6 +248,8 @@ class PlantConfig:
     private: bool = False
 
 
+# clock.executor: who applies the inputs step by step on the real-time clock
+EXECUTORS = ("controller", "plant")
 CONTROLLER_LOST_POLICIES = ("stop", "open_loop", "wait")
 RECORDER_LOST_POLICIES = ("continue", "stop")
 
@@ -425,13 +445,13 @@ _RULES: dict[str, dict[str, tuple]] = {
         "surrogate_sigma": _POSITIVE, "surrogate_v_half": _FINITE,
         "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT,
         "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),
-        "violation_weight": _NONNEG, "event_tolerance": _FINITE, "steady_rounds": _COUNT,
+        "violation_weight": _NONNEG, "anytime_budget": _NONNEG, "event_tolerance": _FINITE, "steady_rounds": _COUNT,
         "dtype": _one_of("float32", "float64"), "device": (lambda x: bool(x.strip()), "a device name such as cpu or cuda"),
         "seed_offset": _COUNT, "constant": _FINITE,
     },
     "clock": {
         "mode": _one_of("lockstep", "realtime"), "speed": _POSITIVE, "staleness_ms": _NONNEG,
-        "step_timeout_s": _POSITIVE,
+        "step_timeout_s": _POSITIVE, "executor": _one_of(*EXECUTORS),
     },
     "faults": {"controller_timeout_s": _POSITIVE, "wait_timeout_s": _POSITIVE},
     "noise": {"current_std": _NONNEG, "v_std": _NONNEG, "seed_offset": _COUNT},

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from spikeloop import executor
 from spikeloop.anytime import plan_age_stats, render_plan_age
 from spikeloop.messages import Currents, Keys, Potentials
 from spikeloop.objective import Fires, margins_text
@@ -95,6 +96,8 @@ def analyse(r: RecordingReader) -> dict[str, Any]:
         # the fraction of schedule periods meeting Table I's criterion, from the potentials
         "periods": st.periods,
         "latency_ms": (end or {}).get("latency_ms"),
+        # the plant's executor (clock.executor = "plant"): plan lead, plan age, step work
+        **{k: (end or {}).get(k) for k in ("executor", "plan_lead_steps", "plan_age_steps", "step_busy_ms")},
         "plan_age": plan_age_stats(st.counters.get("controller", {})),
         "counters": st.counters,
         "end_event": end,
@@ -168,6 +171,7 @@ def render(a: dict[str, Any]) -> str:
     per = a["periods"]
     if per["n"] > 1:
         lines.append(f"period success: {per['success']}/{per['n']} schedule periods ({100 * per['rate']:.1f} %)")
+    lines += executor.render(a)
     lines += realtime_lines(a["latency_ms"], a["counters"])
     if a["end_event_agrees"] is False:
         why = (" (the recorded potentials carry measurement noise, the plant counted its true fires)"
