@@ -26,8 +26,8 @@ from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 
 import numpy as np
 
-from .names import MCAP_PROFILE, SCHEMA_ENCODING
-from .names import MESSAGE_ENCODING as ENCODING
+from .names import MCAP_PROFILE, SCHEMA_ENCODING  # noqa: F401  (re-exported by the package)
+from .names import MESSAGE_ENCODING as ENCODING  # noqa: F401  (the codec's name for it)
 from .types import ALL_TYPES, BY_SCHEMA_NAME
 
 if TYPE_CHECKING:
