@@ -25,7 +25,8 @@ class _Stderr(logging.Handler):
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
-            print(self.format(record), file=sys.stderr, flush=True)
+            sys.stderr.write(self.format(record) + "\n")  # one write: threads of a node log at once
+            sys.stderr.flush()
         except (BrokenPipeError, ValueError):  # stderr closed: nowhere left to say it
             pass
 

@@ -126,7 +126,10 @@ def stop_on_signals(on_stop=None) -> threading.Event:
     signal.signal(signal.SIGTERM, handler)
     # `kill -USR1 <pid>`: every thread's Python stack on stderr (a node that stopped stepping says where)
     if hasattr(signal, "SIGUSR1"):
-        faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
+        try:
+            faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
+        except (AttributeError, ValueError, OSError):  # stderr without a file descriptor (in-process, captured)
+            pass
     return stop
 
 

@@ -95,6 +95,8 @@ def write_recording(
         i_ctrl = np.clip(np.asarray(ctl.act(step, v, u_hat), dtype=np.float64), cfg.controller.u_min, cfg.controller.u_max)
         solve = 0.25 + 0.01 * step
         emit(k.currents, Currents(k0 + step, ctrl, i_ctrl, solve))
+        if step == 0:  # what a controller facing an executor next to the plant also sends; readers pass it over
+            emit(k.plans, messages.Plan(k0, k0 + 1, 1, ctrl, i_ctrl.copy(), solve, 1))
         plant.apply_control(i_ctrl)
         emit(k.applied, Currents(k0 + step, ctrl, i_ctrl, 0.0))
         if step % 5 == 4:

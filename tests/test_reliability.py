@@ -146,7 +146,9 @@ def garbage(k: Keys) -> list[tuple[str, bytes, str]]:
         lambda s: Currents(s, ctrl, np.full(5, -1.0)),
         lambda s: Currents(s, np.array([0, 1], dtype=np.uint32), np.ones(2) * np.nan),
         lambda s: Currents(2**62, ctrl, np.ones(5)),  # far future
-        lambda s: Currents(INIT, ctrl, np.ones(5)),  # past, or once taken, duplicate
+        # a step already gone (always in the past: a valid message for the awaited step from a stranger
+        # would be applied, which only the secure profile prevents)
+        lambda s: Currents(max(s - 1, 0), ctrl, np.ones(5)),
     ]
     out = [(k.currents, d, e) for d, e in items] + [(k.currents, m, cur_enc) for m in bad_values]
     out += [

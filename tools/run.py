@@ -154,7 +154,9 @@ class Child:
             if self.bar is not None and sink is sys.stderr:
                 console.err(text)
             else:
-                print(text, file=sink, flush=True)
+                # one write per line: two readers print at once, and print() writes the newline apart
+                sink.write(text + "\n")
+                sink.flush()
 
     # SIGTERM, not SIGINT: both stop a node that runs, but SIGINT to one still
     # importing prints a KeyboardInterrupt traceback, SIGTERM ends it quietly.
