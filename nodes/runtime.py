@@ -184,7 +184,11 @@ class Inbox:
     """
 
     def __init__(self) -> None:
-        self.queue: queue.SimpleQueue[Received] = queue.SimpleQueue()
+        # queue.Queue, not SimpleQueue: the plant waits on it with timeouts of a
+        # fraction of a microsecond, and SimpleQueue.get (CPython 3.11) can turn
+        # a deadline that passed while it took its lock into a wait without
+        # end: a real-time plant stopped stepping, parked in that call.
+        self.queue: queue.Queue[Received] = queue.Queue()
 
     def callback(self, tag: str):
         def put(sample: zenoh.Sample) -> None:
@@ -298,7 +302,7 @@ class Node:
         self.keys = Keys(prefix or args.prefix)
         self.log = Log(self.name)
         self.inbox = Inbox()
-        self.stop = stop_on_signals(lambda: self.inbox.queue.put(Received(STOP, "", b"", "", None, time.time_ns(), None)))
+        self.stop = stop_on_signals(self._wake_on_stop)
         self.session = open_session(args, mode=mode, node=self.name)
         self._held: list[Any] = []
         self.counters = Counters(self.name, self.publisher(self.keys.diagnostics_of(self.name), Diagnostics),
@@ -306,6 +310,12 @@ class Node:
         self.rejections = RejectLog(self.log)
         self.step: int | None = None  # where the node is: stamps its log lines and Diagnostics
         self.time_ms = 0.0
+
+    def _wake_on_stop(self) -> None:
+        # Called in a signal handler, which may interrupt this thread inside the
+        # inbox's own lock: the stop message is put from another thread.
+        msg = Received(STOP, "", b"", "", None, time.time_ns(), None)
+        threading.Thread(target=self.inbox.queue.put, args=(msg,), name="stop", daemon=True).start()
 
     # -- declarations, held as long as the node ------------------------------
 
