@@ -66,6 +66,16 @@ def validate(msg, spec: InputSpec, awaited: int, accepted: Container[int] = ()) 
     amp = np.asarray(msg.amplitude, dtype=np.float64).reshape(-1)
     if neurons.size != amp.size:
         return "length_mismatch"
+    slot = _judge(neurons, amp, spec)
+    if isinstance(slot, str):
+        return slot
+    out = np.zeros(spec.ctrl.size)
+    out[slot] = amp
+    return out
+
+
+def _judge(neurons: np.ndarray, amp: np.ndarray, spec: InputSpec) -> np.ndarray | str:
+    """The V_ctrl slot of each listed neuron, or why the neurons or the values are refused."""
     ids = neurons.astype(np.int64)
     if ids.size and (ids.min() < 0 or ids.max() >= spec.n):
         return "neuron_out_of_range"
@@ -78,9 +88,7 @@ def validate(msg, spec: InputSpec, awaited: int, accepted: Container[int] = ()) 
         return "non_finite"
     if ((amp < spec.u_min) | (amp > spec.u_max)).any():
         return "out_of_bounds"
-    out = np.zeros(spec.ctrl.size)
-    out[slot] = amp
-    return out
+    return slot
 
 
 class RecentSteps:
@@ -155,19 +163,10 @@ def validate_plan(msg, spec: InputSpec, awaited: int, last_step: int) -> np.ndar
     amp = np.asarray(msg.amplitudes, dtype=np.float64).reshape(-1)
     if amp.size != steps * neurons.size:
         return "length_mismatch"
-    ids = neurons.astype(np.int64)
-    if ids.size and (ids.min() < 0 or ids.max() >= spec.n):
-        return "neuron_out_of_range"
-    slot = spec.slot_of[ids]
-    if (slot < 0).any():
-        return "neuron_not_ctrl"
-    if np.unique(ids).size != ids.size:
-        return "neuron_repeated"
-    if not np.isfinite(amp).all():
-        return "non_finite"
-    if ((amp < spec.u_min) | (amp > spec.u_max)).any():
-        return "out_of_bounds"
+    slot = _judge(neurons, amp, spec)
+    if isinstance(slot, str):
+        return slot
     out = np.zeros((steps, spec.ctrl.size))
-    if ids.size:
-        out[:, slot] = amp.reshape(steps, ids.size)
+    if neurons.size:
+        out[:, slot] = amp.reshape(steps, neurons.size)
     return out
