@@ -100,10 +100,15 @@ def test_two_lockstep_runs_have_identical_payloads(paper_run):
         assert da == db and len(da) > 0
 
 
+# Long enough that a controller slowed at its start by a busy machine still answers some steps in time.
+RT_STEPS = 200
+
+
 def test_realtime_run_reports_its_clock_counters(tmp_path):
     path = tmp_path / "rt.mcap"
     rc, out, err = launch(
-        ["paper-n15", "--clock", "realtime", "--t-end", "40", "--controller", "random", "--out", str(path)], 120, tmp_path
+        ["paper-n15", "--clock", "realtime", "--t-end", str(RT_STEPS), "--controller", "random", "--out", str(path)],
+        120, tmp_path,
     )
     assert rc == 0, err[-3000:]
     assert "clock realtime" in out and '"late"' in out and '"missing"' in out
@@ -113,7 +118,7 @@ def test_realtime_run_reports_its_clock_counters(tmp_path):
     counts = dict(zip(diag.names, diag.counts.tolist()))
     assert {"late", "missing", "held", "zeroed", "overrun", "accepted"} <= set(counts)
     # Every control step either had its own input or is counted as missing.
-    assert counts["accepted"] + counts["missing"] == 40
+    assert counts["accepted"] + counts["missing"] == RT_STEPS
     (end,) = [e for e in decoded(topics, "events", Event) if e.kind == "end"]
     assert json.loads(end.detail)["counters"] == counts
     # The counts are those of what was applied: the controller's own currents
@@ -121,7 +126,7 @@ def test_realtime_run_reports_its_clock_counters(tmp_path):
     # clock.staleness_ms, or zero.
     sent = {int(c.step): c for c in decoded(topics, "controller/currents", Currents)}
     applied = decoded(topics, "plant/applied", Currents)[INIT:]
-    assert [int(a.step) for a in applied] == list(range(INIT, INIT + 40))
+    assert [int(a.step) for a in applied] == list(range(INIT, INIT + RT_STEPS))
     accepted, held, zeroed, last = set(), 0, 0, None
     for a in applied:
         s, own = int(a.step), sent.get(int(a.step))

@@ -54,9 +54,10 @@ def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_pat
     path = tmp_path / "s.mcap"
     plant = spawn.node("plant", "--zenoh-config", str(paths["plant"]), "--prefix", prefix,
                        "--t-end", "2500", "--set", "controller.name=constant", "--progress", "0")
-    rec = spawn.node("recorder", "--zenoh-config", str(paths["recorder"]), "--prefix", prefix, "--out", str(path))
-    ctl = spawn.node("controller", "--zenoh-config", str(paths["controller"]), "--prefix", prefix)
     plant.wait_for_text("waiting for", 60)
+    # The strangers join before the recorder and the controller, so that the
+    # peers' links to them are up by the time the run goes (the probes below
+    # reach the recorder only over a direct link).
     # A node of this CA, but not the controller: it links up, and its puts on currents are denied.
     intruder = session(paths["recorder"])
     # No certificate at all, and the wrong password: neither gets a link.
@@ -64,6 +65,8 @@ def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_pat
     wrong = session(paths["recorder"], **{"transport/auth/usrpwd/password": "guess"})
     # A second controller identity: it may put currents, but nothing under plant/.
     posing = session(paths["controller"])
+    rec = spawn.node("recorder", "--zenoh-config", str(paths["recorder"]), "--prefix", prefix, "--out", str(path))
+    ctl = spawn.node("controller", "--zenoh-config", str(paths["controller"]), "--prefix", prefix)
     awaited, stop, sent, peers = [INIT], threading.Event(), [0], {"intruder": 0, "plain": 0, "wrong": 0}
     watch = intruder.declare_subscriber(
         k.potentials, lambda s: awaited.__setitem__(0, int.from_bytes(s.payload.to_bytes()[4:12], "little"))
@@ -89,7 +92,7 @@ def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_pat
     t = threading.Thread(target=forge, daemon=True)
     t.start()
     try:
-        assert plant.wait(90) == 0, plant.err[-3000:]
+        assert plant.wait(90) == 0, plant.err[-3000:] + rec.err[-2000:] + ctl.err[-2000:]
         assert ctl.wait(20) == 0 and rec.wait(20) == 0, rec.err[-2000:]
     finally:
         stop.set()
