@@ -80,27 +80,20 @@ def summarize(rows: list[dict[str, Any]], solve_ms: Iterable[np.ndarray]) -> dic
     }
 
 
-def identified(cfg: config.Config, plant_cfg: config.Config, seed: int, explore_ms: float):
+def identified(plant_cfg: config.Config, seed: int, explore_ms: float):
     """A model identified from `explore_ms` of the random controller on the plant, and how it compares."""
+    import dataclasses
+
     from spikeloop import identify
-    from spikeloop.network import generate
     from spikeloop.plant import jittered_params
 
     dt = plant_cfg.neuron.dt
     steps = max(2, int(explore_ms / dt))  # whole steps, and a schedule the config accepts
-    sets = {"task": {"t_e": steps * dt, "t_s": (steps // 2) * dt}}
-    explore = config.from_dict(_merge(plant_cfg.to_dict(), sets))
+    explore = plant_cfg.replace(task=dataclasses.replace(plant_cfg.task, t_e=steps * dt, t_s=(steps // 2) * dt))
     ep = episode.run(explore, seed, "random", plant_cfg=explore)
     fit = identify.from_episode(ep)
-    truth = generate(plant_cfg, seed)
-    quality = identify.compare(fit.model, truth, jittered_params(plant_cfg, truth.n, seed), min_fires=3, fires=fit.fires)
+    quality = identify.compare(fit.model, ep.net, jittered_params(plant_cfg, ep.net.n, seed), min_fires=3, fires=fit.fires)
     return fit.model, quality
-
-
-def _merge(d: dict, sets: dict) -> dict:
-    for sec, vals in sets.items():
-        d.setdefault(sec, {}).update(vals)
-    return d
 
 
 def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool = True,
@@ -113,7 +106,7 @@ def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool =
     for seed in seeds:
         model = None
         if identify_ms is not None:
-            model, quality = identified(cfg, pcfg, seed, identify_ms)
+            model, quality = identified(pcfg, seed, identify_ms)
             fits.append(quality)
         ep = episode.run(cfg, seed, controller, plant_cfg=plant_cfg, model=model)
         rows.append(seed_row(ep))
