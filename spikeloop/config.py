@@ -186,6 +186,27 @@ class ControllerConfig:
     # most anytime_budget x the real time of the steps it commits: a plan must
     # be ready before the one in use runs out, or steps go without input.
     anytime_budget: float = 0.0
+    # "tdu" (spikeloop/tdu.py): tdu_plans plans optimised at once by Adam
+    # (step tdu_lr) through the exact map with surrogate gradients (threshold
+    # and reset: 1 / (1 + tdu_beta |v - v_peak|)^2); tdu_first_iterations Adam
+    # steps on the first solve, tdu_iterations after a deviation from the
+    # plan's prediction, tdu_steady_iterations while the plant follows it.
+    tdu_plans: int = 64
+    tdu_first_iterations: int = 30
+    tdu_iterations: int = 3
+    tdu_steady_iterations: int = 3
+    tdu_lr: float = 0.5
+    tdu_beta: float = 0.1
+    # starts: bang-bang plans, each with an on-probability drawn from
+    # [0.02, tdu_start_density]; tdu_reset_gradient lets the surrogate carry
+    # gradient through the reset too (off: measured worse, README.md).
+    tdu_start_density: float = 0.15
+    tdu_reset_gradient: bool = False
+    # The combination with the search: tdu_first_search_rounds (first solve)
+    # and tdu_search_rounds (later solves) rounds of the "default" search run
+    # first, and its best plan joins the batch; 0 is gradient TDU alone.
+    tdu_first_search_rounds: int = 0
+    tdu_search_rounds: int = 0
     dtype: str = "float64"
     device: str = "cpu"
     seed_offset: int = 1_000_003
@@ -448,6 +469,9 @@ _RULES: dict[str, dict[str, tuple]] = {
         "violation_weight": _NONNEG, "anytime_budget": _NONNEG, "event_tolerance": _FINITE, "steady_rounds": _COUNT,
         "dtype": _one_of("float32", "float64"), "device": (lambda x: bool(x.strip()), "a device name such as cpu or cuda"),
         "seed_offset": _COUNT, "constant": _FINITE,
+        "tdu_plans": _AT_LEAST_1, "tdu_first_iterations": _COUNT, "tdu_iterations": _COUNT,
+        "tdu_steady_iterations": _COUNT, "tdu_first_search_rounds": _COUNT, "tdu_search_rounds": _COUNT, "tdu_lr": _POSITIVE, "tdu_beta": _POSITIVE,
+        "tdu_start_density": (lambda x: _finite(x) and 0.02 <= x <= 1, "in [0.02, 1]"),
     },
     "clock": {
         "mode": _one_of("lockstep", "realtime"), "speed": _POSITIVE, "staleness_ms": _NONNEG,

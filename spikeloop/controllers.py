@@ -83,6 +83,9 @@ REGISTRY: dict[str, Factory | str] = {
     "random": RandomControl,
     "paper": "spikeloop.mpc:PaperTDUMPC",
     "default": "spikeloop.mpc:DefaultMPC",
+    # the exact-model search under its own name; "default" is it while it measures best
+    "search": "spikeloop.mpc:DefaultMPC",
+    "tdu": "spikeloop.tdu:TDUMPC",
     "anytime": "spikeloop.anytime:AnytimeController",
 }
 

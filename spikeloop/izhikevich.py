@@ -69,7 +69,7 @@ def fired(v, p: IzhikevichParams):
     return v >= p.v_peak
 
 
-def step(v, u, current, p: IzhikevichParams):
+def step(v, u, current, p: IzhikevichParams, surrogate=None):
     """One step of the map: (v[k], u[k], I[k]) -> (v[k+1], u[k+1]).
 
     A neuron at or above v_peak is reset by subtracting (v_peak - c), not set to
@@ -78,13 +78,25 @@ def step(v, u, current, p: IzhikevichParams):
 
     a, b, c, d may be scalars or per-neuron arrays (shape (n,), heterogeneous
     neurons) that broadcast against v; numpy arrays also work with torch v.
+
+    ``surrogate`` (torch only): a function of v whose value is the fire
+    indicator and whose gradient is a surrogate of the threshold's.  The step's
+    values stay exactly the map's (it enters as ``g - g.detach()``, which is
+    zero), but its gradient then flows through the spike decision into the
+    reset, as in surrogate-gradient training of spiking networks.
     """
     a, b, c, d = _like(p.a, v), _like(p.b, v), _like(p.c, v), _like(p.d, v)
     spike = fired(v, p)
     v_euler = v + (0.04 * v * v + 5.0 * v + 140.0 - u + current) * p.dt
     u_euler = u + (a * (b * v - u)) * p.dt
-    v_next = _where(spike, v - (p.v_peak - c), v_euler)
-    u_next = _where(spike, u + d, u_euler)
+    v_reset, u_reset = v - (p.v_peak - c), u + d
+    v_next = _where(spike, v_reset, v_euler)
+    u_next = _where(spike, u_reset, u_euler)
+    if surrogate is not None:
+        g = surrogate(v)
+        g = g - g.detach()
+        v_next = v_next + g * (v_reset - v_euler)
+        u_next = u_next + g * (u_reset - u_euler)
     return v_next, u_next
 
 

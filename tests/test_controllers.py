@@ -32,10 +32,10 @@ def registry():
 def test_builtins_are_named_without_importing_them():
     code = (
         "import sys; from spikeloop import controllers;"
-        "print(controllers.names()); print(sorted(m for m in ('spikeloop.mpc', 'spikeloop.anytime', 'torch') if m in sys.modules))"
+        "print(controllers.names()); print(sorted(m for m in ('spikeloop.mpc', 'spikeloop.anytime', 'spikeloop.tdu', 'torch') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
-    assert out == ["['anytime', 'constant', 'default', 'none', 'paper', 'random']", "[]"]
+    assert out == ["['anytime', 'constant', 'default', 'none', 'paper', 'random', 'search', 'tdu']", "[]"]
 
 
 def test_make_resolves_a_builtin_by_its_place(n15):
