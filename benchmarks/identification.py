@@ -60,10 +60,14 @@ def control_rows(presets, seeds):
             "noise.current_std=1.0": config.load(preset, ["noise.current_std=1.0"]),
             "noise + jitter (true network)": config.load(preset, NOISY),
         }
-        res = {k: [] for k in list(plants) + ["noise + jitter (identified model, 2 s)", "noise + jitter, no control"]}
+        res = {k: [] for k in list(plants) + ["neuron.jitter=0.1 (identified model, 2 s)",
+                                              "noise + jitter (identified model, 2 s)", "noise + jitter, no control"]}
         for seed in seeds:
             for k, pc in plants.items():
                 res[k].append(episode.run(cfg, seed, "default", plant_cfg=pc))
+            ep, _ = explore(preset, seed, 2000, ["neuron.jitter=0.1"])
+            res["neuron.jitter=0.1 (identified model, 2 s)"].append(episode.run(
+                cfg, seed, "default", plant_cfg=plants["neuron.jitter=0.1"], model=identify.from_episode(ep).model))
             ep, _ = explore(preset, seed, 2000, NOISY)
             fit = identify.from_episode(ep)
             noisy = plants["noise + jitter (true network)"]
