@@ -19,6 +19,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from spikeloop import config
 from spikeloop.objective import PAPER
 
 # 10 Adam steps per stage is the controller's default (1x); 4000 is about the paper's 106 s per step here
@@ -30,16 +31,28 @@ DEFAULT_POINTS = [
 ]
 
 
+class PointFailed(Exception):
+    pass
+
+
 def parse_point(text: str) -> tuple[str, int, int, int]:
     try:
-        preset, it, a, b = text.split(":")
-        return preset, int(it), int(a), int(b)
+        preset, it, a, b = text.rsplit(":", 3)
+        point = preset, int(it), int(a), int(b)
     except ValueError:
         raise argparse.ArgumentTypeError(f"a point reads PRESET:ITERATIONS:A:B, not {text!r}") from None
+    if point[1] < 0 or not 0 <= point[2] < point[3]:
+        raise argparse.ArgumentTypeError(f"{text!r}: ITERATIONS >= 0 and seeds 0 <= A < B")
+    try:
+        config.load(preset)
+    except config.ConfigError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
+    return point
 
 
 def path_of(out: Path, preset: str, it: int, a: int, b: int) -> Path:
-    return out / f"{preset}_it{it}_s{a}-{b}.json"
+    # a TOML file's point is named by its stem: the file stays in `out`
+    return out / f"{Path(preset).stem}_it{it}_s{a}-{b}.json"
 
 
 def run_point(out: Path, preset: str, it: int, a: int, b: int) -> dict:
@@ -47,11 +60,17 @@ def run_point(out: Path, preset: str, it: int, a: int, b: int) -> dict:
     if not p.exists():
         cmd = [sys.executable, "-m", "spikeloop", "evaluate", preset, "--seeds", f"{a}:{b}",
                "--controller", "paper", "--set", f"controller.iterations={it}", "--json"]
-        res = subprocess.run(cmd, capture_output=True, text=True, check=True)
-        tmp = p.with_suffix(".tmp")
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode:
+            why = (res.stderr.strip().splitlines() or [f"exit status {res.returncode}"])[-1]
+            raise PointFailed(f"point {preset}:{it}:{a}:{b} failed: {why}")
+        tmp = p.with_name(p.name + ".tmp")
         tmp.write_text(res.stdout)
-        tmp.replace(p)
-    return json.loads(p.read_text())
+        tmp.replace(p)  # complete or absent: an interrupted point runs again
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError:
+        raise PointFailed(f"{p} is not an evaluate --json result; remove it to run the point again") from None
 
 
 def row(preset: str, it: int, d: dict) -> dict:
@@ -85,16 +104,18 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
-    for preset, colour in (("paper-n15", "C0"), ("paper-n30", "C1")):
+    presets = sorted({r["preset"] for r in rows})
+    for i, preset in enumerate(presets):
+        colour = f"C{i}"
         rs = sorted((r for r in rows if r["preset"] == preset), key=lambda r: r["iterations"])
-        if not rs:
-            continue
         t = [r["median_solve_s"] for r in rs]
         ax1.plot(t, [100 * r["success"] / r["n"] for r in rs], "o-", color=colour, label=f"{preset} `paper`")
         ax2.plot(t, [r["median_objective"] for r in rs], "o-", color=colour, label=f"{preset} `paper`")
         for r, x in zip(rs, t):
             ax2.annotate(f"{r['budget']:g}x, {r['n']} net", (x, r["median_objective"]), fontsize=7)
-        ref = PAPER[preset]
+        ref = PAPER.get(preset)
+        if ref is None:
+            continue
         ax1.plot([ref["solve_s"]], [100], "*", color=colour, ms=12, label=f"the paper ({preset}, one network)")
         ax2.plot([ref["solve_s"]], [ref["objective"]], "*", color=colour, ms=12)
     for ax, label in ((ax1, "success (% of networks)"), (ax2, "median objective")):
@@ -111,15 +132,32 @@ def plot(rows: list[dict], path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True, help="folder for the per-point JSON files (kept, resumed)")
-    ap.add_argument("--points", type=parse_point, nargs="+", default=[parse_point(p) for p in DEFAULT_POINTS])
-    ap.add_argument("--plot", type=Path, help="write the figure here (PNG)")
+    ap.add_argument("--points", type=parse_point, nargs="+", default=None, metavar="PRESET:ITERATIONS:A:B",
+                    help="the points to run (default: " + " ".join(DEFAULT_POINTS) + ")")
+    ap.add_argument("--plot", type=Path, help="write the figure here (PNG; its folder is created)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-    rows = [row(p, it, run_point(args.out, p, it, a, b)) for p, it, a, b in args.points]
-    print(json.dumps(rows, indent=1) if args.json else table(rows))
-    if args.plot:
-        plot(rows, args.plot)
+    points = args.points or [parse_point(p) for p in DEFAULT_POINTS]
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        if args.plot:
+            args.plot.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        ap.error(f"cannot use {exc.filename}: {exc.strerror}")
+    rows, failed = [], None
+    for p, it, a, b in points:
+        try:
+            rows.append(row(p, it, run_point(args.out, p, it, a, b)))
+        except PointFailed as exc:
+            failed = str(exc)
+            break
+    if rows:
+        print(json.dumps(rows, indent=1) if args.json else table(rows))
+        if args.plot:
+            plot(rows, args.plot)
+    if failed:
+        print(f"paper_budget: error: {failed}", file=sys.stderr)
+        return 1
     return 0
 
 

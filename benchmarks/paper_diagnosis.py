@@ -207,16 +207,35 @@ def print_tables(rows: list[dict]) -> None:
                   f"{sv['samples_below']:13.2f} {sv['mean_input']:6.1f}  {first}")
 
 
+def _at_least_2(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 2:
+        raise argparse.ArgumentTypeError(f"a whole number >= 2, not {text!r}")
+    return n
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--presets", default="paper-n15,paper-n30")
     ap.add_argument("--seeds", default="0:4")
-    ap.add_argument("--plans", type=int, default=512, help="random whole-run plans per seed")
+    ap.add_argument("--plans", type=_at_least_2, default=512, help="random whole-run plans per seed (>= 2)")
     ap.add_argument("--rng", type=int, default=0, help="seed of the plan sampler")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    rows = [diagnose(p, s, args.plans, args.rng) for p in args.presets.split(",") for s in parse_seeds(args.seeds)]
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
+    try:  # every input is checked before the first diagnosis runs
+        seeds = parse_seeds(args.seeds)
+        for p in presets:
+            config.load(p)
+    except config.ConfigError as exc:
+        ap.error(str(exc))
+    if not presets:
+        ap.error("--presets names no preset")
+    rows = [diagnose(p, s, args.plans, args.rng) for p in presets for s in seeds]
     if args.json:
         for r in rows:
             print(json.dumps(r))

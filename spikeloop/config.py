@@ -101,8 +101,10 @@ class TaskConfig:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    # Registered controller: "default" (exact-model search + TDU refinement),
-    # "paper" (TDU-MPC as in Aizawa et al.), or a baseline none/constant/random.
+    # Registered controller (spikeloop.controllers.REGISTRY): "default" (the
+    # exact-model search, also named "search"), "paper" (TDU-MPC as in Aizawa
+    # et al.), "tdu" (gradient TDU-MPC), "anytime" (the real-time executor and
+    # its planner), or a baseline none/constant/random.
     name: str = "default"
     # Prediction horizon T in steps (the paper's T = 10).  Both MPCs cut it at
     # the end of the episode: the task is only defined on [0, T_e].
@@ -188,7 +190,7 @@ class ControllerConfig:
     anytime_budget: float = 0.0
     # "tdu" (spikeloop/tdu.py): tdu_plans plans optimised at once by Adam
     # (step tdu_lr) through the exact map with surrogate gradients (threshold
-    # and reset: 1 / (1 + tdu_beta |v - v_peak|)^2); tdu_first_iterations Adam
+    # and, with tdu_reset_gradient, the reset: 1 / (1 + tdu_beta |v - v_peak|)^2); tdu_first_iterations Adam
     # steps on the first solve, tdu_iterations after a deviation from the
     # plan's prediction, tdu_steady_iterations while the plant follows it.
     tdu_plans: int = 64

@@ -7,17 +7,19 @@ onto the input bounds, receding horizon, warm start).  What differs, and why:
 - The unrolled model is the plant's exact map (``izhikevich.step``), not a
   soft stand-in: its forward values are the plant's, so every iterate's fire
   counts are exact and the best plan ever seen is kept by the task's own score
-  (``DefaultMPC.score``).  Gradients pass the spike threshold and the reset
-  through a surrogate (the fast-sigmoid derivative of Zenke & Ganguli's
-  SuperSpike) and the synaptic drive through a wider sigmoid
+  (``DefaultMPC.score``).  Gradients pass the spike threshold through a
+  surrogate (the fast-sigmoid derivative of Zenke & Ganguli's SuperSpike),
+  and through the reset too with ``tdu_reset_gradient`` (off by default:
+  measured worse), and the synaptic drive's through a wider sigmoid
   (``mpc.SurrogateDrive``): the true ones are zero almost everywhere.
 - The cost is what Table I asks for, made differentiable: fire counts per
   module and phase (observed so far plus predicted, the surrogate giving them
   a gradient), the objective minus ``violation_weight`` times a hinge on the
   2x criterion.  The paper's potential-increment cost rewards V1 fires that
   carry over into I2 (README.md, "Control quality").
-- A batch of ``tdu_plans`` plans is optimised at once, from bang-bang and
-  uniform random starts, and carried to the next step shifted.
+- A batch of ``tdu_plans`` plans is optimised at once, from sparse bang-bang
+  random starts, and carried to the next step shifted.  With
+  ``tdu_search_rounds`` the search's best plan joins the batch.
 
 Re-planning is event triggered as in ``default``: while the plant follows the
 plan's prediction, ``tdu_steady_iterations`` Adam steps a solve.
@@ -148,7 +150,8 @@ class TDUMPC(DefaultMPC):
         rounds = c.tdu_first_search_rounds if first else c.tdu_search_rounds
         if rounds > 0:
             # the combination: the search's best plan joins the batch the gradient trains
-            starts[1] = self._search(k, v, u, starts[0] if prev is not None else np.full((hz, nc), self.lo), rounds)[0]
+            found = self._search(k, v, u, starts[0] if prev is not None else np.full((hz, nc), self.lo), rounds)[0]
+            starts = np.concatenate([starts, found[None]])
         best, _ = self._optimise(k, v, u, starts, iterations)
         # the pick is confirmed on the numpy model, against the shifted plan it replaces
         score = self.score(k, m.fires_exact(v, u, best[None]))[0]

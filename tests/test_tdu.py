@@ -99,3 +99,10 @@ def test_the_combination_puts_the_searchs_plan_in_the_batch():
     ctl._search = lambda *a: seen.append(a[-1]) or orig(*a)
     ctl.act(0, v, u)
     assert seen == [2]
+
+
+def test_a_batch_of_one_plan_takes_the_searchs_plan_beside_it():
+    cfg = config.load("paper-n15", SMALL + ["controller.tdu_plans=1", "controller.tdu_first_search_rounds=1",
+                                            "controller.candidates=8"])
+    ep = episode.run(cfg, 0, "tdu")
+    assert ep.i_ctrl.shape == (cfg.n_steps, 5)
