@@ -92,6 +92,7 @@ def make_policy(node: runtime.Node, cfg, net: Network, seed: int, closers: list)
         ctl.on_count = node.count  # plan ages and plan swaps go out with the node's diagnostics
         if cfgmod.plant_executes(cfg):
             ctl.transit = PLAN_TRANSIT  # its plans go to the plant's executor, over the bus
+            ctl.start_on_plan = cfg.clock.start_on_plan
         return ctl
     return controllers.make(cfg, net, seed, name)
 
@@ -173,9 +174,18 @@ class Loop:
         self.node.publish_counters(force=True)
         return 1 if ev.kind == EventKind.ERROR or self.planner_failed else 0
 
+    # seconds between idle() calls while no message arrives (None: never)
+    tick_s: float | None = None
+
+    def idle(self) -> None:
+        """No message for tick_s."""
+
     def run(self) -> int:
         node = self.node
-        for m in node:
+        for m in node.events(self.tick_s):
+            if m is None:
+                self.idle()
+                continue
             # Observe every step that is waiting but answer only the newest: a
             # controller slower than a real-time plant must not fall further
             # behind by answering steps that are already gone.
@@ -220,6 +230,19 @@ class PlanLoop(Loop):
         self.withdrawn_at: float | None = None
         self.nc = self.ctrl.size
 
+    @property
+    def tick_s(self) -> float | None:
+        # a plant waiting for its first plan sends no potentials meanwhile: the planner is polled anyway
+        return 0.002 if self.anytime and self.ctl.start_on_plan else None
+
+    def idle(self) -> None:
+        if self.anytime:
+            self.publish_plans(self.ctl.collect())
+
+    def publish_plans(self, plans) -> None:
+        for plan in plans:
+            self.publish(plan.k_obs + self.init_steps, plan.s0 + self.init_steps, plan.currents, plan.solve_s * 1e3)
+
     def publish(self, made_at: int, first_step: int, rows: np.ndarray, solve_ms: float) -> None:
         lo, hi = self.cfg.controller.u_min, self.cfg.controller.u_max
         self.plan_id += 1
@@ -235,8 +258,7 @@ class PlanLoop(Loop):
             cur = np.asarray(self.ctl.act(kc, v, u_hat), dtype=np.float64)
             self.publish(step, step, cur, (time.perf_counter() - t0) * 1e3)
             return
-        for plan in self.ctl.observe_ahead(kc, v, u_hat):
-            self.publish(plan.k_obs + self.init_steps, plan.s0 + self.init_steps, plan.currents, plan.solve_s * 1e3)
+        self.publish_plans(self.ctl.observe_ahead(kc, v, u_hat))
         if self.ctl.failed is None:
             return
         if not self.planner_failed:

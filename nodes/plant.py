@@ -118,6 +118,7 @@ class PlantNode:
         self.runinfo = run_info(cfg, net, int(self.args.seed))
         self.runinfo_bytes = encode(self.runinfo)
         self.executor: PlanExecutor | None = None
+        self.start_wait_ms: float | None = None  # clock.start_on_plan: the wait for the first plan
         self.ctrl_u32 = self.spec.ctrl.astype(np.uint32)  # once, not per step
         self.idle_s = 0.0  # time spent waiting in the inbox (the rest of a step is work)
         self.busy_ms = array("d")  # per control step: wall time not spent waiting, ms
@@ -422,9 +423,22 @@ class PlantNode:
         self.last = (s, row, held.solve_ms)
         return row, held.solve_ms
 
+    def wait_first_plan(self, s: int, take_at: float) -> float:
+        """clock.start_on_plan: wait (at most clock.step_timeout_s) for a plan covering step s, then
+        restart the real-time clock from now; returns step s's new deadline."""
+        t = time.monotonic()
+        self.pump(t + self.cfg.clock.step_timeout_s,
+                  lambda: self.executor.entry(s) is not None or self.ctl_lost is not None)
+        waited = time.monotonic() - t
+        self.start_wait_ms = waited * 1e3
+        self.t0 += waited
+        return take_at + waited
+
     def executor_summary(self) -> dict:
         return {
             "executor": "plant",
+            # how long the control phase's clock waited for the first plan (clock.start_on_plan)
+            "start_wait_ms": self.start_wait_ms,
             "plan_lead_steps": latency_stats(self.plan_lead),
             "plan_age_steps": latency_stats(self.plan_age),
         }
@@ -467,6 +481,8 @@ class PlantNode:
         for c in counters:
             c.add(s - self.init_steps, v)
         if s == self.init_steps:
+            if self.executor is not None and self.cfg.clock.start_on_plan:
+                take_at = self.wait_first_plan(s, take_at)
             self.last_input_at = time.monotonic()
         cur, ms = self.control_input(s, take_at)
         self.out_applied.put(Currents(s, self.ctrl_u32, cur, ms))
@@ -476,7 +492,7 @@ class PlantNode:
         cfg = self.cfg
         self.begin()
         period = self.dt / cfg.clock.speed / 1e3 if self.realtime else None
-        t0 = time.monotonic()
+        self.t0 = t0 = time.monotonic()
         self.all_n = np.arange(self.net.n, dtype=np.uint32)
         every = self.args.progress if self.args.progress is not None else max(1, cfg.n_steps // 5)
         fires = FireCounter(cfg, self.net.v1, self.net.v2)
@@ -486,7 +502,7 @@ class PlantNode:
         for s in range(total):
             take_at = None
             if period is not None:
-                take_at = t0 + (s + 1) * period
+                take_at = self.t0 + (s + 1) * period
                 if time.monotonic() > take_at:
                     self.count("overrun")  # the plant itself fell behind its clock
             t_step, idle = time.monotonic(), self.idle_s

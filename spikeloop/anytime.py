@@ -385,6 +385,10 @@ class AnytimeController:
         # 0: this object answers every step (answer).  PLAN_TRANSIT: it publishes
         # its plans to the plant's executor (observe_ahead) and answers nothing.
         self.transit = 0
+        # with the plant's executor and clock.start_on_plan: the plant waits at
+        # the first control step for a plan made for it, so the first plan has
+        # no delay and nothing the plant did can have overtaken it
+        self.start_on_plan = False
         self.reset()
 
     def reset(self) -> None:
@@ -448,7 +452,8 @@ class AnytimeController:
         if self.sync:
             return 0
         if not self.installed:
-            return self.first_delay  # the first search is the large one
+            # the first search is the large one, unless the plant waits for it
+            return 0 if self.start_on_plan else self.first_delay
         if not self.plan_times:
             return self.period
         return int(math.ceil(DELAY_FACTOR * max(self.plan_times) / self.step_s)) + DELAY_MARGIN + self.transit
@@ -631,7 +636,8 @@ class AnytimeController:
         deviation triggers a new plan.
         """
         self.observe(k, v, u)
-        self.answered = k + self.transit  # the steps the plant may have taken before a plan sent now arrives
+        # the steps the plant may have taken before a plan sent now arrives; none while it waits for the first
+        self.answered = k - 1 if self.start_on_plan and not self.installed else k + self.transit
         done = self.collect()
         e = self.schedule.get(k)  # what the plant's executor applies at k, as far as this side knows
         if e is None:

@@ -246,6 +246,13 @@ class ClockConfig:
     # valid plan covering it, so no step waits for a round trip over the bus.
     # Lockstep waits for every step's Currents whatever this says.
     executor: str = "controller"
+    # executor = "plant": the control phase's clock starts once the first plan
+    # is in.  The plant waits at the first control step (at most
+    # step_timeout_s) for a plan made for that very step, then steps in real
+    # time from there; the experiment starts when its controller is ready,
+    # instead of running its first hundreds of steps without input while the
+    # first plan is being made.  false: the clock never waits.
+    start_on_plan: bool = True
 
 
 @dataclass(frozen=True)

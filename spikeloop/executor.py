@@ -95,6 +95,9 @@ def render(summary: dict) -> list[str]:
     lines = []
     lead, age, busy = (summary.get(k) or {} for k in ("plan_lead_steps", "plan_age_steps", "step_busy_ms"))
     if summary.get("executor") == "plant":
+        if summary.get("start_wait_ms") is not None:
+            lines.append(f"control clock started after {summary['start_wait_ms']:.0f} ms waiting for the first plan "
+                         "(clock.start_on_plan)")
         if lead.get("n"):
             lines.append(
                 f"plan lead [steps] over {lead['n']} applied steps (plant: plan arrived -> its first step): "

@@ -441,6 +441,25 @@ def test_published_plans_are_what_the_controller_holds_as_committed():
     assert ctl.delay() >= anytime.DELAY_MARGIN + anytime.PLAN_TRANSIT
 
 
+def test_with_start_on_plan_the_first_plan_is_for_the_step_the_plant_waits_at():
+    """clock.start_on_plan: the plant holds the first control step until a plan for it is in."""
+    cfg, net = setup(event_tolerance=1e300)
+    sp = ScriptedPlanner()
+    ctl = AnytimeController(cfg, net, 1, planner=sp, step_s=1e-3)
+    ctl.transit, ctl.first_delay, ctl.start_on_plan = anytime.PLAN_TRANSIT, 300, True
+    v, u = np.full(net.n, -65.0), np.full(net.n, -13.0)
+    assert ctl.observe_ahead(0, v, u) == [] and sp.requests[-1].s0 == 0  # no delay: the plant waits
+    sp.out.append(marked_plan(sp.requests[-1]))
+    (plan,) = ctl.collect()  # polled while no potentials come: not late although its first step is 0
+    assert plan.s0 == 0 and ctl.schedule[0][1] == 0
+    ex = PlanExecutor()
+    ex.install(plan.s0, plan.currents, plan.k_obs, 0)
+    assert ex.entry(0) is not None
+    for k in range(1, 40):
+        ctl.observe_ahead(k, v, u)
+    assert all(r.s0 > r.k_obs + anytime.PLAN_TRANSIT for r in sp.requests[1:])  # then the usual lead
+
+
 class CrashingPlanner(ScriptedPlanner):
     """Hands back the scripted plans, then dies."""
 

@@ -115,7 +115,7 @@ def test_the_plants_executor_applies_plans_to_their_steps_only(spawn, port, pref
         plant = spawn.node(
             "plant", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder", "--clock", "realtime",
             "--set", f"task.t_e={n_steps}", "--set", "clock.executor=plant", "--set", "clock.speed=0.05",
-            "--wait-timeout", "60", "--progress", "0",
+            "--wait-timeout", "60", "--progress", "0", "--set", "clock.start_on_plan=false",
         )
         token = ses.liveliness().declare_token(k.alive("controller"))  # noqa: F841
         applied = {}
@@ -187,7 +187,10 @@ def test_realtime_run_with_the_plant_executor_covers_or_counts_every_step(tmp_pa
     ctl = r.counters()["controller"]
     assert ctl["plans_published"] >= c["plans_installed"]
     plans = r.decoded(r.keys().plans, Plan)  # recorded like every other key of the contract
-    assert len(plans) == ctl["plans_published"] and all(p.first_step > p.made_at for _, p in plans)
+    assert len(plans) == ctl["plans_published"] and all(p.first_step > p.made_at for _, p in plans[1:])
+    # clock.start_on_plan: the plant waited at the first control step for a plan made for it
+    init = r.run().config.init.steps
+    assert plans[0][1].first_step == plans[0][1].made_at == init and end["start_wait_ms"] > 0
     rep = subprocess.run([sys.executable, "-m", "spikeloop", "report", str(out)], cwd=REPO, capture_output=True,
                          text=True, timeout=120)
     assert rep.returncode == 0 and "plan lead [steps]" in rep.stdout
