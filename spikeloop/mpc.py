@@ -289,6 +289,14 @@ class DefaultMPC(_MPC):
         self.seen[j] += f[self.net.v1].sum()
         self.seen[j + 1] += f[self.net.v2].sum()
 
+    def _horizon(self, k: int) -> int:
+        """Steps planned at k, cut at the end of the episode."""
+        c, m = self.cfg.controller, self.model
+        left = m.k_end - k
+        # full_horizon looks one schedule period (2 T_s) ahead, which is the
+        # whole paper run; a long run (--t-end) must not plan its every step.
+        return max(1, min(left, 2 * m.k_switch) if c.full_horizon else min(c.horizon, left))
+
     def _on_plan(self, v: np.ndarray, u: np.ndarray) -> bool:
         """Whether the plant is where the current plan said it would be."""
         tol = self.cfg.controller.event_tolerance
@@ -339,10 +347,7 @@ class DefaultMPC(_MPC):
         v = np.asarray(v, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
         self._observe(k, v)
-        left = m.k_end - k
-        # full_horizon looks one schedule period (2 T_s) ahead, which is the
-        # whole paper run; a long run (--t-end) must not plan its every step.
-        hz = max(1, min(left, 2 * m.k_switch) if c.full_horizon else min(c.horizon, left))
+        hz = self._horizon(k)
         nc = self.net.ctrl.size
         if self.plan is not None and c.warm_start:
             start = np.concatenate([self.plan[1:], self.plan[-1:]])[:hz]

@@ -134,8 +134,7 @@ class TDUMPC(DefaultMPC):
         v = np.asarray(v, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
         self._observe(k, v)
-        left = m.k_end - k
-        hz = max(1, min(left, 2 * m.k_switch) if c.full_horizon else min(c.horizon, left))
+        hz = self._horizon(k)
         nc = self.net.ctrl.size
         first = self.pop is None
         on_plan = self._on_plan(v, u)
