@@ -60,7 +60,7 @@ def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, ex
     for s in sets:
         cmd += ["--set", s]
     t0 = time.monotonic()
-    row: dict = {"preset": preset, "seed": seed, "executor": executor, "command": " ".join(["spikeloop run", *cmd[3:]])}
+    row: dict = {"preset": preset, "seed": seed, "executor": executor, "command": " ".join(["spikeloop", *cmd[3:]])}
     # A run that hangs must cost one row, not the whole benchmark: the launcher
     # leads its own process group, so the nodes go with it.
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
