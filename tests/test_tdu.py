@@ -47,12 +47,17 @@ def test_spike_surrogate_is_the_fire_indicator_forward_and_nonzero_far_below_thr
     assert g[0] > 1e-3  # the sigmoid's true slope there is ~1e-14
 
 
-def test_the_unrolled_forward_counts_the_exact_models_fires():
-    cfg = config.load("paper-n15", SMALL)
-    pl, v, u = state_after_init(cfg, 2)
-    ctl = controllers.make(cfg, pl.net, 2, "tdu")
+def tdu_at_step_0(seed, extra=()):
+    """A fresh tdu controller, the state it sees at control step 0, and a batch of its starts."""
+    cfg = config.load("paper-n15", SMALL + list(extra))
+    pl, v, u = state_after_init(cfg, seed)
+    ctl = controllers.make(cfg, pl.net, seed, "tdu")
     ctl.reset()
-    plans = ctl._starts(20, pl.net.ctrl.size)
+    return cfg, ctl, v, u, ctl._starts(20, pl.net.ctrl.size)
+
+
+def test_the_unrolled_forward_counts_the_exact_models_fires():
+    cfg, ctl, v, u, plans = tdu_at_step_0(2)
     m = ctl.model
     fires = ctl._rollout(m.tensor(v), m.tensor(u), m.tensor(plans)).detach().numpy()
     np.testing.assert_array_equal(fires, m.fires_exact(v, u, plans))
@@ -60,11 +65,7 @@ def test_the_unrolled_forward_counts_the_exact_models_fires():
 
 
 def test_optimisation_never_returns_a_plan_worse_than_its_starts():
-    cfg = config.load("paper-n15", SMALL)
-    pl, v, u = state_after_init(cfg, 1)
-    ctl = controllers.make(cfg, pl.net, 1, "tdu")
-    ctl.reset()
-    starts = ctl._starts(20, pl.net.ctrl.size)
+    cfg, ctl, v, u, starts = tdu_at_step_0(1)
     m = ctl.model
     start_best = ctl.score(0, m.fires_exact(v, u, starts)).max()
     best, score = ctl._optimise(0, v, u, starts, 6)
@@ -90,10 +91,7 @@ def test_tdu_with_its_defaults_succeeds_where_the_gradient_finds_a_plan():
 
 
 def test_the_combination_puts_the_searchs_plan_in_the_batch():
-    cfg = config.load("paper-n15", SMALL + ["controller.tdu_first_search_rounds=2", "controller.candidates=16"])
-    pl, v, u = state_after_init(cfg, 1)
-    ctl = controllers.make(cfg, pl.net, 1, "tdu")
-    ctl.reset()
+    _, ctl, v, u, _ = tdu_at_step_0(1, ["controller.tdu_first_search_rounds=2", "controller.candidates=16"])
     seen = []
     orig = ctl._search
     ctl._search = lambda *a: seen.append(a[-1]) or orig(*a)
