@@ -146,7 +146,7 @@ def diagnose(preset: str, seed: int, n_plans: int, rng_seed: int) -> dict:
                     "sample_best_cost": float(sample_wc.min())}
     zeros = [(h, j) for h in range(2, hz + 1) for j in range(h - 1) if init["norm"][h - 1, j] == 0.0]
     return {
-        "preset": preset, "seed": seed, "horizon": hz, "init_input": x0,
+        "preset": preset, "seed": seed, "horizon": hz, "n_steps": cfg.n_steps, "init_input": x0,
         "grad_norm": [[None if np.isnan(x) else float(x) for x in row] for row in init["norm"]],
         "stage1_zero": bool(init["norm"][0, 0] == 0.0), "last_entry_zero": bool((last == 0.0).all()),
         "zero_elsewhere": len(zeros), "zero_elsewhere_ctrl_fired": sum(bool(init["ctrl_fired"][j]) for _, j in zeros),
@@ -183,8 +183,8 @@ def print_tables(rows: list[dict]) -> None:
                   f"{r['zero_elsewhere_ctrl_fired']:8d} {r['grad_max_abs']:9.2e} {r['grad_x0_final']:12.2e} "
                   f"{r['grad_max_abs_zero_plan']:10.2e} {r['adam_step_zero_plan']:11.2e}")
         w = f"window{rs[0]['horizon']}"
-        print(f"\n{preset}: {rs[0]['n_plans']} random whole-run plans ranked by the paper's cost (episode: k = 0..19,"
-              f" {w}: k = 0..9); fires V1/V2 in I1, V1/V2 in I2; rho = Spearman(-cost, objective); ok rank = best"
+        print(f"\n{preset}: {rs[0]['n_plans']} random whole-run plans ranked by the paper's cost (episode: k = 0.."
+              f"{rs[0]['n_steps'] - 1}, {w}: k = 0..{rs[0]['horizon'] - 1}); fires V1/V2 in I1, V1/V2 in I2; rho = Spearman(-cost, objective); ok rank = best"
               f" cost rank of a successful plan")
         print(f"{'seed':>4} {'cost':>8} {'rho':>6} {'wrong':>6} {'best-by-cost fires':>18} {'obj':>4} {'ok':>3}"
               f" {'mean u':>6} {'ok rank':>7} | {'best-by-obj fires':>17} {'obj':>4} {'ok':>3} | {'K ok':>4}")
