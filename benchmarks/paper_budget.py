@@ -27,7 +27,7 @@ DEFAULT_POINTS = [
     "paper-n15:10:0:20", "paper-n30:10:0:20",
     "paper-n15:100:0:4", "paper-n30:100:0:4",
     "paper-n15:1000:0:2", "paper-n30:1000:0:2",
-    "paper-n15:4000:0:1",
+    "paper-n15:4000:0:1", "paper-n15:4000:1:2",
 ]
 
 
