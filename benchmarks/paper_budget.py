@@ -162,4 +162,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        raise SystemExit(main())
+    except KeyboardInterrupt:  # a point in progress leaves no file: it runs again next time
+        print("paper_budget: interrupted", file=sys.stderr)
+        raise SystemExit(130) from None

@@ -197,6 +197,11 @@ class Model:
         return out, vs, us
 
 
+def shifted(plans: np.ndarray, hz: int) -> np.ndarray:
+    """A plan (H, n_ctrl), or a batch of them (B, H, n_ctrl), one step on: its last row repeated, cut to hz steps."""
+    return np.concatenate([plans[..., 1:, :], plans[..., -1:, :]], -2)[..., :hz, :]
+
+
 class _MPC:
     """What both controllers hold: the model on the known network and the input bounds."""
 
@@ -350,7 +355,7 @@ class DefaultMPC(_MPC):
         hz = self._horizon(k)
         nc = self.net.ctrl.size
         if self.plan is not None and c.warm_start:
-            start = np.concatenate([self.plan[1:], self.plan[-1:]])[:hz]
+            start = shifted(self.plan, hz)
         else:
             start = np.full((hz, nc), self.lo)
         if self._on_plan(v, u):

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from . import izhikevich as izh
-from .mpc import DefaultMPC, SurrogateDrive
+from .mpc import DefaultMPC, SurrogateDrive, shifted
 from .objective import targets_v1
 
 
@@ -97,7 +97,7 @@ class TDUMPC(DefaultMPC):
     def _starts(self, hz: int, nc: int) -> np.ndarray:
         c = self.cfg.controller
         if self.pop is not None and c.warm_start:
-            return np.concatenate([self.pop[:, 1:], self.pop[:, -1:]], 1)[:, :hz]
+            return shifted(self.pop, hz)
         # Sparse bang-bang starts: a dense or uniform random plan makes both
         # modules fire everywhere, deep in the criterion's hinge, from where
         # the gradient leads only back to silence.
@@ -143,7 +143,7 @@ class TDUMPC(DefaultMPC):
         else:
             iterations = c.tdu_steady_iterations if on_plan else c.tdu_iterations
         starts = self._starts(hz, nc)
-        prev = None if self.plan is None else np.concatenate([self.plan[1:], self.plan[-1:]])[:hz]
+        prev = None if self.plan is None else shifted(self.plan, hz)
         if prev is not None:
             starts[0] = prev
         rounds = c.tdu_first_search_rounds if first else c.tdu_search_rounds
@@ -156,8 +156,7 @@ class TDUMPC(DefaultMPC):
         score = self.score(k, m.fires_exact(v, u, best[None]))[0]
         if prev is not None and self.score(k, m.fires_exact(v, u, prev[None]))[0] >= score:
             best = prev
-        if self.pop is not None:
-            self.pop[0] = best
+        self.pop[0] = best  # the batch carried to the next step holds the plan in use
         if on_plan and best is prev:
             pred = (self.pred_v[1:], self.pred_u[1:])
         else:
