@@ -68,7 +68,11 @@ class Request:
     horizon: int
     warm: list[np.ndarray]  # (horizon, n_ctrl) candidates scored before any search
     candidates: int
-    rounds: int
+    rounds: int  # search rounds at most, per period searched
+    # steps from s0 the executor commits (0: the whole horizon); past them the plan is lookahead
+    commit: int = 0
+    # search work allowed, in round-steps (one round over one step of horizon; 0: no limit)
+    budget: float = 0.0
 
 
 @dataclass
@@ -79,9 +83,11 @@ class Plan:
     currents: np.ndarray  # (horizon, n_ctrl): inputs of steps s0 .. s0 + horizon - 1
     pred_v: np.ndarray  # (s0 + horizon - k_obs, n): predicted v at steps k_obs + 1 .. s0 + horizon
     pred_u: np.ndarray
-    meets: bool  # the fully covered periods meet Table I's criterion on the model
+    meets: bool  # the whole periods it covers meet Table I's criterion on the model
     rounds: int  # search rounds run (0: a warm candidate was good enough)
     solve_s: float
+    round_steps: int = 0  # work done: rounds (the warm candidates' one included) x horizon, summed over periods
+    cut: bool = False  # the budget stopped a period's search short of its rounds and of the criterion
 
 
 class PlannerFailed(Exception):
@@ -108,26 +114,79 @@ class PlanSearch:
         return self.model.trajectory(req.v, req.u, req.committed)
 
     def solve(self, req: Request) -> Plan:
+        """The plan for req: one search per committed period, each from the state the previous leaves.
+
+        A plan committing several periods (planning slower than a period) is
+        searched period by period, each with the next period as lookahead, in
+        the order the plant will run them: one search over all of them at once
+        must find every period's inputs together, which the same rounds do
+        not (paper-n15, real time: no period met the criterion).
+        """
         t0 = time.perf_counter()
         m = self.model
         pv, pu = self.start_state(req)
         v0, u0 = (pv[-1], pu[-1]) if pv.shape[0] else (req.v, req.u)
-        score = PeriodScore(self.cfg, self.net, req, pv)
+        per, end = self.period, req.s0 + req.horizon
+        commit_end = req.s0 + (req.commit or req.horizon)
+        first_cut = (int(period_of(req.s0, per, self.k_end)) + 1) * per
+        cuts = [req.s0] + list(range(first_cut, commit_end, per))
+        plan = np.empty((req.horizon, self.net.ctrl.size))
+        left = req.budget
+        rounds = work = 0
+        cut = False
+        v, u, sub = v0, u0, req
+        for j, a in enumerate(cuts):
+            last = j == len(cuts) - 1
+            b = commit_end if last else cuts[j + 1]
+            stop = end if last else min(b + per, end)
+            warm = [w[a - req.s0: stop - req.s0] for w in req.warm]
+            if j:  # a period boundary: the fires of v[a] open the period's count
+                f = izh.fired(v, self.model.p)
+                seen = np.zeros(4)
+                col = 0 if targets_v1(a, self.cfg.switch_step, self.k_end) else 2
+                seen[col], seen[col + 1] = f[self.net.v1].sum(), f[self.net.v2].sum()
+                sub = Request(req.rid, a, v, u, np.empty((0, plan.shape[1])), seen, a, stop - a, warm,
+                              req.candidates, req.rounds, b - a)
+            else:
+                sub = Request(req.rid, req.k_obs, req.v, req.u, req.committed, req.seen, a, stop - a, warm,
+                              req.candidates, req.rounds, b - a)
+            cap = req.rounds
+            if req.budget:  # what is left, shared evenly by the periods still to search; the warm round first
+                cap = min(cap, int(left / ((len(cuts) - j) * (stop - a))) - 1)
+            best, r, ok = self._segment(sub, v, u, pv if j == 0 else np.empty((0, v.size)), max(cap, 0))
+            cut = cut or (not ok and cap < req.rounds)
+            rounds += r
+            work += (r + 1) * (stop - a)
+            left -= (r + 1) * (stop - a)
+            if last:
+                plan[a - req.s0:] = best
+            else:
+                plan[a - req.s0: b - req.s0] = best[: b - a]
+                tv, tu = m.trajectory(v, u, best[: b - a])
+                v, u = tv[-1], tu[-1]
+        tv, tu = m.trajectory(v0, u0, plan)
+        whole = Request(req.rid, req.k_obs, req.v, req.u, req.committed, req.seen, req.s0, req.horizon, [],
+                        req.candidates, req.rounds, commit_end - req.s0)
+        meets = bool(PeriodScore(self.cfg, self.net, whole, pv)(m.fires_exact(v0, u0, plan[None]))[1][0])
+        return Plan(
+            req.rid, req.k_obs, req.s0, plan, np.concatenate([pv, tv]), np.concatenate([pu, tu]), meets, rounds,
+            time.perf_counter() - t0, work, cut,
+        )
+
+    def _segment(self, req: Request, v0, u0, pred_v, cap: int):
+        """The best plan of req's horizon from v0, u0: warm candidates, then up to `cap` search rounds."""
+        score = PeriodScore(self.cfg, self.net, req, pred_v)
         hz, nc = req.horizon, self.net.ctrl.size
         warm = np.stack(req.warm) if req.warm else np.full((1, hz, nc), self.lo)
-        s, meets = score(m.fires_exact(v0, u0, warm))
+        s, meets = score(self.model.fires_exact(v0, u0, warm))
         i = int(np.argmax(s))
         best, best_s, ok = warm[i].copy(), float(s[i]), bool(meets[i])
         rounds = 0
-        if not ok and req.rounds > 0:
-            best, best_s, ok, rounds = self._search(v0, u0, best, best_s, score, req)
-        tv, tu = m.trajectory(v0, u0, best)
-        return Plan(
-            req.rid, req.k_obs, req.s0, best, np.concatenate([pv, tv]), np.concatenate([pu, tu]), ok, rounds,
-            time.perf_counter() - t0,
-        )
+        if not ok and cap > 0:
+            best, best_s, ok, rounds = self._search(v0, u0, best, best_s, score, req, cap)
+        return best, rounds, ok
 
-    def _search(self, v0, u0, best, best_s, score, req: Request):
+    def _search(self, v0, u0, best, best_s, score, req: Request, cap: int):
         """The default MPC's cross-entropy search, stopped once the best plan meets the criterion."""
         c = self.cfg.controller
         lo, hi = self.lo, self.hi
@@ -137,7 +196,7 @@ class PlanSearch:
         n_elite = max(2, int(round(c.elite_fraction * req.candidates)))
         ok = False
         r = 0
-        while r < req.rounds and not ok:
+        while r < cap and not ok:
             r += 1
             nb = req.candidates // 2
             binary = np.where(self.rng.random((nb, hz, nc)) < on, hi, lo)
@@ -181,6 +240,9 @@ class PeriodScore:
                 self.seen[0, col + 1] += f[net.v2].sum()
         self.masks = [(p, col, (rel == p) & (i1 if col == 0 else ~i1)) for p in range(n_p) for col in (0, 2)]
         last = [min((p0 + p + 1) * per - 1, ke) if p0 + p + 1 < math.ceil(ke / per) else ke for p in range(n_p)]
+        # the criterion is asked of every whole period the plan covers, the lookahead's too: a
+        # search stopped once only the committed one met it left the next period worse (paper-n15
+        # seeds 5:15, lock-step, 1 s: 27 -> 23 % of periods)
         self.full = np.array([lp <= req.s0 + req.horizon for lp in last])
 
     def __call__(self, fires: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -468,11 +530,11 @@ class AnytimeController:
                       c.anytime_candidates, c.anytime_rounds)
         t0 = time.monotonic()
         self.planner.submit(req)
-        while not self.planner.poll():
+        while not (plans := self.planner.poll()):
             time.sleep(0.005)
         took = time.monotonic() - t0
         self.first_delay = int(math.ceil(2 * took / self.step_s)) + DELAY_MARGIN
-        self.round_step_s.append(took / (hz * (c.anytime_rounds + 1)))
+        self.round_step_s.append(took / max(1, plans[0].round_steps))
         return took
 
     def collect(self) -> list[Plan]:
@@ -490,8 +552,9 @@ class AnytimeController:
                 continue
             rid, at, first, _ = self.outstanding
             took = time.monotonic() - at
-            # the warm candidates cost about one round
-            self.round_step_s.append(took / (max(1, plan.currents.shape[0]) * (plan.rounds + 1)))
+            self.round_step_s.append(took / max(1, plan.round_steps))
+            if plan.cut:
+                self.count("plans_cut")
             if first:  # it had no measured delay of its own; the next first plan gets one
                 self.first_delay = max(self.first_delay, int(math.ceil(DELAY_FACTOR * took / self.step_s)) + DELAY_MARGIN)
             else:
@@ -539,17 +602,17 @@ class AnytimeController:
 
     # -- requests out -------------------------------------------------------
 
-    def rounds_for(self, hz: int, commit: int, warm: bool) -> int:
-        """Search rounds for a plan of hz steps committing `commit` (controller.anytime_budget)."""
+    def budget_for(self, commit: int) -> float:
+        """Search work for a plan committing `commit` steps, in round-steps (controller.anytime_budget; 0: no limit).
+
+        One round over one step of horizon costs what the recent plans
+        measured (contention included); a plan may take at most
+        anytime_budget x the real time of the steps it commits.
+        """
         c = self.cfg.controller
         if self.sync or not c.anytime_budget or not self.round_step_s:
-            return c.anytime_rounds
-        per_round = float(np.median(self.round_step_s)) * hz  # wall time of one round of this plan, as recently measured
-        fit = int(c.anytime_budget * commit * self.step_s / per_round) - 1  # less the warm candidates' round
-        r = min(c.anytime_rounds, max(fit, 0 if warm else 1))  # without warm candidates, at least one round
-        if r < c.anytime_rounds:
-            self.count("plans_cut")
-        return r
+            return 0.0
+        return max(c.anytime_budget * commit * self.step_s / float(np.median(self.round_step_s)), 1.0)
 
     def maybe_request(self, k: int) -> None:
         if self.failed is not None or self.outstanding is not None:
@@ -591,8 +654,8 @@ class AnytimeController:
         v, u = self.obs[k]
         self.rid += 1
         c = self.cfg.controller
-        req = Request(self.rid, k, v, u, committed, seen, s0, hz, warm, c.anytime_candidates,
-                      self.rounds_for(hz, self.commit_end - s0, bool(warm)))
+        req = Request(self.rid, k, v, u, committed, seen, s0, hz, warm, c.anytime_candidates, c.anytime_rounds,
+                      self.commit_end - s0, self.budget_for(self.commit_end - s0))
         self.outstanding = (self.rid, time.monotonic(), first, k)
         self.count("plans_requested")
         try:

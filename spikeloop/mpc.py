@@ -93,14 +93,21 @@ class Model:
         if getattr(net, "synapse", None) is not None:
             self.syn = net.synapse
         self.ctrl, self.v1, self.v2 = net.ctrl, net.v1, net.v2
-        # The plant's rule (network.is_sparse): above it the CSR matrix, with
-        # which the numpy rollout sums the synaptic currents as the plant does;
-        # it also spares a dense copy (800 MB at N = 10,000) and the (n_ctrl, n)
+        # The exact numpy rollout sums every synaptic current from the CSR
+        # matrix in ascending presynaptic order, as the plant does, so its
+        # prediction is the plant's bit for bit at any horizon.  Summed in
+        # another order (a dense matmul), the ulps grow through the spikes:
+        # on paper-n15 under stimulation past 1e-6 in 32-61 steps and into
+        # other spike trains by 80, which made every plan older than that
+        # (all of them on the real-time clock) a plan for another path.
+        self.w_csr = sp.csr_matrix(net.weights)
+        self.w_csr.sort_indices()
+        # The torch model's layout (network.is_sparse): dense below
+        # SPARSE_ABOVE, where a dense matmul is fast; the sparse tensor also
+        # spares a dense copy (800 MB at N = 10,000) and the (n_ctrl, n)
         # scatter matrix (another 270 MB).
         self.sparse = is_sparse(net) if sparse is None else sparse
         if self.sparse:
-            self.w_csr = sp.csr_matrix(net.weights)
-            self.w_csr.sort_indices()  # rows summed in ascending presynaptic order, as the plant sums them
             coo = self.w_csr.tocoo()
             idx = torch.as_tensor(np.vstack([coo.row, coo.col]), dtype=torch.int64)
             self.w_sp = torch.sparse_coo_tensor(
@@ -114,9 +121,6 @@ class Model:
             scatter = np.zeros((net.ctrl.size, net.n))
             scatter[np.arange(net.ctrl.size), net.ctrl] = 1.0
             self.scatter = torch.as_tensor(scatter, dtype=dtype, device=device)
-            # (n, n + n_ctrl): W and the scatter side by side, so that the
-            # current of [S(v), plan row] is the whole input current of one step
-            self.w_ext = np.vstack([w_np.T, scatter]).T
         # fired mask @ count = (V1 fires, V2 fires)
         self.count = np.zeros((net.n, 2))
         self.count[net.v1, 0] = 1.0
@@ -156,10 +160,7 @@ class Model:
         """Exact-model fire counts of (V1, V2) at each predicted step: (B, H, 2).
 
         numpy float64 and the plant's own map (izh.sigmoid_drive, izh.step,
-        izh.synaptic_current).  On dense weights the synaptic and external
-        currents come from one matmul per step, which may sum in another order
-        than the plant's matvec (ulps, never a fire count in the tests); on CSR
-        weights (network.is_sparse) the sums are the plant's, bit for bit.
+        izh.synaptic_current on the CSR weights): the plant's values bit for bit.
         """
         return self.rollout_exact(v, u, plans, keep=False)[0]
 
@@ -176,20 +177,14 @@ class Model:
         """
         b, hz, nc = plans.shape
         n = v.size
-        x = None if self.sparse else np.empty((b, n + nc))
         vv = np.broadcast_to(v, (b, n))
         uu = np.broadcast_to(u, (b, n))
         out = np.empty((b, hz, 2))
         vs = np.empty((b, hz, n)) if keep else None
         us = np.empty((b, hz, n)) if keep else None
         for h in range(hz):
-            if self.sparse:
-                cur = izh.synaptic_current(self.w_csr, izh.sigmoid_drive(vv, self.syn))
-                cur[:, self.ctrl] += plans[:, h]
-            else:
-                x[:, :n] = izh.sigmoid_drive(vv, self.syn)
-                x[:, n:] = plans[:, h]
-                cur = izh.synaptic_current(self.w_ext, x)
+            cur = izh.synaptic_current(self.w_csr, izh.sigmoid_drive(vv, self.syn))
+            cur[:, self.ctrl] += plans[:, h]
             vv, uu = izh.step(vv, uu, cur, self.p)
             np.matmul(izh.fired(vv, self.p), self.count, out=out[:, h])
             if keep:

@@ -10,13 +10,12 @@ import numpy as np
 
 from .config import Config, NetworkConfig
 
-# The one sparsity rule: above SPARSE_ABOVE neurons the synaptic current is
-# computed from a CSR matrix (the plant, the controller's exact numpy rollout
-# and its torch model alike), below it from the dense matrix.  Below, the dense
-# matrix is fast and is what the paper presets' pinned results were computed
-# with; above, CSR wins by far (N = 1,000, in-degree 10: ~8 us against ~150 us
-# for the plant's dense matvec; the exact rollout of 128 plans x 20 steps
-# ~170 ms against ~320 ms).
+# The torch model's layout rule: above SPARSE_ABOVE neurons its synaptic
+# matrix is a sparse tensor, below it dense, where a dense matmul is fast.
+# (The plant and the exact numpy rollout use the CSR matrix at every size, so
+# that they sum alike.)  At N = 1,000, in-degree 10, CSR wins by far: ~8 us
+# against ~150 us for a dense matvec; the exact rollout of 128 plans x 20
+# steps ~170 ms against ~320 ms.
 SPARSE_ABOVE = 256
 # Memory, not speed: `Network.weights` is built dense only up to DENSE_LIMIT
 # neurons (a dense W at N = 10,000 is 800 MB).  A dense path forced on a larger
@@ -26,7 +25,7 @@ DENSE_LIMIT = 2000
 
 
 def is_sparse(net: "Network") -> bool:
-    """Whether the synaptic current of `net` is computed from a CSR matrix (see SPARSE_ABOVE)."""
+    """Whether the torch model of `net` holds its weights as a sparse tensor (see SPARSE_ABOVE)."""
     return net.n > SPARSE_ABOVE
 
 

@@ -1,12 +1,14 @@
 """The simulated plant: a network of Izhikevich neurons stepped with numpy float64.
 
-Small networks (the paper's presets) keep the dense synaptic matrix and plain
-``W @ drive``.  Above network.SPARSE_ABOVE neurons the step avoids the generic sparse
-API: the soft drive is formed in preallocated buffers and multiplied with
-scipy's compiled CSR kernel in place, and the hard synapse is event driven
-(only the out-edges of neurons inside their tau window are summed).  Both give
-the same float64 result as ``W @ drive`` with the CSR matrix: every row is
-summed sequentially in ascending presynaptic order in either case.
+The synaptic current comes from the CSR matrix at every size, every row
+summed sequentially in ascending presynaptic order: the order the controller's
+exact model sums in, so that its prediction is the plant's bit for bit at any
+horizon (a dense matvec sums otherwise, and the ulps grow through the spikes
+into other spike trains within tens of steps).  The step avoids the generic
+sparse API: the soft drive is formed in preallocated buffers and multiplied
+with scipy's compiled CSR kernel in place, and the hard synapse is event
+driven (only the out-edges of neurons inside their tau window are summed).
+``Plant(sparse=False)`` is the generic reference, dense ``W @ drive``.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import scipy.sparse as sp
 
 from . import izhikevich as izh
 from .config import Config
-from .network import Network, is_sparse
+from .network import Network
 
 
 # Stream tags: the jitter draw, and the process / measurement noise streams.
@@ -63,7 +65,7 @@ class Plant:
         self.syn = izh.synapse_from(cfg)
         self.hard = cfg.synapse.model == "hard"
         self.tau = cfg.synapse.tau
-        self.sparse = is_sparse(net) if sparse is None else bool(sparse)
+        self.sparse = True if sparse is None else bool(sparse)
         if self.sparse:
             w = net.weights
             self.w = w if sp.issparse(w) else sp.csr_matrix(w)

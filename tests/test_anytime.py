@@ -249,14 +249,18 @@ def test_a_planner_crash_means_zero_current_and_is_reported():
         ctl.first_delay = 3  # this loop has no clock: it waits for each plan below
         plant, obs = episode.initialise(cfg, net, 1)
         k, plant._k = 0, 0
-        # until a plan is held (the planner process really plans; no clock here, so wait for it)
-        while ctl.installed == 0:
+        def stimulating():
+            return any(np.any(e[0] != 0) for s, e in ctl.schedule.items() if s >= plant._k)
+
+        # until a plan that stimulates is held (the planner process really
+        # plans, and a search may find nothing better than zero current; no
+        # clock here, so wait for each plan)
+        while not stimulating():
             plant, obs, _ = loop_steps(cfg, net, 1, ctl, 1, plant, obs)
             if ctl.outstanding is not None:
                 planner.conn.poll(30.0)
-            assert plant._k < cfg.n_steps - 40
+            assert plant._k < cfg.n_steps - 40, "no plan that stimulates"
         k = plant._k
-        assert any(np.any(e[0] != 0) for s, e in ctl.schedule.items() if s >= k), "a plan that stimulates"
         os.kill(planner.proc.pid, signal.SIGKILL)
         planner.proc.join(30.0)
         plant, obs, out = loop_steps(cfg, net, 1, ctl, 20, plant, obs)
@@ -540,18 +544,45 @@ def test_a_planner_crash_withdraws_the_plants_plan_so_it_applies_zero_not_stale_
     assert any("planner failed" in line for line in node.lines)
 
 
-def test_the_budget_cuts_a_plans_rounds_to_what_fits_the_steps_it_commits():
+def test_the_budget_is_the_search_work_that_fits_the_steps_a_plan_commits():
     cfg, net = setup(anytime_budget=0.5, anytime_rounds=8)
     ctl = AnytimeController(cfg, net, 1, planner=ScriptedPlanner(), step_s=1e-3)
-    assert ctl.rounds_for(80, 60, True) == 8  # nothing measured yet
-    ctl.round_step_s.extend([1e-4] * 3)  # one round of one step of horizon: 0.1 ms
-    # 80 steps: 8 ms a round; 0.5 x 60 ms committed = 30 ms: 3 rounds, less the warm candidates' one
-    assert ctl.rounds_for(80, 60, True) == 2 and ctl.counts["plans_cut"] == 1
-    assert ctl.rounds_for(80, 1, True) == 0 and ctl.rounds_for(80, 1, False) == 1  # a search needs a round
-    assert ctl.rounds_for(8, 600, True) == 8  # never more than anytime_rounds
+    assert ctl.budget_for(60) == 0.0  # nothing measured yet: no limit
+    ctl.round_step_s.extend([1e-4] * 3)  # one round over one step of horizon: 0.1 ms
+    # 0.5 x 60 ms committed = 30 ms: 300 round-steps
+    assert ctl.budget_for(60) == pytest.approx(300.0)
     off, _ = setup(anytime_budget=0.0)
     ctl = AnytimeController(off, net, 1, planner=ScriptedPlanner(), step_s=1e-3)
     ctl.round_step_s.append(1.0)
-    assert ctl.rounds_for(80, 60, True) == off.controller.anytime_rounds  # 0: the budget is off
+    assert ctl.budget_for(60) == 0.0  # 0: the budget is off
+
+
+def rest_request(cfg, net, s0, horizon, commit, budget=0.0, rounds=8):
+    from spikeloop import izhikevich as izh
+
+    p = izh.params_from(cfg)
+    nc = net.ctrl.size
+    return anytime.Request(1, 0, np.full(net.n, p.c), np.full(net.n, p.b * p.c), np.zeros((s0, nc)), np.zeros(4), s0,
+                           horizon, [], 128, rounds, commit, budget)
+
+
+def test_a_plan_of_several_periods_is_searched_period_by_period_within_its_budget():
+    cfg, net = setup(anytime_rounds=8)
+    per = 2 * cfg.switch_step
+    # three committed periods and a lookahead period
+    whole = PlanSearch(cfg, net, 1).solve(rest_request(cfg, net, per, 4 * per, 3 * per))
+    # the first period's inputs are those of a plan made for that period alone (same search, same draws)
+    alone = PlanSearch(cfg, net, 1).solve(rest_request(cfg, net, per, 2 * per, per))
+    np.testing.assert_array_equal(whole.currents[:per], alone.currents[:per])
+    assert whole.currents.shape == (4 * per, net.ctrl.size)
+    # work: each period's search over itself and the next, the warm round included
+    assert alone.round_steps == (alone.rounds + 1) * 2 * per
+    # a budget is shared by the periods: each gets at most what is left over the periods still to search
+    cut = PlanSearch(cfg, net, 1).solve(rest_request(cfg, net, per, 4 * per, 3 * per, budget=3 * 2 * (2 * per)))
+    assert cut.rounds <= 3 and cut.round_steps <= 3 * 2 * (2 * per)
+    assert cut.cut == (not cut.meets)  # every period's rounds were cut below anytime_rounds
+
+
+def test_anytime_budget_must_not_be_negative():
     with pytest.raises(config.ConfigError, match="anytime_budget"):
         config.load("paper-n15", ["controller.anytime_budget=-1"])

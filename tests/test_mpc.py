@@ -129,20 +129,25 @@ def test_batched_exact_rollout_matches_the_plant(sparse):
         assert fires.sum() > 0  # the comparison saw fires, not just silence
 
 
-def test_model_takes_the_plants_sparsity_rule_and_then_its_sums():
-    # above network.SPARSE_ABOVE both use CSR: the prediction is the plant's, bit for bit
-    cfg = config.load("scale-1k", ["network.module_sizes=[100, 100, 100]"])
-    plan = np.random.default_rng(3).uniform(0.0, 40.0, size=(12, 100))
+@pytest.mark.parametrize("preset,sets", [
+    ("scale-1k", ["network.module_sizes=[100, 100, 100]"]),  # a sparse torch model
+    ("paper-n15", []),  # a dense torch model: the numpy rollout still sums as the plant does
+])
+def test_the_exact_prediction_is_the_plants_bit_for_bit(preset, sets):
+    cfg = config.load(preset, sets)
     pl, v, u = state_after_init(cfg, 1)
+    n_ctrl = pl.net.ctrl.size
+    # strong bursts for 300 steps: with sums in another order the ulps grew past
+    # 1e-6 within 32-61 steps here and into other spike trains by 80
+    rng = np.random.default_rng(3)
+    plan = np.where(rng.random((300, n_ctrl)) < 0.3, cfg.controller.u_max, 0.0)
     m = mpc.Model(cfg, pl.net)
-    assert network.is_sparse(pl.net) and pl.sparse and m.sparse
+    assert pl.sparse and m.sparse == network.is_sparse(pl.net)
     pv, pu = m.trajectory(v, u, plan)
     for h, row in enumerate(plan):
         pl.apply_control(row)
         assert np.array_equal(pv[h], pl.state.v) and np.array_equal(pu[h], pl.state.u), h
-    assert (pv >= cfg.neuron.v_peak).any()
-    small = config.load("paper-n30")
-    assert not network.is_sparse(network.generate(small, 0))
+    assert (pv >= cfg.neuron.v_peak).sum() > 100
 
 
 def test_predicted_trajectory_matches_the_plant():

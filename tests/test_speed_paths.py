@@ -169,7 +169,8 @@ def test_apply_control_only_touches_ctrl_on_the_sparse_path():
     assert np.array_equal(a.state.v, b.state.v) and np.array_equal(a.state.u, b.state.u)
 
 
-def test_paper_presets_keep_the_dense_path():
+def test_every_size_takes_the_csr_path():
+    # the order the controller's exact model sums in (tests/test_mpc.py: bit for bit over 300 steps)
     for name in ("paper-n15", "paper-n30"):
         cfg = config.load(name)
-        assert not plant.Plant(cfg, network.generate(cfg, 0)).sparse
+        assert plant.Plant(cfg, network.generate(cfg, 0)).sparse
