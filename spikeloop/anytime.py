@@ -71,8 +71,8 @@ class Request:
     rounds: int  # search rounds at most, per period searched
     # steps from s0 the executor commits (0: the whole horizon); past them the plan is lookahead
     commit: int = 0
-    # search work allowed, in round-steps (one round over one step of horizon; 0: no limit)
-    budget: float = 0.0
+    # wall time the search may take, in seconds (0: no limit but rounds)
+    budget_s: float = 0.0
 
 
 @dataclass
@@ -86,8 +86,7 @@ class Plan:
     meets: bool  # the whole periods it covers meet Table I's criterion on the model
     rounds: int  # search rounds run (0: a warm candidate was good enough)
     solve_s: float
-    round_steps: int = 0  # work done: rounds (the warm candidates' one included) x horizon, summed over periods
-    cut: bool = False  # the budget stopped a period's search short of its rounds and of the criterion
+    cut: bool = False  # the time budget stopped a period's search short of its rounds and of the criterion
 
 
 class PlannerFailed(Exception):
@@ -105,6 +104,9 @@ class PlanSearch:
         self.lo, self.hi = cfg.controller.u_min, cfg.controller.u_max
         self.period, self.k_end = 2 * cfg.switch_step, cfg.n_steps
         self.rng = np.random.default_rng([int(seed), int(cfg.controller.seed_offset), 1])
+        # wall time of one search round per step of horizon, as this process measures it (contention
+        # included); 0 until a round has run
+        self.round_step_s = 0.0
 
     def start_state(self, req: Request) -> tuple[np.ndarray, np.ndarray]:
         """Predicted v, u at k_obs + 1 .. s0 through the committed inputs: (s0 - k_obs, n) each."""
@@ -120,84 +122,97 @@ class PlanSearch:
         searched period by period, each with the next period as lookahead, in
         the order the plant will run them: one search over all of them at once
         must find every period's inputs together, which the same rounds do
-        not (paper-n15, real time: no period met the criterion).
+        not.  With a time budget (req.budget_s), what is left of it is shared
+        evenly by the periods still to search, and a period stops its rounds
+        when the next one would not fit its share.
         """
         t0 = time.perf_counter()
         m = self.model
         pv, pu = self.start_state(req)
         v0, u0 = (pv[-1], pu[-1]) if pv.shape[0] else (req.v, req.u)
-        per, end = self.period, req.s0 + req.horizon
+        per, end, nc = self.period, req.s0 + req.horizon, self.net.ctrl.size
         commit_end = req.s0 + (req.commit or req.horizon)
         first_cut = (int(period_of(req.s0, per, self.k_end)) + 1) * per
         cuts = [req.s0] + list(range(first_cut, commit_end, per))
-        plan = np.empty((req.horizon, self.net.ctrl.size))
-        left = req.budget
-        rounds = work = 0
-        cut = False
-        v, u, sub = v0, u0, req
+        plan = np.empty((req.horizon, nc))
+        tvs, tus = [], []
+        rounds, cut = 0, False
+        v, u = v0, u0
         for j, a in enumerate(cuts):
             last = j == len(cuts) - 1
             b = commit_end if last else cuts[j + 1]
             stop = end if last else min(b + per, end)
             warm = [w[a - req.s0: stop - req.s0] for w in req.warm]
             if j:  # a period boundary: the fires of v[a] open the period's count
-                f = izh.fired(v, self.model.p)
+                f = izh.fired(v, m.p)
                 seen = np.zeros(4)
                 col = 0 if targets_v1(a, self.cfg.switch_step, self.k_end) else 2
                 seen[col], seen[col + 1] = f[self.net.v1].sum(), f[self.net.v2].sum()
-                sub = Request(req.rid, a, v, u, np.empty((0, plan.shape[1])), seen, a, stop - a, warm,
-                              req.candidates, req.rounds, b - a)
+                sub = Request(req.rid, a, v, u, np.empty((0, nc)), seen, a, stop - a, warm, req.candidates,
+                              req.rounds, b - a)
             else:
                 sub = Request(req.rid, req.k_obs, req.v, req.u, req.committed, req.seen, a, stop - a, warm,
                               req.candidates, req.rounds, b - a)
-            cap = req.rounds
-            if req.budget:  # what is left, shared evenly by the periods still to search; the warm round first
-                cap = min(cap, int(left / ((len(cuts) - j) * (stop - a))) - 1)
-            best, r, ok = self._segment(sub, v, u, pv if j == 0 else np.empty((0, v.size)), max(cap, 0))
-            cut = cut or (not ok and cap < req.rounds)
+            until = None
+            if req.budget_s:
+                now = time.perf_counter()
+                until = now + (t0 + req.budget_s - now) / (len(cuts) - j)
+            best, r, ok, stopped = self._segment(sub, v, u, pv if j == 0 else np.empty((0, v.size)), until)
             rounds += r
-            work += (r + 1) * (stop - a)
-            left -= (r + 1) * (stop - a)
-            if last:
-                plan[a - req.s0:] = best
-            else:
-                plan[a - req.s0: b - req.s0] = best[: b - a]
-                tv, tu = m.trajectory(v, u, best[: b - a])
-                v, u = tv[-1], tu[-1]
-        tv, tu = m.trajectory(v0, u0, plan)
+            cut = cut or stopped
+            keep = best if last else best[: b - a]
+            plan[a - req.s0: a - req.s0 + keep.shape[0]] = keep
+            tv, tu = m.trajectory(v, u, keep)
+            tvs.append(tv)
+            tus.append(tu)
+            v, u = tv[-1], tu[-1]
+        tv, tu = np.concatenate(tvs), np.concatenate(tus)
         whole = Request(req.rid, req.k_obs, req.v, req.u, req.committed, req.seen, req.s0, req.horizon, [],
                         req.candidates, req.rounds, commit_end - req.s0)
-        meets = bool(PeriodScore(self.cfg, self.net, whole, pv)(m.fires_exact(v0, u0, plan[None]))[1][0])
+        fires = (izh.fired(tv, m.p) @ m.count)[None]
+        meets = bool(PeriodScore(self.cfg, self.net, whole, pv)(fires)[1][0])
         return Plan(
             req.rid, req.k_obs, req.s0, plan, np.concatenate([pv, tv]), np.concatenate([pu, tu]), meets, rounds,
-            time.perf_counter() - t0, work, cut,
+            time.perf_counter() - t0, cut,
         )
 
-    def _segment(self, req: Request, v0, u0, pred_v, cap: int):
-        """The best plan of req's horizon from v0, u0: warm candidates, then up to `cap` search rounds."""
+    def _segment(self, req: Request, v0, u0, pred_v, until: float | None):
+        """The best plan of req's horizon from v0, u0: warm candidates, then search rounds.
+
+        Returns (plan, rounds run, meets, stopped by `until` short of the criterion and of req.rounds).
+        """
         score = PeriodScore(self.cfg, self.net, req, pred_v)
         hz, nc = req.horizon, self.net.ctrl.size
         warm = np.stack(req.warm) if req.warm else np.full((1, hz, nc), self.lo)
         s, meets = score(self.model.fires_exact(v0, u0, warm))
         i = int(np.argmax(s))
         best, best_s, ok = warm[i].copy(), float(s[i]), bool(meets[i])
-        rounds = 0
-        if not ok and cap > 0:
-            best, best_s, ok, rounds = self._search(v0, u0, best, best_s, score, req, cap)
-        return best, rounds, ok
+        rounds, stopped = 0, False
+        if not ok and req.rounds > 0:
+            best, best_s, ok, rounds, stopped = self._search(v0, u0, best, best_s, score, req, until)
+        return best, rounds, ok, stopped
 
-    def _search(self, v0, u0, best, best_s, score, req: Request, cap: int):
-        """The default MPC's cross-entropy search, stopped once the best plan meets the criterion."""
+    def _search(self, v0, u0, best, best_s, score, req: Request, until: float | None):
+        """The default MPC's cross-entropy search, stopped once the best plan meets the criterion.
+
+        With `until` (a perf_counter time), no round starts that the measured
+        cost of a round (per step of horizon, this process's recent rounds)
+        says would end after it.
+        """
         c = self.cfg.controller
         lo, hi = self.lo, self.hi
         hz, nc = best.shape
         on = np.clip(0.15 + 0.7 * (best > (lo + hi) / 2), 0.0, 1.0) if best.any() else np.full((hz, nc), 0.5)
         mean, sd = lo + on * (hi - lo), np.full((hz, nc), (hi - lo) / 4)
         n_elite = max(2, int(round(c.elite_fraction * req.candidates)))
-        ok = False
+        ok = stopped = False
         r = 0
-        while r < cap and not ok:
+        while r < req.rounds and not ok:
+            if until is not None and time.perf_counter() + self.round_step_s * hz > until:
+                stopped = True
+                break
             r += 1
+            t_round = time.perf_counter()
             nb = req.candidates // 2
             binary = np.where(self.rng.random((nb, hz, nc)) < on, hi, lo)
             cont = np.clip(mean + sd * self.rng.standard_normal((req.candidates - nb, hz, nc)), lo, hi)
@@ -209,7 +224,9 @@ class PlanSearch:
             elite = plans[order[:n_elite]]
             on = np.clip(0.7 * (elite > (lo + hi) / 2).mean(0) + 0.3 * on, 0.05, 0.95)
             mean, sd = elite.mean(0), np.maximum(elite.std(0), (hi - lo) / 20)
-        return best, best_s, ok, r
+            took = (time.perf_counter() - t_round) / hz
+            self.round_step_s = took if self.round_step_s == 0 else 0.7 * self.round_step_s + 0.3 * took
+        return best, best_s, ok, r, stopped
 
 
 def period_of(k, period: int, k_end: int):
@@ -468,8 +485,6 @@ class AnytimeController:
         self.answered = -1
         self.latest = -1
         self.plan_times: deque[float] = deque(maxlen=RECENT_PLANS)
-        # wall time of one search round for one step of horizon (s), recent plans: the budget's measure
-        self.round_step_s: deque[float] = deque(maxlen=RECENT_PLANS)
         self.failed: str | None = None
         self.counts: dict[str, int] = {}
         self.last_age: int | None = None
@@ -516,8 +531,8 @@ class AnytimeController:
         if not self.installed:
             # the first search is the large one, unless the plant waits for it
             return 0 if self.start_on_plan else self.first_delay
-        if not self.plan_times:
-            return self.period
+        if not self.plan_times:  # the first plan's time went into first_delay
+            return self.first_delay
         return int(math.ceil(DELAY_FACTOR * max(self.plan_times) / self.step_s)) + DELAY_MARGIN + self.transit
 
     def calibrate(self) -> float:
@@ -530,11 +545,10 @@ class AnytimeController:
                       c.anytime_candidates, c.anytime_rounds)
         t0 = time.monotonic()
         self.planner.submit(req)
-        while not (plans := self.planner.poll()):
+        while not self.planner.poll():
             time.sleep(0.005)
         took = time.monotonic() - t0
         self.first_delay = int(math.ceil(2 * took / self.step_s)) + DELAY_MARGIN
-        self.round_step_s.append(took / max(1, plans[0].round_steps))
         return took
 
     def collect(self) -> list[Plan]:
@@ -552,12 +566,15 @@ class AnytimeController:
                 continue
             rid, at, first, _ = self.outstanding
             took = time.monotonic() - at
-            self.round_step_s.append(took / max(1, plan.round_steps))
             if plan.cut:
                 self.count("plans_cut")
-            if first:  # it had no measured delay of its own; the next first plan gets one
+            if first and not self.start_on_plan:
+                # it had no measured delay of its own; the next first plan gets one
                 self.first_delay = max(self.first_delay, int(math.ceil(DELAY_FACTOR * took / self.step_s)) + DELAY_MARGIN)
             else:
+                # the plan the plant waited for is an ordinary one, within the budget: the next
+                # plan's delay is measured from it (the calibrated first_delay, a search without
+                # a budget, left the plant 70 steps without input after the first plan)
                 self.plan_times.append(took)
             self.outstanding = None
             if self.install(plan):
@@ -603,16 +620,15 @@ class AnytimeController:
     # -- requests out -------------------------------------------------------
 
     def budget_for(self, commit: int) -> float:
-        """Search work for a plan committing `commit` steps, in round-steps (controller.anytime_budget; 0: no limit).
+        """Search time for a plan committing `commit` steps, in seconds (0: no limit).
 
-        One round over one step of horizon costs what the recent plans
-        measured (contention included); a plan may take at most
-        anytime_budget x the real time of the steps it commits.
+        controller.anytime_budget x the real time of the steps it commits: a
+        plan must be ready before the one in use runs out.
         """
         c = self.cfg.controller
-        if self.sync or not c.anytime_budget or not self.round_step_s:
+        if self.sync or not c.anytime_budget:
             return 0.0
-        return max(c.anytime_budget * commit * self.step_s / float(np.median(self.round_step_s)), 1.0)
+        return c.anytime_budget * commit * self.step_s
 
     def maybe_request(self, k: int) -> None:
         if self.failed is not None or self.outstanding is not None:
@@ -635,7 +651,11 @@ class AnytimeController:
             stop += per
         # A plan must last until the next one lands, about a delay later: with
         # planning slower than a period, each plan commits several periods.
-        stop = min(stop + per * min(MAX_PERIODS - 1, d // per), self.k_end)
+        # The plan the plant waits for has no delay, but the next one has the
+        # first plan's (a first plan of one period left the plant 60-110 steps
+        # without input, paper-n15, real time).
+        ahead = self.first_delay if d == 0 and not self.sync else d
+        stop = min(stop + per * min(MAX_PERIODS - 1, ahead // per), self.k_end)
         self.commit_end = stop
         stop = min(stop + LOOKAHEAD * per, self.k_end)
         hz = stop - s0

@@ -183,10 +183,10 @@ class ControllerConfig:
     anytime_candidates: int = 128
     anytime_rounds: int = 8
     # Real time: 0 lets every plan search up to anytime_rounds rounds.  > 0
-    # cuts a plan's rounds so that its expected wall time (from the measured
-    # time per round and step of the recent plans, contention included) is at
-    # most anytime_budget x the real time of the steps it commits: a plan must
-    # be ready before the one in use runs out, or steps go without input.
+    # gives a plan's search at most anytime_budget x the real time of the
+    # steps it commits (a plan must be ready before the one in use runs out,
+    # or steps go without input): the planner starts no round that its
+    # measured time per round (contention included) says would overrun it.
     anytime_budget: float = 0.0
     # "tdu" (spikeloop/tdu.py): tdu_plans plans optimised at once by Adam
     # (step tdu_lr) through the exact map with surrogate gradients (threshold

@@ -544,26 +544,22 @@ def test_a_planner_crash_withdraws_the_plants_plan_so_it_applies_zero_not_stale_
     assert any("planner failed" in line for line in node.lines)
 
 
-def test_the_budget_is_the_search_work_that_fits_the_steps_a_plan_commits():
+def test_the_budget_is_the_real_time_of_the_steps_a_plan_commits():
     cfg, net = setup(anytime_budget=0.5, anytime_rounds=8)
     ctl = AnytimeController(cfg, net, 1, planner=ScriptedPlanner(), step_s=1e-3)
-    assert ctl.budget_for(60) == 0.0  # nothing measured yet: no limit
-    ctl.round_step_s.extend([1e-4] * 3)  # one round over one step of horizon: 0.1 ms
-    # 0.5 x 60 ms committed = 30 ms: 300 round-steps
-    assert ctl.budget_for(60) == pytest.approx(300.0)
+    assert ctl.budget_for(60) == pytest.approx(0.030)  # 0.5 x 60 steps of 1 ms
     off, _ = setup(anytime_budget=0.0)
     ctl = AnytimeController(off, net, 1, planner=ScriptedPlanner(), step_s=1e-3)
-    ctl.round_step_s.append(1.0)
     assert ctl.budget_for(60) == 0.0  # 0: the budget is off
 
 
-def rest_request(cfg, net, s0, horizon, commit, budget=0.0, rounds=8):
+def rest_request(cfg, net, s0, horizon, commit, budget_s=0.0, rounds=8):
     from spikeloop import izhikevich as izh
 
     p = izh.params_from(cfg)
     nc = net.ctrl.size
     return anytime.Request(1, 0, np.full(net.n, p.c), np.full(net.n, p.b * p.c), np.zeros((s0, nc)), np.zeros(4), s0,
-                           horizon, [], 128, rounds, commit, budget)
+                           horizon, [], 128, rounds, commit, budget_s)
 
 
 def test_a_plan_of_several_periods_is_searched_period_by_period_within_its_budget():
@@ -574,13 +570,21 @@ def test_a_plan_of_several_periods_is_searched_period_by_period_within_its_budge
     # the first period's inputs are those of a plan made for that period alone (same search, same draws)
     alone = PlanSearch(cfg, net, 1).solve(rest_request(cfg, net, per, 2 * per, per))
     np.testing.assert_array_equal(whole.currents[:per], alone.currents[:per])
-    assert whole.currents.shape == (4 * per, net.ctrl.size)
-    # work: each period's search over itself and the next, the warm round included
-    assert alone.round_steps == (alone.rounds + 1) * 2 * per
-    # a budget is shared by the periods: each gets at most what is left over the periods still to search
-    cut = PlanSearch(cfg, net, 1).solve(rest_request(cfg, net, per, 4 * per, 3 * per, budget=3 * 2 * (2 * per)))
-    assert cut.rounds <= 3 and cut.round_steps <= 3 * 2 * (2 * per)
-    assert cut.cut == (not cut.meets)  # every period's rounds were cut below anytime_rounds
+    assert whole.currents.shape == (4 * per, net.ctrl.size) and not whole.cut
+    # the prediction is the model's trajectory through the whole plan
+    search = PlanSearch(cfg, net, 1)
+    pv, pu = search.start_state(rest_request(cfg, net, per, 4 * per, 3 * per))
+    tv, tu = search.model.trajectory(pv[-1], pu[-1], whole.currents)
+    np.testing.assert_array_equal(whole.pred_v, np.concatenate([pv, tv]))
+    np.testing.assert_array_equal(whole.pred_u, np.concatenate([pu, tu]))
+    # a time budget stops the rounds: the periods share it, and a cut plan says so
+    slow = PlanSearch(cfg, net, 1)
+    slow.round_step_s = 1.0  # as measured on a machine where a round takes 40 s: none fits
+    cut = slow.solve(rest_request(cfg, net, per, 4 * per, 3 * per, budget_s=0.05))
+    assert cut.rounds == 0 and cut.solve_s < 5.0 and cut.cut == (not cut.meets)
+    fast = PlanSearch(cfg, net, 1)
+    roomy = fast.solve(rest_request(cfg, net, per, 4 * per, 3 * per, budget_s=60.0))
+    assert roomy.rounds > 0 and fast.round_step_s > 0 and not roomy.cut
 
 
 def test_anytime_budget_must_not_be_negative():
