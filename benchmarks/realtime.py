@@ -19,6 +19,12 @@ the plant's own step work (a step's wall time less its waiting) at p99 at most
 plan arrived before its first step) and the plan age at the plant.
 
     python -m spikeloop.benchmarks.realtime --seeds 0:5 --seconds 60 [--executor plant]
+
+``--bound`` measures what bounds the real-time period success instead: the
+lock-step period success with real-time plan ages against the search rounds
+per period, and the CPU each costs (see ``bound``).
+
+    python -m spikeloop.benchmarks.realtime --bound --seeds 0:5 [--delay 120]
 """
 
 from __future__ import annotations
@@ -129,6 +135,56 @@ def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRE
             "rows": rows}
 
 
+def bound(seeds: range, presets=PRESETS, delay: int = 120, rounds=(0, 1, 2, 4, 8), baseline_ms: float = 1000.0,
+          log=None) -> dict:
+    """Period success against search effort, in lock-step: what the planner's compute bounds.
+
+    Every plan after the first is made `delay` steps ahead (controller.anytime_delay,
+    about the plan age the real-time clock measures here), so plans commit several
+    periods as they do in real time; anytime_rounds caps each period's search.
+    Lock-step gives every plan all its rounds, so the only difference to real
+    time left is the compute: the CPU time per period beside each row says what
+    a planner must afford to reach it (one real-time period is 2 T_s of wall time).
+    """
+    import time as _time
+
+    from spikeloop import config, episode
+    from spikeloop.objective import period_success
+
+    rows = []
+    for preset in presets:
+        for d, rs in ((0, (8,)), (delay, rounds)):
+            for r in rs:
+                rates, cpu, periods = [], 0.0, 0
+                for seed in seeds:
+                    cfg = config.load(preset, [f"task.t_e={baseline_ms:g}", f"controller.anytime_rounds={r}",
+                                               f"controller.anytime_delay={d}"])
+                    t0 = _time.process_time()
+                    ep = episode.run(cfg, seed, "anytime")
+                    cpu += _time.process_time() - t0
+                    ps = period_success(ep.v, cfg, ep.net.v1, ep.net.v2)
+                    rates.append(ps["rate"])
+                    periods += ps["n"]
+                row = {"preset": preset, "delay": d, "rounds": r, "rates": rates,
+                       "rate": float(sum(rates) / len(rates)), "cpu_ms_per_period": 1e3 * cpu / max(1, periods)}
+                if log:
+                    log(f"bound: {preset} delay {d} rounds {r}: {100 * row['rate']:.1f} % of periods")
+                rows.append(row)
+    return {"seeds": [seeds.start, seeds.stop], "baseline_ms": baseline_ms, "rows": rows}
+
+
+def format_bound(r: dict) -> list[str]:
+    lines = [f"{'preset':<10} {'delay':>5} {'rounds':>6} {'periods':>8} {'CPU/period':>10}  per seed"]
+    for x in r["rows"]:
+        lines.append(f"{x['preset']:<10} {x['delay']:>5} {x['rounds']:>6} {100 * x['rate']:7.1f}% "
+                     f"{x['cpu_ms_per_period']:8.1f}ms  " + " ".join(f"{100 * v:.0f}" for v in x["rates"]))
+    a, b = r["seeds"]
+    lines.append(f"(lock-step anytime, {r['baseline_ms']:g} ms, seeds {a}:{b}; delay: steps every plan after the first "
+                 "is made ahead (0: lock-step as is); rounds: search rounds per period at most; CPU: the whole "
+                 "closed loop's CPU time per period, in process)")
+    return lines
+
+
 def _f(x, fmt):
     return "-" if x is None else format(x, fmt)
 
@@ -184,7 +240,17 @@ def main(argv=None) -> int:
     ap.add_argument("--controller", default=None, help="policy (default: the config's)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
                     help="config override for every run, e.g. controller.anytime_budget=0.5")
+    ap.add_argument("--bound", action="store_true",
+                    help="instead: period success against search rounds, in lock-step with real-time plan ages")
+    ap.add_argument("--delay", type=int, default=120, help="--bound: steps ahead of every plan after the first")
     args = ap.parse_args(argv)
+    if args.bound:
+        if args.delay < 1:
+            ap.error(f"--delay must be at least 1, got {args.delay}")
+        b = bound(args.seeds, presets=args.presets, delay=args.delay,
+                  log=lambda m: print(m, file=sys.stderr, flush=True))
+        print("\n".join(format_bound(b)))
+        return 0
     r = bench(args.seeds, args.seconds, presets=args.presets, log=lambda m: print(m, file=sys.stderr, flush=True),
               executor=args.executor, controller=args.controller, sets=tuple(args.sets))
     print("\n".join(format_rows(r)))

@@ -468,6 +468,9 @@ class AnytimeController:
         # the first control step for a plan made for it, so the first plan has
         # no delay and nothing the plant did can have overtaken it
         self.start_on_plan = False
+        # controller.anytime_delay: steps ahead of every plan after the first,
+        # in place of the measured delay (lock-step with real-time plan ages)
+        self.fixed_delay: int | None = cfg.controller.anytime_delay or None
         self.reset()
 
     def reset(self) -> None:
@@ -526,6 +529,8 @@ class AnytimeController:
     # -- plans in -----------------------------------------------------------
 
     def delay(self) -> int:
+        if self.fixed_delay is not None and self.installed:
+            return self.fixed_delay
         if self.sync:
             return 0
         if not self.installed:
@@ -654,7 +659,7 @@ class AnytimeController:
         # The plan the plant waits for has no delay, but the next one has the
         # first plan's (a first plan of one period left the plant 60-110 steps
         # without input, paper-n15, real time).
-        ahead = self.first_delay if d == 0 and not self.sync else d
+        ahead = d or (self.fixed_delay or 0 if self.sync else self.first_delay)
         stop = min(stop + per * min(MAX_PERIODS - 1, ahead // per), self.k_end)
         self.commit_end = stop
         stop = min(stop + LOOKAHEAD * per, self.k_end)
