@@ -73,6 +73,9 @@ class Request:
     commit: int = 0
     # wall time the search may take, in seconds (0: no limit but rounds)
     budget_s: float = 0.0
+    # the executor's prediction of v, u at k_obs + 1 .. s0 through the committed inputs, where it
+    # holds one (the plant on the predicted path): spares the planner that rollout
+    ahead: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -110,6 +113,8 @@ class PlanSearch:
 
     def start_state(self, req: Request) -> tuple[np.ndarray, np.ndarray]:
         """Predicted v, u at k_obs + 1 .. s0 through the committed inputs: (s0 - k_obs, n) each."""
+        if req.ahead is not None:
+            return req.ahead
         if req.committed.shape[0] == 0:
             n = req.v.size
             return np.empty((0, n)), np.empty((0, n))
@@ -679,8 +684,14 @@ class AnytimeController:
         v, u = self.obs[k]
         self.rid += 1
         c = self.cfg.controller
+        # the prediction is exact on the nominal plant: under a plan up to 160 steps ahead, its
+        # rollout through the committed inputs was the largest fixed cost of a real-time plan
+        ahead = None
+        if s0 > k and all(s in self.pred for s in range(k + 1, s0 + 1)):
+            ahead = (np.array([self.pred[s][0] for s in range(k + 1, s0 + 1)]),
+                     np.array([self.pred[s][1] for s in range(k + 1, s0 + 1)]))
         req = Request(self.rid, k, v, u, committed, seen, s0, hz, warm, c.anytime_candidates, c.anytime_rounds,
-                      self.commit_end - s0, self.budget_for(self.commit_end - s0))
+                      self.commit_end - s0, self.budget_for(self.commit_end - s0), ahead)
         self.outstanding = (self.rid, time.monotonic(), first, k)
         self.count("plans_requested")
         try:

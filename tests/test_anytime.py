@@ -244,7 +244,8 @@ def test_a_planner_crash_means_zero_current_and_is_reported():
     cfg, net = setup()
     planner = ProcessPlanner(cfg, net, 1)
     try:
-        ctl = AnytimeController(cfg, net, 1, planner=planner, step_s=1e-3)
+        # no clock: a step outlasts any plan, so the delays (and so the plans) do not depend on timing
+        ctl = AnytimeController(cfg, net, 1, planner=planner, step_s=1.0)
         assert ctl.calibrate() > 0 and ctl.first_delay > 0
         ctl.first_delay = 3  # this loop has no clock: it waits for each plan below
         plant, obs = episode.initialise(cfg, net, 1)
