@@ -139,6 +139,14 @@ class PlanSearch:
         commit_end = req.s0 + (req.commit or req.horizon)
         first_cut = (int(period_of(req.s0, per, self.k_end)) + 1) * per
         cuts = [req.s0] + list(range(first_cut, commit_end, per))
+        if req.budget_s and self.round_step_s:
+            # Each period searched costs a rollout of the warm candidates and one of the state it
+            # leaves, whatever its rounds.  Where the budget does not fit a round per period (a
+            # planner starved of CPU), one search over the whole plan costs less, as before
+            # (paper-n15, 12 s real time: 1-5 % of the steps without input, against 0.1-1 %).
+            hz_sum = sum(min(c + 2 * per, end) - c for c in cuts)
+            if self.round_step_s * hz_sum > req.budget_s:
+                cuts = [req.s0]
         plan = np.empty((req.horizon, nc))
         tvs, tus = [], []
         rounds, cut = 0, False
