@@ -84,7 +84,7 @@ def make_policy(node: runtime.Node, cfg, net: Network, seed: int, closers: list)
     name = node.args.controller or cfg.controller.name
     if cfg.clock.mode == "realtime" and name in ("default", "anytime"):
         # A plant that does not wait: the anytime executor answers every step.
-        ctl = AnytimeController(cfg, net, seed, planner=ProcessPlanner(cfg, net, seed))
+        ctl = AnytimeController(cfg, net, seed, planner=ProcessPlanner(cfg, net, seed, nice=cfg.controller.anytime_nice))
         closers.append(ctl.close)
         took = ctl.calibrate()
         node.log(f"planner process ready; a first plan takes {took * 1e3:.0f} ms here, so it is made for "

@@ -192,6 +192,9 @@ class ControllerConfig:
     # of the measured planning time: in lock-step (and evaluate) the plan ages
     # and multi-period plans of the real-time clock, deterministic for a seed.
     anytime_delay: int = 0
+    # Real time: the planner process's nice value (0-19).  Higher leaves the
+    # plant, executor and recorder more of a small machine, and the planner less.
+    anytime_nice: int = 10
     # "tdu" (spikeloop/tdu.py): tdu_plans plans optimised at once by Adam
     # (step tdu_lr) through the exact map with surrogate gradients (threshold
     # and, with tdu_reset_gradient, the reset: 1 / (1 + tdu_beta |v - v_peak|)^2); tdu_first_iterations Adam
@@ -479,7 +482,7 @@ _RULES: dict[str, dict[str, tuple]] = {
         "surrogate_sigma": _POSITIVE, "surrogate_v_half": _FINITE,
         "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT,
         "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),
-        "violation_weight": _NONNEG, "anytime_budget": _NONNEG, "anytime_delay": _COUNT, "event_tolerance": _FINITE, "steady_rounds": _COUNT,
+        "violation_weight": _NONNEG, "anytime_budget": _NONNEG, "anytime_delay": _COUNT, "anytime_nice": (lambda x: 0 <= x <= 19, "an integer 0-19"), "event_tolerance": _FINITE, "steady_rounds": _COUNT,
         "dtype": _one_of("float32", "float64"), "device": (lambda x: bool(x.strip()), "a device name such as cpu or cuda"),
         "seed_offset": _COUNT, "constant": _FINITE,
         "tdu_plans": _AT_LEAST_1, "tdu_first_iterations": _COUNT, "tdu_iterations": _COUNT,

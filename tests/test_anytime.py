@@ -588,6 +588,19 @@ def test_a_plan_of_several_periods_is_searched_period_by_period_within_its_budge
     assert roomy.rounds > 0 and fast.round_step_s > 0 and not roomy.cut
 
 
+def test_the_executors_prediction_stands_in_for_the_start_rollout():
+    cfg, net = setup(anytime_rounds=2)
+    per = 2 * cfg.switch_step
+    rng = np.random.default_rng(5)
+    req = rest_request(cfg, net, per + 3, 2 * per, per - 3)
+    req.committed = np.where(rng.random(req.committed.shape) < 0.3, cfg.controller.u_max, 0.0)
+    pv, pu = PlanSearch(cfg, net, 1).start_state(req)
+    given = dataclasses.replace(req, ahead=(pv, pu))
+    a, b = PlanSearch(cfg, net, 1).solve(req), PlanSearch(cfg, net, 1).solve(given)
+    np.testing.assert_array_equal(a.currents, b.currents)
+    np.testing.assert_array_equal(a.pred_v, b.pred_v)
+
+
 def test_anytime_budget_must_not_be_negative():
     with pytest.raises(config.ConfigError, match="anytime_budget"):
         config.load("paper-n15", ["controller.anytime_budget=-1"])
