@@ -48,3 +48,25 @@ def test_text_rendering_of_the_same_figures(controller_part):
         (line,) = [ln for ln in text.splitlines() if ln.strip().startswith(key + " ")]
         assert f"median {v['median_solve_ms']:9.1f} ms" in line and f"{v['speedup_vs_paper']:,.0f}x faster" in line
         assert f"vs paper {v['paper_solve_ms'] / 1e3:.0f} s" in line and "(20 steps)" in line
+
+
+def test_the_realtime_bound_is_lockstep_with_real_time_plan_ages():
+    from spikeloop.benchmarks import realtime
+
+    r = realtime.bound(range(1, 2), presets=("paper-n15",), delay=40, rounds=(0, 2), baseline_ms=200.0)
+    rows = {(x["delay"], x["rounds"]): x for x in r["rows"]}
+    assert set(rows) == {(0, 8), (40, 0), (40, 2)}
+    assert all(x["rates"] and 0.0 <= x["rate"] <= 1.0 and x["cpu_ms_per_period"] > 0 for x in rows.values())
+    # deterministic for a seed: the same call gives the same rates
+    again = realtime.bound(range(1, 2), presets=("paper-n15",), delay=40, rounds=(2,), baseline_ms=200.0)
+    assert again["rows"][1]["rates"] == rows[(40, 2)]["rates"]
+    text = "\n".join(realtime.format_bound(r))
+    assert "paper-n15" in text and "delay" in text
+
+
+def test_the_realtime_bound_refuses_a_delay_below_one(capsys):
+    from spikeloop.benchmarks import realtime
+
+    with pytest.raises(SystemExit) as e:
+        realtime.main(["--bound", "--delay", "0"])
+    assert e.value.code == 2 and "--delay must be at least 1" in capsys.readouterr().err
