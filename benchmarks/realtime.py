@@ -136,7 +136,7 @@ def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRE
 
 
 def bound(seeds: range, presets=PRESETS, delay: int = 120, rounds=(0, 1, 2, 4, 8), baseline_ms: float = 1000.0,
-          log=None) -> dict:
+          log=None, sets: tuple[str, ...] = ()) -> dict:
     """Period success against search effort, in lock-step: what the planner's compute bounds.
 
     Every plan after the first is made `delay` steps ahead (controller.anytime_delay,
@@ -158,7 +158,7 @@ def bound(seeds: range, presets=PRESETS, delay: int = 120, rounds=(0, 1, 2, 4, 8
                 rates, cpu, periods = [], 0.0, 0
                 for seed in seeds:
                     cfg = config.load(preset, [f"task.t_e={baseline_ms:g}", f"controller.anytime_rounds={r}",
-                                               f"controller.anytime_delay={d}"])
+                                               f"controller.anytime_delay={d}", *sets])
                     t0 = _time.process_time()
                     ep = episode.run(cfg, seed, "anytime")
                     cpu += _time.process_time() - t0
@@ -241,14 +241,17 @@ def main(argv=None) -> int:
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
                     help="config override for every run, e.g. controller.anytime_budget=0.5")
     ap.add_argument("--bound", action="store_true",
-                    help="instead: period success against search rounds, in lock-step with real-time plan ages")
+                    help="instead: period success against search rounds, in lock-step with real-time plan ages "
+                         "(--set applies to its runs; --seconds does not)")
     ap.add_argument("--delay", type=int, default=120, help="--bound: steps ahead of every plan after the first")
     args = ap.parse_args(argv)
     if args.bound:
         if args.delay < 1:
             ap.error(f"--delay must be at least 1, got {args.delay}")
+        if args.executor != "controller" or args.controller:
+            ap.error("--bound runs lock-step with the anytime controller: --executor and --controller do not apply")
         b = bound(args.seeds, presets=args.presets, delay=args.delay,
-                  log=lambda m: print(m, file=sys.stderr, flush=True))
+                  log=lambda m: print(m, file=sys.stderr, flush=True), sets=tuple(args.sets))
         print("\n".join(format_bound(b)))
         return 0
     r = bench(args.seeds, args.seconds, presets=args.presets, log=lambda m: print(m, file=sys.stderr, flush=True),

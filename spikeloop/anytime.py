@@ -14,7 +14,9 @@ Every plan is indexed by absolute control step: a plan made for steps
 state predicted for s0 (delay compensation, as in real-time iteration MPC):
 the executor sends the latest observation (step k_obs) and the inputs it has
 already committed for k_obs .. s0 - 1, the planner rolls the exact model
-forward through them.  s0 lies far enough ahead (the measured planning time,
+forward through them (or, where the executor holds the prediction of those
+steps from the plan in use, it sends that: the same values on the nominal
+plant, where the model is the plant bit for bit).  s0 lies far enough ahead (the measured planning time,
 with a margin) that the plan arrives before step s0 is answered; one that
 arrives later is discarded, never shifted onto other steps.  A plan is also
 discarded when the plant left the path the plan was predicted from, which the
@@ -33,8 +35,9 @@ one already meets the criterion; otherwise it runs the cross-entropy search of
 the ``default`` controller and stops as soon as the criterion holds.
 
 In lock-step (and in ``spikeloop evaluate``) the planner runs in-line with a
-delay of zero: the plan for a step is ready before the step is answered, which
-is this controller without time pressure, deterministic for a seed.  If the
+delay of zero (or ``controller.anytime_delay``): the plan for a step is ready
+before the step is answered, which is this controller without time pressure,
+deterministic for a seed.  If the
 planner fails, the executor drops every plan it holds and answers zero from
 then on (``failed`` says why): stale stimulation is worse than none.
 """
@@ -51,7 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import izhikevich as izh
-from .config import Config
+from .config import Config, ConfigError
 from .network import Network
 from .objective import targets_v1
 
@@ -127,9 +130,11 @@ class PlanSearch:
         searched period by period, each with the next period as lookahead, in
         the order the plant will run them: one search over all of them at once
         must find every period's inputs together, which the same rounds do
-        not.  With a time budget (req.budget_s), what is left of it is shared
-        evenly by the periods still to search, and a period stops its rounds
-        when the next one would not fit its share.
+        not.  A first period of less than half a period is searched with the
+        next one.  With a time budget (req.budget_s), what is left of it is
+        shared evenly by the periods still to search, and a period stops its
+        rounds when the next one would not fit its share; where the budget
+        does not fit one round per period, the plan is one search as a whole.
         """
         t0 = time.perf_counter()
         m = self.model
@@ -137,24 +142,32 @@ class PlanSearch:
         v0, u0 = (pv[-1], pu[-1]) if pv.shape[0] else (req.v, req.u)
         per, end, nc = self.period, req.s0 + req.horizon, self.net.ctrl.size
         commit_end = req.s0 + (req.commit or req.horizon)
+        assert 0 < commit_end - req.s0 <= req.horizon, "a plan commits 1 .. horizon steps"
         first_cut = (int(period_of(req.s0, per, self.k_end)) + 1) * per
+        if first_cut - req.s0 < per // 2:  # the tail of a period goes with the next, as the executor commits it
+            first_cut += per
         cuts = [req.s0] + list(range(first_cut, commit_end, per))
+
+        def bounds(j):  # segment j: steps [a, b) kept, searched over [a, stop)
+            last = j == len(cuts) - 1
+            b = commit_end if last else cuts[j + 1]
+            return cuts[j], b, end if last else min(b + per, end)
+
         if req.budget_s and self.round_step_s:
             # Each period searched costs a rollout of the warm candidates and one of the state it
             # leaves, whatever its rounds.  Where the budget does not fit a round per period (a
             # planner starved of CPU), one search over the whole plan costs less, as before
             # (paper-n15, 12 s real time: 1-5 % of the steps without input, against 0.1-1 %).
-            hz_sum = sum(min(c + 2 * per, end) - c for c in cuts)
+            hz_sum = sum(stop - a for a, _, stop in map(bounds, range(len(cuts))))
             if self.round_step_s * hz_sum > req.budget_s:
                 cuts = [req.s0]
         plan = np.empty((req.horizon, nc))
         tvs, tus = [], []
         rounds, cut = 0, False
         v, u = v0, u0
-        for j, a in enumerate(cuts):
+        for j in range(len(cuts)):
+            a, b, stop = bounds(j)
             last = j == len(cuts) - 1
-            b = commit_end if last else cuts[j + 1]
-            stop = end if last else min(b + per, end)
             warm = [w[a - req.s0: stop - req.s0] for w in req.warm]
             if j:  # a period boundary: the fires of v[a] open the period's count
                 f = izh.fired(v, m.p)
@@ -162,15 +175,15 @@ class PlanSearch:
                 col = 0 if targets_v1(a, self.cfg.switch_step, self.k_end) else 2
                 seen[col], seen[col + 1] = f[self.net.v1].sum(), f[self.net.v2].sum()
                 sub = Request(req.rid, a, v, u, np.empty((0, nc)), seen, a, stop - a, warm, req.candidates,
-                              req.rounds, b - a)
+                              req.rounds)
             else:
                 sub = Request(req.rid, req.k_obs, req.v, req.u, req.committed, req.seen, a, stop - a, warm,
-                              req.candidates, req.rounds, b - a)
+                              req.candidates, req.rounds)
             until = None
             if req.budget_s:
                 now = time.perf_counter()
                 until = now + (t0 + req.budget_s - now) / (len(cuts) - j)
-            best, r, ok, stopped = self._segment(sub, v, u, pv if j == 0 else np.empty((0, v.size)), until)
+            best, r, stopped = self._segment(sub, v, u, pv if j == 0 else np.empty((0, v.size)), until)
             rounds += r
             cut = cut or stopped
             keep = best if last else best[: b - a]
@@ -181,7 +194,7 @@ class PlanSearch:
             v, u = tv[-1], tu[-1]
         tv, tu = np.concatenate(tvs), np.concatenate(tus)
         whole = Request(req.rid, req.k_obs, req.v, req.u, req.committed, req.seen, req.s0, req.horizon, [],
-                        req.candidates, req.rounds, commit_end - req.s0)
+                        req.candidates, req.rounds)
         fires = (izh.fired(tv, m.p) @ m.count)[None]
         meets = bool(PeriodScore(self.cfg, self.net, whole, pv)(fires)[1][0])
         return Plan(
@@ -192,7 +205,7 @@ class PlanSearch:
     def _segment(self, req: Request, v0, u0, pred_v, until: float | None):
         """The best plan of req's horizon from v0, u0: warm candidates, then search rounds.
 
-        Returns (plan, rounds run, meets, stopped by `until` short of the criterion and of req.rounds).
+        Returns (plan, rounds run, stopped by `until` short of the criterion and of req.rounds).
         """
         score = PeriodScore(self.cfg, self.net, req, pred_v)
         hz, nc = req.horizon, self.net.ctrl.size
@@ -203,7 +216,7 @@ class PlanSearch:
         rounds, stopped = 0, False
         if not ok and req.rounds > 0:
             best, best_s, ok, rounds, stopped = self._search(v0, u0, best, best_s, score, req, until)
-        return best, rounds, ok, stopped
+        return best, rounds, stopped
 
     def _search(self, v0, u0, best, best_s, score, req: Request, until: float | None):
         """The default MPC's cross-entropy search, stopped once the best plan meets the criterion.
@@ -484,6 +497,10 @@ class AnytimeController:
         # controller.anytime_delay: steps ahead of every plan after the first,
         # in place of the measured delay (lock-step with real-time plan ages)
         self.fixed_delay: int | None = cfg.controller.anytime_delay or None
+        if self.fixed_delay and not self.sync:
+            # on a real-time clock a fixed delay would not track the planning time: plans late, steps unplanned
+            raise ConfigError("controller.anytime_delay is for lock-step runs (on the real-time clock the "
+                              "delay is measured); leave it 0")
         self.reset()
 
     def reset(self) -> None:
@@ -560,7 +577,7 @@ class AnytimeController:
         hz = min(2 * per, self.k_end)
         c = self.cfg.controller
         req = Request(0, 0, np.full(n, prm.c), np.full(n, prm.b * prm.c), np.empty((0, nc)), np.zeros(4), 0, hz, [],
-                      c.anytime_candidates, c.anytime_rounds)
+                      c.anytime_candidates, c.anytime_rounds, min(per, hz))
         t0 = time.monotonic()
         self.planner.submit(req)
         while not self.planner.poll():
@@ -672,8 +689,12 @@ class AnytimeController:
         # The plan the plant waits for has no delay, but the next one has the
         # first plan's (a first plan of one period left the plant 60-110 steps
         # without input, paper-n15, real time).
-        ahead = d or (self.fixed_delay or 0 if self.sync else self.first_delay)
-        stop = min(stop + per * min(MAX_PERIODS - 1, ahead // per), self.k_end)
+        if d:
+            stop += per * min(MAX_PERIODS - 1, d // per)
+        else:  # the first plan lasts until the second can land: as many periods as that takes, uncapped
+            reach = (self.fixed_delay or 0) if self.sync else self.first_delay
+            stop += per * -(-reach // per)
+        stop = min(stop, self.k_end)
         self.commit_end = stop
         stop = min(stop + LOOKAHEAD * per, self.k_end)
         hz = stop - s0

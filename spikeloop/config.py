@@ -188,12 +188,14 @@ class ControllerConfig:
     # or steps go without input): the planner starts no round that its
     # measured time per round (contention included) says would overrun it.
     anytime_budget: float = 0.0
-    # > 0: every plan after the first is made this many steps ahead, in place
-    # of the measured planning time: in lock-step (and evaluate) the plan ages
-    # and multi-period plans of the real-time clock, deterministic for a seed.
+    # > 0 (lock-step only): every plan after the first is made this many steps
+    # ahead, and the first lasts that long: in lock-step (and evaluate) the
+    # plan ages and multi-period plans of the real-time clock, deterministic
+    # for a seed.
     anytime_delay: int = 0
-    # Real time: the planner process's nice value (0-19).  Higher leaves the
-    # plant, executor and recorder more of a small machine, and the planner less.
+    # Real time: the increment (0-19) to the planner process's nice value over
+    # the controller node's.  Higher leaves the plant, executor and recorder
+    # more of a small machine, and the planner less.
     anytime_nice: int = 10
     # "tdu" (spikeloop/tdu.py): tdu_plans plans optimised at once by Adam
     # (step tdu_lr) through the exact map with surrogate gradients (threshold

@@ -112,7 +112,7 @@ def _plant_trajectory(cfg, pl, plan):
 
 @pytest.mark.parametrize("sparse", [False, True])
 def test_batched_exact_rollout_matches_the_plant(sparse):
-    # sparse=True is the path large networks (scipy CSR weights) take
+    # sparse: the torch model's layout (large networks); the numpy rollout sums from CSR either way
     cfg = config.load("paper-n30")
     rng = np.random.default_rng(0)
     plans = rng.choice([0.0, 40.0], size=(5, 12, 10)) * rng.random((5, 12, 10))
