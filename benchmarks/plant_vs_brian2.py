@@ -81,7 +81,7 @@ def setup(n: int, seed: int = 0):
     return cfg, net, pl, ext
 
 
-def time_plant(cfg, net, state, ext, steps: int, sparse: bool | None) -> tuple[float, np.ndarray]:
+def time_plant(cfg, net, state, ext, steps: int, sparse: bool) -> tuple[float, np.ndarray]:
     """Seconds per step and fires per neuron over `steps` steps from `state`."""
     from spikeloop import plant
 
@@ -123,7 +123,7 @@ def run_brian2(py: Path, cfg, net, state, ext, steps: int, target: str) -> dict:
 def compare(n: int, steps: int, py: Path | None, why: str, target: str, log=print) -> dict:
     cfg, net, pl, ext = setup(n)
     st = pl.state
-    fast_a, counts = time_plant(cfg, net, st, ext, steps, None)
+    fast_a, counts = time_plant(cfg, net, st, ext, steps, True)
     generic, counts_generic = time_plant(cfg, net, st, ext, steps, False)
     row = {
         "n": n, "edges": net.n_edges, "steps": steps,
@@ -131,12 +131,12 @@ def compare(n: int, steps: int, py: Path | None, why: str, target: str, log=prin
         "plant_fires": int(counts.sum()),
     }
     if py is None:
-        fast_b, _ = time_plant(cfg, net, st, ext, steps, None)
+        fast_b, _ = time_plant(cfg, net, st, ext, steps, True)
         row["plant_step_us"] = float(np.median([fast_a, fast_b])) * 1e6
         row["brian2"] = {"skipped": why}
     else:
         b = run_brian2(py, cfg, net, st, ext, steps, target)
-        fast_b, _ = time_plant(cfg, net, st, ext, steps, None)
+        fast_b, _ = time_plant(cfg, net, st, ext, steps, True)
         row["plant_step_us"] = float(np.median([fast_a, fast_b])) * 1e6
         if "error" in b:
             row["brian2"] = {"skipped": "brian2 run failed: " + b["error"][-400:]}

@@ -72,6 +72,13 @@ def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, ex
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         stdout, stderr = proc.communicate(timeout=3 * seconds + 180)
+    except KeyboardInterrupt:  # its own session does not get the terminal's Ctrl-C: pass it on
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+        raise
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         stdout, stderr = proc.communicate()
@@ -146,8 +153,6 @@ def bound(seeds: range, presets=PRESETS, delay: int = 120, rounds=(0, 1, 2, 4, 8
     time left is the compute: the CPU time per period beside each row says what
     a planner must afford to reach it (one real-time period is 2 T_s of wall time).
     """
-    import time as _time
-
     from spikeloop import config, episode
     from spikeloop.objective import period_success
 
@@ -159,9 +164,9 @@ def bound(seeds: range, presets=PRESETS, delay: int = 120, rounds=(0, 1, 2, 4, 8
                 for seed in seeds:
                     cfg = config.load(preset, [f"task.t_e={baseline_ms:g}", f"controller.anytime_rounds={r}",
                                                f"controller.anytime_delay={d}", *sets])
-                    t0 = _time.process_time()
+                    t0 = time.process_time()
                     ep = episode.run(cfg, seed, "anytime")
-                    cpu += _time.process_time() - t0
+                    cpu += time.process_time() - t0
                     ps = period_success(ep.v, cfg, ep.net.v1, ep.net.v2)
                     rates.append(ps["rate"])
                     periods += ps["n"]
@@ -250,6 +255,13 @@ def main(argv=None) -> int:
             ap.error(f"--delay must be at least 1, got {args.delay}")
         if args.executor != "controller" or args.controller:
             ap.error("--bound runs lock-step with the anytime controller: --executor and --controller do not apply")
+        from spikeloop import config
+
+        for preset in args.presets:  # a bad preset or --set is one line before any run, not a traceback after some
+            try:
+                config.load(preset, list(args.sets))
+            except config.ConfigError as exc:
+                ap.error(str(exc))
         b = bound(args.seeds, presets=args.presets, delay=args.delay,
                   log=lambda m: print(m, file=sys.stderr, flush=True), sets=tuple(args.sets))
         print("\n".join(format_bound(b)))
@@ -261,4 +273,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:  # a real-time run in progress goes with its process group
+        print("realtime: interrupted", file=sys.stderr)
+        sys.exit(130)

@@ -16,8 +16,9 @@ the executor sends the latest observation (step k_obs) and the inputs it has
 already committed for k_obs .. s0 - 1, the planner rolls the exact model
 forward through them (or, where the executor holds the prediction of those
 steps from the plan in use, it sends that: the same values on the nominal
-plant, where the model is the plant bit for bit).  s0 lies far enough ahead (the measured planning time,
-with a margin) that the plan arrives before step s0 is answered; one that
+plant, where the model is the plant bit for bit).  s0 lies far enough ahead
+(the measured planning time, with a margin) that the plan arrives before
+step s0 is answered; one that
 arrives later is discarded, never shifted onto other steps.  A plan is also
 discarded when the plant left the path the plan was predicted from, which the
 executor sees by comparing the observations since k_obs with the plan's
@@ -37,9 +38,9 @@ the ``default`` controller and stops as soon as the criterion holds.
 In lock-step (and in ``spikeloop evaluate``) the planner runs in-line with a
 delay of zero (or ``controller.anytime_delay``): the plan for a step is ready
 before the step is answered, which is this controller without time pressure,
-deterministic for a seed.  If the
-planner fails, the executor drops every plan it holds and answers zero from
-then on (``failed`` says why): stale stimulation is worse than none.
+deterministic for a seed.  If the planner fails, the executor drops every
+plan it holds and answers zero from then on (``failed`` says why): stale
+stimulation is worse than none.
 """
 
 from __future__ import annotations
@@ -148,17 +149,17 @@ class PlanSearch:
             first_cut += per
         cuts = [req.s0] + list(range(first_cut, commit_end, per))
 
-        def bounds(j):  # segment j: steps [a, b) kept, searched over [a, stop)
+        def bounds(j):  # segment j: steps [a, b) kept (the last keeps its lookahead too), searched over [a, stop)
             last = j == len(cuts) - 1
             b = commit_end if last else cuts[j + 1]
-            return cuts[j], b, end if last else min(b + per, end)
+            return cuts[j], b, end if last else min(b + per, end), last
 
         if req.budget_s and self.round_step_s:
             # Each period searched costs a rollout of the warm candidates and one of the state it
             # leaves, whatever its rounds.  Where the budget does not fit a round per period (a
             # planner starved of CPU), one search over the whole plan costs less, as before
             # (paper-n15, 12 s real time: 1-5 % of the steps without input, against 0.1-1 %).
-            hz_sum = sum(stop - a for a, _, stop in map(bounds, range(len(cuts))))
+            hz_sum = sum(stop - a for a, _, stop, _ in map(bounds, range(len(cuts))))
             if self.round_step_s * hz_sum > req.budget_s:
                 cuts = [req.s0]
         plan = np.empty((req.horizon, nc))
@@ -166,8 +167,7 @@ class PlanSearch:
         rounds, cut = 0, False
         v, u = v0, u0
         for j in range(len(cuts)):
-            a, b, stop = bounds(j)
-            last = j == len(cuts) - 1
+            a, b, stop, last = bounds(j)
             warm = [w[a - req.s0: stop - req.s0] for w in req.warm]
             if j:  # a period boundary: the fires of v[a] open the period's count
                 f = izh.fired(v, m.p)

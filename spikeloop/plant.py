@@ -51,7 +51,7 @@ class PlantState:
 class Plant:
     """Steps the network; the control input is only ever applied to V_ctrl."""
 
-    def __init__(self, cfg: Config, net: Network, sparse: bool | None = None, seed: int | None = None):
+    def __init__(self, cfg: Config, net: Network, sparse: bool = True, seed: int | None = None):
         """seed: the network seed, which draws the jitter and the noise; needed only when they are on."""
         self.cfg, self.net = cfg, net
         self.p = izh.params_from(cfg)
@@ -65,7 +65,7 @@ class Plant:
         self.syn = izh.synapse_from(cfg)
         self.hard = cfg.synapse.model == "hard"
         self.tau = cfg.synapse.tau
-        self.sparse = True if sparse is None else bool(sparse)
+        self.sparse = bool(sparse)
         if self.sparse:
             w = net.weights
             self.w = w if sp.issparse(w) else sp.csr_matrix(w)
