@@ -35,7 +35,7 @@ from . import options, runinfo, runtime
 
 NODE = NodeName.PLANT
 # Realtime clock counters exist from the start, so a recording shows "0 late" rather than nothing.
-REALTIME_COUNTERS = ("late", "missing", "held", "zeroed", "overrun")
+REALTIME_COUNTERS = ("late", "missing", "held", "zeroed", "overrun", "accepted")
 
 
 class Failure(Exception):

@@ -10,16 +10,23 @@ current, W times the presynaptic drive, is formed here too
 
 from __future__ import annotations
 
+import sys
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import _sparsetools
 
-try:  # torch is a hard dependency of the controller, optional for the map itself
-    import torch
-except ImportError:  # pragma: no cover
-    torch = None
+
+def _torch():
+    """torch where some module has imported it, else None.
+
+    A tensor exists only once torch is imported, so the map never imports it
+    itself: the plant and the recorder run on numpy alone and start without
+    torch's second or so of import.
+    """
+    return sys.modules.get("torch")
+
 
 if TYPE_CHECKING:  # config imports this module (lazily): no import of config at run time
     from .config import Config
@@ -52,6 +59,7 @@ class SoftSynapse(NamedTuple):
 
 
 def _where(cond, x, y):
+    torch = _torch()
     if torch is not None and isinstance(x, torch.Tensor):
         return torch.where(cond, x, y)
     return np.where(cond, x, y)
@@ -59,6 +67,7 @@ def _where(cond, x, y):
 
 def _like(x, v):
     """A per-neuron numpy parameter as a tensor of v's dtype and device when v is a tensor."""
+    torch = _torch()
     if torch is not None and isinstance(x, np.ndarray) and isinstance(v, torch.Tensor):
         return torch.as_tensor(x, dtype=v.dtype, device=v.device)
     return x
@@ -108,6 +117,7 @@ def step_u(v, u, p: IzhikevichParams):
 
 def sigmoid_drive(v, syn: SoftSynapse, out: np.ndarray | None = None):
     """S(v) of eq. (def:Svj); numpy callers may pass `out` to reuse a buffer (the plant's hot path)."""
+    torch = _torch()
     if torch is not None and isinstance(v, torch.Tensor):
         return torch.sigmoid(syn.sigma * (v - syn.v_half))
     if out is None:
@@ -136,6 +146,7 @@ def synaptic_current(w, drive, out: np.ndarray | None = None):
     with CSR weights and one state may pass ``out`` (length n_post): the
     compiled CSR kernel then writes into it (the plant's hot path).
     """
+    torch = _torch()
     if torch is not None and isinstance(drive, torch.Tensor):
         if w.is_sparse:
             return torch.sparse.mm(w, drive.T).T if drive.ndim == 2 else torch.mv(w, drive)

@@ -188,3 +188,16 @@ def test_cycles_are_found():
 def test_no_import_cycle(package, lazy):
     found = cycles(package.graph(lazy))
     assert not found, "import cycles: " + "; ".join(" <-> ".join(c) for c in found)
+
+
+@pytest.mark.parametrize("module", ["spikeloop.nodes.plant", "spikeloop.nodes.recorder", "spikeloop.nodes.replay"])
+def test_nodes_that_do_not_plan_start_without_torch(module):
+    # torch's import is a second or more of CPU per process on these machines;
+    # the plant steps its map on numpy alone and must not pay for it.
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", f"import sys, {module}; print('torch' in sys.modules)"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "False"
