@@ -38,13 +38,14 @@ import tempfile
 import time
 from pathlib import Path
 
+from spikeloop import config
+
 PRESETS = ("paper-n15", "paper-n30")
 GOALS = {"late_missing_pct": 0.1, "latency_p99_ms": 1.0, "period_gap_points": 10.0}
-EXECUTORS = ("controller", "plant")
 
 
 def lockstep_baseline(preset: str, seed: int, t_end_ms: float) -> dict:
-    from spikeloop import config, episode
+    from spikeloop import episode
     from spikeloop.objective import period_success
 
     cfg = config.load(preset, [f"task.t_e={t_end_ms:g}"])
@@ -52,21 +53,29 @@ def lockstep_baseline(preset: str, seed: int, t_end_ms: float) -> dict:
     return period_success(ep.v, cfg, ep.net.v1, ep.net.v2)
 
 
-def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, executor: str = "controller",
+def resolved_executor(preset: str, executor: str = "auto", controller: str | None = None,
+                      sets: tuple[str, ...] = ()) -> str:
+    """Which executor a real-time run of these options gets ("auto" resolved by the config)."""
+    extra = [f"clock.executor={executor}"] + ([f"controller.name={controller}"] if controller else [])
+    return config.load(preset, ["clock.mode=realtime", *extra, *sets]).clock.executor
+
+
+def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, executor: str = "auto",
                  controller: str | None = None, sets: tuple[str, ...] = ()) -> dict:
     from spikeloop.anytime import plan_age_stats
     from spikeloop.tools.recording import open_recording
 
     cmd = [sys.executable, "-m", "spikeloop", "run", preset, "--clock", "realtime", "--t-end", f"{seconds * 1e3:g}",
            "--seed", str(seed), "--out", str(out), "--progress", "0"]
-    if executor != "controller":
+    if executor != "auto":
         cmd += ["--set", f"clock.executor={executor}"]
     if controller:
         cmd += ["--controller", controller]
     for s in sets:
         cmd += ["--set", s]
     t0 = time.monotonic()
-    row: dict = {"preset": preset, "seed": seed, "executor": executor, "command": " ".join(["spikeloop", *cmd[3:]])}
+    row: dict = {"preset": preset, "seed": seed, "executor": resolved_executor(preset, executor, controller, sets),
+                 "command": " ".join(["spikeloop", *cmd[3:]])}
     # A run that hangs must cost one row, not the whole benchmark: the launcher
     # leads its own process group, so the nodes go with it.
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -111,13 +120,13 @@ def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, ex
         controller=r.counters().get("controller", {}),
     )
     row["controller"] = {k: v for k, v in row["controller"].items() if not k.startswith("plan_age.")}
-    if executor == "plant" and end.get("plan_age_steps"):
+    if row["executor"] == "plant" and end.get("plan_age_steps"):
         row["plan_age"] = end["plan_age_steps"]  # measured where the plan is applied
     return row
 
 
 def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRESETS, log=None,
-          executor: str = "controller", controller: str | None = None, sets: tuple[str, ...] = ()) -> dict:
+          executor: str = "auto", controller: str | None = None, sets: tuple[str, ...] = ()) -> dict:
     rows = []
     with tempfile.TemporaryDirectory(prefix="spikeloop-rt-") as tmp:
         for preset in presets:
@@ -138,7 +147,8 @@ def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRE
             and lat is not None and lat <= GOALS["latency_p99_ms"]
             and row["gap_points"] is not None and row["gap_points"] <= GOALS["period_gap_points"]
         )
-    return {"seconds": seconds, "baseline_ms": baseline_ms, "goals": GOALS, "executor": executor, "sets": list(sets),
+    resolved = rows[0]["executor"] if rows else resolved_executor(presets[0], executor, controller, sets)
+    return {"seconds": seconds, "baseline_ms": baseline_ms, "goals": GOALS, "executor": resolved, "sets": list(sets),
             "rows": rows}
 
 
@@ -153,7 +163,7 @@ def bound(seeds: range, presets=PRESETS, delay: int = 120, rounds=(0, 1, 2, 4, 8
     time left is the compute: the CPU time per period beside each row says what
     a planner must afford to reach it (one real-time period is 2 T_s of wall time).
     """
-    from spikeloop import config, episode
+    from spikeloop import episode
     from spikeloop.objective import period_success
 
     rows = []
@@ -241,7 +251,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 5), metavar="A:B")
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--presets", nargs="+", default=list(PRESETS))
-    ap.add_argument("--executor", choices=EXECUTORS, default="controller", help="clock.executor of the runs")
+    ap.add_argument("--executor", choices=config.EXECUTORS, default="auto",
+                    help="clock.executor of the runs (auto: the plant's for the default policy)")
     ap.add_argument("--controller", default=None, help="policy (default: the config's)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
                     help="config override for every run, e.g. controller.anytime_budget=0.5")
@@ -253,10 +264,8 @@ def main(argv=None) -> int:
     if args.bound:
         if args.delay < 1:
             ap.error(f"--delay must be at least 1, got {args.delay}")
-        if args.executor != "controller" or args.controller:
+        if args.executor != "auto" or args.controller:
             ap.error("--bound runs lock-step with the anytime controller: --executor and --controller do not apply")
-        from spikeloop import config
-
         for preset in args.presets:  # a bad preset or --set is one line before any run, not a traceback after some
             try:
                 config.load(preset, list(args.sets))

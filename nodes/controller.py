@@ -82,7 +82,7 @@ def planning_network(args: argparse.Namespace, cfg, plant_net: Network) -> Netwo
 def make_policy(node: runtime.Node, cfg, net: Network, seed: int, closers: list):
     """The policy the run asks for; on a real-time plant the default search runs in a planner process."""
     name = node.args.controller or cfg.controller.name
-    if cfg.clock.mode == "realtime" and name in ("default", "anytime"):
+    if cfg.clock.mode == "realtime" and name in cfgmod.ANYTIME_POLICIES:
         # A plant that does not wait: the anytime executor answers every step.
         ctl = AnytimeController(cfg, net, seed, planner=ProcessPlanner(cfg, net, seed, nice=cfg.controller.anytime_nice))
         closers.append(ctl.close)

@@ -182,12 +182,14 @@ class ControllerConfig:
     # gets no larger search, so lock-step and real time run the same planner.
     anytime_candidates: int = 128
     anytime_rounds: int = 8
-    # Real time: 0 lets every plan search up to anytime_rounds rounds.  > 0
-    # gives a plan's search at most anytime_budget x the real time of the
-    # steps it commits (a plan must be ready before the one in use runs out,
-    # or steps go without input): the planner starts no round that its
-    # measured time per round (contention included) says would overrun it.
-    anytime_budget: float = 0.0
+    # Real time: a plan's search gets at most anytime_budget x the real time
+    # of the steps it commits (a plan must be ready before the one in use
+    # runs out, or steps go without input): the planner starts no round that
+    # its measured time per round (contention included) says would overrun
+    # it.  0 lets every plan search up to anytime_rounds rounds.  0.5 lost
+    # the fewest steps of 0, 0.5 and 0.9 in 60 s runs (README.md, "Real-time
+    # control").
+    anytime_budget: float = 0.5
     # > 0 (lock-step only): every plan after the first is made this many steps
     # ahead, and the first lasts that long: in lock-step (and evaluate) the
     # plan ages and multi-period plans of the real-time clock, deterministic
@@ -225,6 +227,10 @@ class ControllerConfig:
     constant: float = 20.0
 
 
+# The policies that the anytime controller serves on the real-time clock: they plan ahead.
+ANYTIME_POLICIES = ("default", "anytime")
+
+
 def plant_executes(cfg: "Config") -> bool:
     """The plant applies published Plans itself (clock.executor = "plant" on the real-time clock)."""
     return cfg.clock.mode == "realtime" and cfg.clock.executor == "plant"
@@ -253,8 +259,11 @@ class ClockConfig:
     # "plant": the controller publishes Plans (inputs for steps ahead) and the
     # plant's own executor applies, at each step, the entry of the newest
     # valid plan covering it, so no step waits for a round trip over the bus.
+    # "auto": "plant" for the policies that plan ahead (ANYTIME_POLICIES),
+    # "controller" for the reactive ones; resolved when the config is built,
+    # so the plant's resolved config tells every node which it is.
     # Lockstep waits for every step's Currents whatever this says.
-    executor: str = "controller"
+    executor: str = "auto"
     # executor = "plant": the control phase's clock starts once the first plan
     # is in.  The plant waits at the first control step (at most
     # step_timeout_s) for a plan made for that very step, then steps in real
@@ -288,7 +297,7 @@ class PlantConfig:
 
 
 # clock.executor: who applies the inputs step by step on the real-time clock
-EXECUTORS = ("controller", "plant")
+EXECUTORS = ("auto", "controller", "plant")
 CONTROLLER_LOST_POLICIES = ("stop", "open_loop", "wait")
 RECORDER_LOST_POLICIES = ("continue", "stop")
 
@@ -446,6 +455,9 @@ def from_dict(data: dict[str, Any], name: str | None = None) -> Config:
         sections[sec] = cls(**{k: _coerce(cls, k, v, sec) for k, v in raw.items()})
     cfg = Config(name=str(data.get("name", name or "custom")), **sections)
     validate(cfg)
+    if cfg.clock.executor == "auto":
+        executor = "plant" if cfg.controller.name in ANYTIME_POLICIES else "controller"
+        cfg = cfg.replace(clock=dataclasses.replace(cfg.clock, executor=executor))
     return cfg
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import queue
 import signal
@@ -404,10 +405,19 @@ def test_a_valid_plan_maps_onto_ctrl_order_and_a_withdrawal_is_valid_late():
     assert all(r.isidentifier() for r in safety.PLAN_REASONS)
 
 
-def test_config_executor_is_validated_and_off_by_default():
-    assert config.load("paper-n15").clock.executor == "controller"
-    assert not config.plant_executes(config.load("paper-n15", ["clock.mode=realtime"]))
-    assert config.plant_executes(config.load("paper-n15", ["clock.mode=realtime", "clock.executor=plant"]))
+def test_config_executor_is_validated_and_resolved_by_policy():
+    # auto (the default): the plant executes for the policies that plan ahead, the controller answers for the rest
+    assert config.load("paper-n15").clock.executor == "plant"
+    assert config.plant_executes(config.load("paper-n15", ["clock.mode=realtime"]))
+    for reactive in ("random", "constant", "none", "search", "paper"):
+        cfg = config.load("paper-n15", ["clock.mode=realtime", f"controller.name={reactive}"])
+        assert cfg.clock.executor == "controller" and not config.plant_executes(cfg), reactive
+    # resolved once: the plant's config read back keeps its executor whatever policy a node then names
+    cfg = config.load("paper-n15", ["clock.mode=realtime"])
+    assert config.from_json(json.dumps(cfg.to_dict())).clock.executor == "plant"
+    assert not config.plant_executes(config.load("paper-n15", ["clock.mode=realtime", "clock.executor=controller"]))
+    assert config.plant_executes(config.load("paper-n15", ["clock.mode=realtime", "clock.executor=plant",
+                                                           "controller.name=random"]))
     assert not config.plant_executes(config.load("paper-n15", ["clock.executor=plant"]))  # lock-step waits anyway
     with pytest.raises(config.ConfigError, match="clock.executor must be one of"):
         config.load("paper-n15", ["clock.executor=both"])

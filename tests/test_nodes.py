@@ -282,7 +282,9 @@ def test_realtime_hold_stops_at_staleness_and_the_counters_add_up(spawn, port, p
     accepted one held for at most clock.staleness_ms, or zero.
     """
     k = Keys(prefix)
-    cfg = config.load("paper-n15", ["clock.mode=realtime", "clock.speed=0.05", "task.t_e=96"])
+    # the Currents path: this test answers steps itself, as a reactive controller does
+    sets = ("clock.mode=realtime", "clock.speed=0.05", "task.t_e=96", "clock.executor=controller")
+    cfg = config.load("paper-n15", list(sets))
     init, n, stale = cfg.init.steps, cfg.n_steps, cfg.clock.staleness_ms
     assert cfg.clock.hold and stale == 3.0
 
@@ -299,7 +301,7 @@ def test_realtime_hold_stops_at_staleness_and_the_counters_add_up(spawn, port, p
         out = runtime.Out(ses, k.currents, Currents)
         plant = spawn.node(
             "plant", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder", "--progress", "0",
-            *(a for s in ("clock.mode=realtime", "clock.speed=0.05", "task.t_e=96") for a in ("--set", s)),
+            *(a for s in sets for a in ("--set", s)),
         )
         token = ses.liveliness().declare_token(k.alive("controller"))  # noqa: F841
         applied, end = {}, None

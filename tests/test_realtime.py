@@ -45,12 +45,13 @@ def test_plan_age_stats_from_counters():
     assert s["n"] == 100 and s["unplanned"] == 7 and s["p50"] == 3 and s["max"] == 40 and s["p99"] > 3
 
 
-def test_realtime_run_with_the_default_policy_plans_and_measures(tmp_path):
+def test_realtime_run_with_the_default_policy_on_the_controller_executor_plans_and_measures(tmp_path):
     out = tmp_path / "rt.mcap"
     # open_loop: on a loaded machine the watchdog must not turn this into a test of the machine
     p = subprocess.run(
         [sys.executable, "-m", "spikeloop", "run", "paper-n15", "--clock", "realtime", "--t-end", "3000",
-         "--seed", "1", "--out", str(out), "--progress", "0", "--set", "faults.on_controller_lost=open_loop"],
+         "--seed", "1", "--out", str(out), "--progress", "0", "--set", "faults.on_controller_lost=open_loop",
+         "--set", "clock.executor=controller"],
         cwd=REPO, capture_output=True, text=True, timeout=300,
     )
     assert p.returncode == 0, p.stderr[-3000:]
@@ -167,10 +168,10 @@ def test_realtime_run_with_the_plant_executor_covers_or_counts_every_step(tmp_pa
     from spikeloop.messages import Plan
 
     out = tmp_path / "pe.mcap"
+    # no clock.executor: the plain real-time run of the default policy is the plant executor's
     p = subprocess.run(
         [sys.executable, "-m", "spikeloop", "run", "paper-n15", "--clock", "realtime", "--t-end", "3000",
-         "--seed", "1", "--out", str(out), "--progress", "0", "--set", "clock.executor=plant",
-         "--set", "faults.on_controller_lost=open_loop"],
+         "--seed", "1", "--out", str(out), "--progress", "0", "--set", "faults.on_controller_lost=open_loop"],
         cwd=REPO, capture_output=True, text=True, timeout=300,
     )
     assert p.returncode == 0, p.stderr[-3000:]
@@ -179,6 +180,7 @@ def test_realtime_run_with_the_plant_executor_covers_or_counts_every_step(tmp_pa
     assert "plan lead [steps]" in p.stdout and "period success:" in p.stdout
     r = open_recording(out)
     end = r.end_summary()
+    assert end["executor"] == "plant"
     c = end["counters"]
     assert c["accepted"] + c["missing"] == end["n_steps"] == 3000
     assert c["missing"] == c["held"] + c["zeroed"]

@@ -142,7 +142,7 @@ def part_cuda(quick: bool, log) -> dict:
     return {"available": True, "device": torch.cuda.get_device_name(0), "note": "run with --device cuda (spikeloop run / evaluate / controller)"}
 
 
-def part_realtime(quick: bool, log, seeds: range, seconds: float | None, executor: str = "controller",
+def part_realtime(quick: bool, log, seeds: range, seconds: float | None, executor: str = "auto",
                   sets: tuple[str, ...] = ()) -> dict:
     from spikeloop.benchmarks import realtime
 
@@ -164,8 +164,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--only", nargs="+", choices=PARTS, default=None, metavar="NAME", help=f"parts: {', '.join(PARTS)}")
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 5), metavar="A:B", help="realtime part (default 0:5)")
     ap.add_argument("--seconds", type=float, default=None, metavar="S", help="realtime part: real time per run (60; 10 with --quick)")
-    ap.add_argument("--executor", choices=("controller", "plant"), default="controller",
-                    help="realtime part: clock.executor of the runs (plant: the controller publishes plans, the plant applies them)")
+    ap.add_argument("--executor", choices=("auto", "controller", "plant"), default="auto",
+                    help="realtime part: clock.executor of the runs (plant: the controller publishes plans, the plant "
+                         "applies them; auto, the config's default: plant for the default policy)")
     ap.add_argument("--set", dest="rt_sets", action="append", default=[], metavar="FIELD=VALUE",
                     help="realtime part: a config override for every run (e.g. controller.anytime_budget=0.5)")
 
