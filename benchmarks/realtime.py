@@ -11,14 +11,16 @@ Goals (the acceptance of real-time control): exit 0, late + missing inputs at
 most 0.1 % of steps, answer latency p99 at most 1 ms (measured by the plant),
 period success within 10 points of lock-step.
 
-``--executor plant`` runs the same with ``clock.executor = "plant"``: the
-controller publishes plans and the plant applies them itself, so there is no
-answer per step and no answer latency.  Its goal in place of the latency is
-the plant's own step work (a step's wall time less its waiting) at p99 at most
-1 ms, i.e. the plant keeps its clock; the row shows the plan lead (steps a
-plan arrived before its first step) and the plan age at the plant.
+The runs take the config's ``clock.executor`` ("auto": the plant's for the
+default policy): the controller publishes plans and the plant applies them
+itself, so there is no answer per step and no answer latency.  The goal in
+place of the latency is the plant's own step work (a step's wall time less
+its waiting) at p99 at most 1 ms, i.e. the plant keeps its clock; the row
+shows the plan lead (steps a plan arrived before its first step) and the plan
+age at the plant.  ``--executor controller`` runs the Currents path instead,
+where the plant measures the answer latency.
 
-    python -m spikeloop.benchmarks.realtime --seeds 0:5 --seconds 60 [--executor plant]
+    python -m spikeloop.benchmarks.realtime --seeds 0:5 --seconds 60 [--executor controller]
 
 ``--bound`` measures what bounds the real-time period success instead: the
 lock-step period success with real-time plan ages against the search rounds
