@@ -169,11 +169,13 @@ class Model:
         _, vs, us = self.rollout_exact(v, u, plan[None], keep=True)
         return vs[0], us[0]
 
-    def rollout_exact(self, v, u, plans, keep: bool):
+    def rollout_exact(self, v, u, plans, keep: bool, noise: np.ndarray | None = None):
         """Exact model, numpy float64: plans (B, H, n_ctrl) from state v, u (n,).
 
         Returns the fires of (V1, V2) at steps k+1..k+H, (B, H, 2), and, with
-        `keep`, v and u there, (B, H, n) each (else None).
+        `keep`, v and u there, (B, H, n) each (else None).  `noise`, (H, n)
+        where given, is added to every neuron's current at each step, as the
+        plant adds its process noise.
         """
         b, hz, nc = plans.shape
         n = v.size
@@ -185,6 +187,8 @@ class Model:
         for h in range(hz):
             cur = izh.synaptic_current(self.w_csr, izh.sigmoid_drive(vv, self.syn))
             cur[:, self.ctrl] += plans[:, h]
+            if noise is not None:
+                cur += noise[h]
             vv, uu = izh.step(vv, uu, cur, self.p)
             np.matmul(izh.fired(vv, self.p), self.count, out=out[:, h])
             if keep:
@@ -283,6 +287,10 @@ class DefaultMPC(_MPC):
         f[:, 2:4] = self.seen[2:4] + fires[:, ~in_i1].sum(1)
         return plan_score(f, self.cfg, self.cfg.controller.violation_weight)
 
+    def rate(self, k: int, v, u, plans: np.ndarray) -> np.ndarray:
+        """Scores of plans (B, H, n_ctrl) from v, u at step k: the fires the exact model predicts."""
+        return self.score(k, self.model.fires_exact(v, u, plans))
+
     def _observe(self, k: int, v: np.ndarray) -> None:
         f = izh.fired(v, self.model.p)
         j = 0 if targets_v1(k, self.model.k_switch, self.model.k_end) else 2
@@ -308,7 +316,7 @@ class DefaultMPC(_MPC):
         c = self.cfg.controller
         hz, nc = best.shape
         lo, hi = self.lo, self.hi
-        best_score = float(self.score(k, self.model.fires_exact(v, u, best[None]))[0])
+        best_score = float(self.rate(k, v, u, best[None])[0])
         on = np.clip(0.15 + 0.7 * (best > (lo + hi) / 2), 0.0, 1.0) if self.plan is not None else np.full((hz, nc), 0.5)
         mean, sd = lo + on * (hi - lo), np.full((hz, nc), (hi - lo) / 4)
         n_elite = max(2, int(round(c.elite_fraction * c.candidates)))
@@ -317,7 +325,7 @@ class DefaultMPC(_MPC):
             binary = np.where(self.rng.random((nb, hz, nc)) < on, hi, lo)
             cont = np.clip(mean + sd * self.rng.standard_normal((c.candidates - nb, hz, nc)), lo, hi)
             plans = np.concatenate([best[None], binary, cont])
-            s = self.score(k, self.model.fires_exact(v, u, plans))
+            s = self.rate(k, v, u, plans)
             order = np.argsort(-s, kind="stable")
             if s[order[0]] > best_score:
                 best, best_score = plans[order[0]].copy(), float(s[order[0]])
@@ -368,7 +376,7 @@ class DefaultMPC(_MPC):
             best, best_score = self._search(k, v, u, start, rounds)
             if c.refine_iterations > 0:
                 cand = self._refine(k, v, u, best)
-                s = float(self.score(k, m.fires_exact(v, u, cand[None]))[0])
+                s = float(self.rate(k, v, u, cand[None])[0])
                 if s > best_score:
                     best, best_score = cand, s
                     self.refined += 1

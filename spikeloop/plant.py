@@ -40,6 +40,11 @@ def jittered_params(cfg: Config, n: int, seed: int) -> izh.IzhikevichParams:
     return p._replace(a=p.a * f[0], b=p.b * f[1], c=p.c * f[2], d=p.d * f[3])
 
 
+def process_noise_rng(cfg: Config, seed: int) -> np.random.Generator:
+    """The stream a plant of network seed `seed` draws its process noise from, one (n,) draw a step."""
+    return np.random.default_rng([int(seed), cfg.noise.seed_offset, PROCESS_NOISE])
+
+
 @dataclass
 class PlantState:
     k: int  # simulation step index, counted from the start of initialisation
@@ -86,7 +91,7 @@ class Plant:
     def reset(self) -> PlantState:
         n = self.net.n
         if self._current_std:
-            self._process_rng = np.random.default_rng([int(self.seed), self.cfg.noise.seed_offset, PROCESS_NOISE])
+            self._process_rng = process_noise_rng(self.cfg, self.seed)
         self.state = PlantState(0, np.full(n, self.p.c), np.zeros(n), np.full(n, -(10**9), dtype=np.int64))
         return self.state
 

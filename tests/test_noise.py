@@ -207,3 +207,56 @@ def test_episode_records_what_a_recording_holds():
     assert np.array_equal(ep.i_ext[k0:, ep.net.ctrl], ep.i_ctrl)
     assert not ep.i_ext[k0:, ep.net.v1].any()
     assert np.array_equal(ep.i_ext[:k0], pl.Plant(N15, ep.net).init_currents(0))
+
+
+# -- the clairvoyant bound (benchmarks/noise_bound.py) -----------------------------
+
+
+def test_the_exact_model_told_the_plants_process_noise_predicts_the_noisy_plant_bit_for_bit():
+    from spikeloop import mpc
+    from spikeloop.benchmarks.noise_bound import future_noise
+
+    cfg = config.load("paper-n15", ["noise.current_std=1.0", "task.t_e=80"])
+    net = network.generate(cfg, 3)
+    p = pl.Plant(cfg, net, seed=3)
+    noise = future_noise(cfg, net.n, 3)
+    rng = np.random.default_rng(0)
+    plan = rng.choice([0.0, 40.0], size=(60, net.ctrl.size), p=[0.7, 0.3])
+    for cur in p.init_currents(3):
+        p.advance(cur)
+    k0 = cfg.init.steps
+    v0, u0 = p.state.v.copy(), p.state.u.copy()
+    vs = []
+    for row in plan:
+        p.apply_control(row)
+        vs.append(p.state.v.copy())
+    m = mpc.Model(cfg, net)
+    _, told, _ = m.rollout_exact(v0, u0, plan[None], keep=True, noise=noise[k0:k0 + len(plan)])
+    _, blind, _ = m.rollout_exact(v0, u0, plan[None], keep=True)
+    assert np.array_equal(told[0], np.array(vs))
+    assert not np.array_equal(blind[0], np.array(vs))  # the noise matters: a test that can fail
+
+
+def test_noise_bound_runs_the_three_cases_and_leaves_the_registry_as_it_was():
+    from spikeloop.benchmarks import noise_bound
+
+    before = set(controllers.REGISTRY)
+    r = noise_bound.bench(["paper-n15"], range(1, 2))
+    assert set(controllers.REGISTRY) == before
+    (row,) = r["rows"]
+    assert {"nominal", "noisy", "clairvoyant"} <= set(row)
+    # the nominal case is the plain evaluate run of the seed
+    ep = episode.run(config.load("paper-n15"), 1)
+    assert row["nominal"]["objective"] == ep.objective and row["nominal"]["success"] == ep.success
+    assert row["noisy"]["fires"] != row["nominal"]["fires"]
+    text = "\n".join(noise_bound.format_rows(r))
+    assert "paper-n15: nominal" in text and "clairvoyant" in text
+
+
+def test_noise_bound_refuses_bad_input_in_one_line(capsys):
+    from spikeloop.benchmarks import noise_bound
+
+    for argv, what in ((["--std", "0"], "--std must be a positive number"), (["--presets", "nope"], "unknown preset")):
+        with pytest.raises(SystemExit) as e:
+            noise_bound.main(argv)
+        assert e.value.code == 2 and what in capsys.readouterr().err

@@ -1,0 +1,115 @@
+"""What bounds control under process noise: the default controller against one that knows the noise.
+
+For every seed, the default controller (exact network, in-process) on three
+plants: the nominal one; the plant with process noise (``noise.current_std``);
+and the same noisy plant with a **clairvoyant** controller, the default one
+told at every step the noise the plant will add over its horizon.  A
+clairvoyant controller cannot be built; it is a bound.  Where it succeeds and
+the real one fails, a successful input existed for that very noise
+realisation, and what the real controller lacks is the future noise, not a
+model or a search; where it fails too, the noisy network itself leaves the
+task out of reach, whatever the controller.
+
+    python -m spikeloop.benchmarks.noise_bound [--presets paper-n15 paper-n30] [--seeds 0:10] [--std 1.0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from spikeloop import config, controllers, episode, mpc
+from spikeloop.config import Config
+from spikeloop.network import Network
+from spikeloop.plant import process_noise_rng
+
+
+def future_noise(plant_cfg: Config, n: int, seed: int) -> np.ndarray:
+    """The process noise the plant of `seed` adds at each of its steps, initialisation included: (steps, n)."""
+    rng = process_noise_rng(plant_cfg, seed)
+    std = plant_cfg.noise.current_std
+    return np.array([rng.normal(0.0, std, n) for _ in range(plant_cfg.init.steps + plant_cfg.n_steps)])
+
+
+class Clairvoyant(mpc.DefaultMPC):
+    """The default controller, scoring every plan on the noise the plant will add (a bound, not a controller)."""
+
+    name = "clairvoyant"
+
+    def __init__(self, cfg: Config, net: Network, seed: int, plant_cfg: Config):
+        super().__init__(cfg, net, seed)
+        self.noise = future_noise(plant_cfg, net.n, seed)
+        self.k0 = plant_cfg.init.steps
+
+    def rate(self, k: int, v, u, plans: np.ndarray) -> np.ndarray:
+        noise = self.noise[self.k0 + k:self.k0 + k + plans.shape[1]]
+        return self.score(k, self.model.rollout_exact(v, u, plans, keep=False, noise=noise)[0])
+
+
+def bench(presets, seeds: range, std: float = 1.0, log=None) -> dict:
+    rows = []
+    for preset in presets:
+        cfg = config.load(preset)
+        noisy = config.load(preset, [f"noise.current_std={std:g}"])
+        controllers.register("clairvoyant", lambda c, net, seed, noisy=noisy: Clairvoyant(c, net, seed, noisy))
+        try:
+            rows += [run_seed(preset, seed, cfg, noisy, log) for seed in seeds]
+        finally:
+            controllers.REGISTRY.pop("clairvoyant", None)
+    return {"std": std, "rows": rows}
+
+
+def run_seed(preset: str, seed: int, cfg: Config, noisy: Config, log=None) -> dict:
+    """One seed's three runs: nominal plant, noisy plant, noisy plant with the clairvoyant controller."""
+    row = {"preset": preset, "seed": seed}
+    for case, plant_cfg, name in (("nominal", None, None), ("noisy", noisy, None), ("clairvoyant", noisy, "clairvoyant")):
+        ep = episode.run(cfg, seed, name, plant_cfg=plant_cfg)
+        row[case] = {"success": ep.success, "objective": ep.objective, "fires": ep.fires.as_dict()}
+    if log:
+        log(f"noise_bound: {preset} seed {seed}: " + ", ".join(
+            f"{c} {'yes' if row[c]['success'] else 'no'} ({row[c]['objective']})" for c in ("nominal", "noisy", "clairvoyant")))
+    return row
+
+
+def format_rows(r: dict) -> list[str]:
+    lines = [f"process noise current_std = {r['std']:g}: success (objective) per seed",
+             f"{'preset':<10} {'seed':>4}  {'nominal':>10}  {'noisy':>10}  {'clairvoyant':>11}"]
+    cases = ("nominal", "noisy", "clairvoyant")
+    for x in r["rows"]:
+        cells = [f"{'yes' if x[c]['success'] else 'no'} ({x[c]['objective']})" for c in cases]
+        lines.append(f"{x['preset']:<10} {x['seed']:>4}  {cells[0]:>10}  {cells[1]:>10}  {cells[2]:>11}")
+    for preset in dict.fromkeys(x["preset"] for x in r["rows"]):
+        rs = [x for x in r["rows"] if x["preset"] == preset]
+        tot = "  ".join(f"{c} {sum(x[c]['success'] for x in rs)}/{len(rs)}" for c in cases)
+        lines.append(f"{preset}: {tot}")
+    return lines
+
+
+def main(argv=None) -> int:
+    from spikeloop.benchmarks.realtime import parse_seeds
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--presets", nargs="+", default=["paper-n15", "paper-n30"])
+    ap.add_argument("--seeds", type=parse_seeds, default=range(0, 10), metavar="A:B")
+    ap.add_argument("--std", type=float, default=1.0, help="noise.current_std of the noisy plant (> 0)")
+    args = ap.parse_args(argv)
+    if not args.std > 0 or not np.isfinite(args.std):
+        ap.error(f"--std must be a positive number, got {args.std:g}")
+    for preset in args.presets:  # a bad preset is one line before any run
+        try:
+            config.load(preset)
+        except config.ConfigError as exc:
+            ap.error(str(exc))
+    try:
+        r = bench(args.presets, args.seeds, args.std, log=lambda m: print(m, file=sys.stderr, flush=True))
+    except KeyboardInterrupt:
+        print("noise_bound: interrupted", file=sys.stderr)
+        return 130
+    print("\n".join(format_rows(r)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
