@@ -46,11 +46,12 @@ PRESETS = ("paper-n15", "paper-n30")
 GOALS = {"late_missing_pct": 0.1, "latency_p99_ms": 1.0, "period_gap_points": 10.0}
 
 
-def lockstep_baseline(preset: str, seed: int, t_end_ms: float) -> dict:
+def lockstep_baseline(preset: str, seed: int, t_end_ms: float, sets: tuple[str, ...] = ()) -> dict:
     from spikeloop import episode
     from spikeloop.objective import period_success
 
-    cfg = config.load(preset, [f"task.t_e={t_end_ms:g}"])
+    # the run's --set too (its [controller] fields are the controller's), in lock-step and for t_end_ms
+    cfg = config.load(preset, [*sets, "clock.mode=lockstep", f"task.t_e={t_end_ms:g}"])
     ep = episode.run(cfg, seed, "anytime")
     return period_success(ep.v, cfg, ep.net.v1, ep.net.v2)
 
@@ -58,8 +59,9 @@ def lockstep_baseline(preset: str, seed: int, t_end_ms: float) -> dict:
 def resolved_executor(preset: str, executor: str = "auto", controller: str | None = None,
                       sets: tuple[str, ...] = ()) -> str:
     """Which executor a real-time run of these options gets ("auto" resolved by the config)."""
-    extra = [f"clock.executor={executor}"] + ([f"controller.name={controller}"] if controller else [])
-    return config.load(preset, ["clock.mode=realtime", *extra, *sets]).clock.executor
+    # the order of `spikeloop run`: --set, then --controller over them
+    extra = [*sets, f"clock.executor={executor}"] + ([f"controller.name={controller}"] if controller else [])
+    return config.executor_of(config.load(preset, ["clock.mode=realtime", *extra]))
 
 
 def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, executor: str = "auto",
@@ -136,7 +138,7 @@ def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRE
                 if log:
                     log(f"realtime: {preset} seed {seed}, {seconds:g} s real time, then lock-step {baseline_ms:g} ms")
                 row = realtime_run(preset, seed, seconds, Path(tmp) / f"{preset}-{seed}.mcap", log, executor, controller, sets)
-                row["lockstep_periods"] = lockstep_baseline(preset, seed, baseline_ms)
+                row["lockstep_periods"] = lockstep_baseline(preset, seed, baseline_ms, sets)
                 rows.append(row)
     for row in rows:
         rt, ls = (row.get("periods") or {}).get("rate"), row["lockstep_periods"].get("rate")
@@ -263,16 +265,21 @@ def main(argv=None) -> int:
                          "(--set applies to its runs; --seconds does not)")
     ap.add_argument("--delay", type=int, default=120, help="--bound: steps ahead of every plan after the first")
     args = ap.parse_args(argv)
+    for preset in args.presets:  # a bad preset or --set is one line before any run, not a traceback after some
+        try:
+            config.load(preset, list(args.sets))
+        except config.ConfigError as exc:
+            ap.error(str(exc))
+    if args.controller is not None:
+        from spikeloop import controllers
+
+        if args.controller not in controllers.names():
+            ap.error(f"unknown controller {args.controller!r}; known: {', '.join(controllers.names())}")
     if args.bound:
         if args.delay < 1:
             ap.error(f"--delay must be at least 1, got {args.delay}")
         if args.executor != "auto" or args.controller:
             ap.error("--bound runs lock-step with the anytime controller: --executor and --controller do not apply")
-        for preset in args.presets:  # a bad preset or --set is one line before any run, not a traceback after some
-            try:
-                config.load(preset, list(args.sets))
-            except config.ConfigError as exc:
-                ap.error(str(exc))
         b = bound(args.seeds, presets=args.presets, delay=args.delay,
                   log=lambda m: print(m, file=sys.stderr, flush=True), sets=tuple(args.sets))
         print("\n".join(format_bound(b)))

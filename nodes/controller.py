@@ -81,7 +81,7 @@ def planning_network(args: argparse.Namespace, cfg, plant_net: Network) -> Netwo
 
 def make_policy(node: runtime.Node, cfg, net: Network, seed: int, closers: list):
     """The policy the run asks for; on a real-time plant the default search runs in a planner process."""
-    name = node.args.controller or cfg.controller.name
+    name = policy_name(node.args, cfg)
     if cfg.clock.mode == "realtime" and name in cfgmod.ANYTIME_POLICIES:
         # A plant that does not wait: the anytime executor answers every step.
         ctl = AnytimeController(cfg, net, seed, planner=ProcessPlanner(cfg, net, seed, nice=cfg.controller.anytime_nice))
@@ -90,7 +90,7 @@ def make_policy(node: runtime.Node, cfg, net: Network, seed: int, closers: list)
         node.log(f"planner process ready; a first plan takes {took * 1e3:.0f} ms here, so it is made for "
                  f"{ctl.first_delay} steps ahead")
         ctl.on_count = node.count  # plan ages and plan swaps go out with the node's diagnostics
-        if cfgmod.plant_executes(cfg):
+        if cfgmod.plant_executes(cfg, name):
             ctl.transit = PLAN_TRANSIT  # its plans go to the plant's executor, over the bus
             ctl.start_on_plan = cfg.clock.start_on_plan
         return ctl
@@ -98,6 +98,9 @@ def make_policy(node: runtime.Node, cfg, net: Network, seed: int, closers: list)
 
 
 class Loop:
+    # whether this loop answers steps itself (its plan ages are the run's; with the
+    # executor next to the plant the plant measures them where plans are applied)
+    answers = True
     """Observe every step's potentials, answer each control step with Currents."""
 
     def __init__(self, node: runtime.Node, cfg, net: Network, ctl):
@@ -168,7 +171,7 @@ class Loop:
         if ev.node != NodeName.PLANT or ev.kind not in RUN_OVER:
             return None
         self.node.log(f"plant {ev.kind} at step {ev.step}; answered {self.acted} control steps")
-        if self.anytime:
+        if self.anytime and self.answers:
             self.node.log(render_plan_age(plan_age_stats(self.ctl.counts)))
         self.node.step, self.node.time_ms = int(ev.step), float(ev.time_ms)
         self.node.publish_counters(force=True)
@@ -223,6 +226,8 @@ class PlanLoop(Loop):
     stale plan.
     """
 
+    answers = False
+
     def __init__(self, node: runtime.Node, cfg, net: Network, ctl):
         super().__init__(node, cfg, net, ctl)
         self.plans = node.publisher(node.keys.plans, Plan, express=True)
@@ -273,6 +278,22 @@ class PlanLoop(Loop):
             self.node.count("plans_withdrawn")
 
 
+def policy_name(args: argparse.Namespace, cfg) -> str:
+    """The policy this node runs: --controller, else the config's controller.name."""
+    return args.controller or cfg.controller.name
+
+
+def executor_mismatch(plant_cfg, cfg, policy: str) -> str | None:
+    """Why this node's policy cannot serve the plant's executor ("auto" resolved by each side), or None."""
+    theirs, mine = cfgmod.plant_executes(plant_cfg), cfgmod.plant_executes(cfg, policy)
+    if theirs == mine:
+        return None
+    how = {True: "applies published plans itself", False: "waits for Currents at every step"}
+    return (f"the plant {how[theirs]} (clock.executor {plant_cfg.clock.executor} for its policy "
+            f"{plant_cfg.controller.name!r}), but {policy!r} resolves clock.executor {cfg.clock.executor} the other "
+            f"way: start the plant with --controller {policy}, or give it an explicit --set clock.executor=...")
+
+
 def main(args: argparse.Namespace) -> int:
     closers: list = []
     with runtime.Node(NODE, args) as node:
@@ -282,6 +303,10 @@ def main(args: argparse.Namespace) -> int:
                 return info
             try:
                 cfg = runinfo.local_config(args, info, OWN)
+                why = executor_mismatch(cfgmod.from_json(info.config_json), cfg, policy_name(args, cfg))
+                if why:
+                    node.log(f"error: {why}")
+                    return 1
                 if args.device:
                     cfg = cfg.replace(controller=dataclasses.replace(cfg.controller, device=args.device))
                 net = planning_network(args, cfg, Network.from_dict(json.loads(info.network_json)))
@@ -294,7 +319,7 @@ def main(args: argparse.Namespace) -> int:
                 node.log(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}")  # KeyError's str() adds quotes
                 return 1
             ctl.reset()
-            loop = (PlanLoop if cfgmod.plant_executes(cfg) else Loop)(node, cfg, net, ctl)
+            loop = (PlanLoop if cfgmod.plant_executes(cfg, policy_name(args, cfg)) else Loop)(node, cfg, net, ctl)
             node.subscribe(node.keys.potentials, "potentials")
             node.subscribe(node.keys.events, "events")
             node.watch(node.keys.alive(NodeName.PLANT), "plant")

@@ -246,9 +246,10 @@ def served_runinfo(rec: RecordingReader, args: argparse.Namespace) -> RunInfo:
         md = rec.metadata.get(RUN_METADATA, {})
         info = RunInfo(md.get("config_json", meta.config.to_json()), md.get("network_json", ""),
                        meta.fingerprint, meta.seed, meta.version)
-    sets = list(args.overrides) + ([f"controller.name={args.controller}"] if args.controller else [])
-    if not sets:
-        return info
+    # The replaying plant waits for Currents at every step (it has no executor of its own): a real-time
+    # recording whose controller published plans is replayed on the Currents path.
+    sets = (["clock.executor=controller"] + list(args.overrides)
+            + ([f"controller.name={args.controller}"] if args.controller else []))
     data = json.loads(info.config_json)
     for text in sets:
         (sec, key), value = sl_config.parse_override(text)
@@ -358,6 +359,9 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
     info = served_runinfo(rec, args)
     info_bytes = encode(info)
     recorded = {int(m.step): m for _, m in rec.decoded(recorded_keys.currents, Currents)}
+    if not recorded:  # its controller published plans: compare with what the plant applied from them
+        recorded = {int(m.step): m for _, m in rec.decoded(recorded_keys.applied, Currents) if int(m.step) >= k0}
+        args.compared_with = "applied"
     feed = plant_feed(rec, recorded_keys)
     listen = list(args.listen)
     if args.spawn_controller and not listen and not args.zenoh_config:
@@ -403,6 +407,7 @@ def report_comparison(args, info: RunInfo, result: dict[str, Any], n_steps: int,
     result["wall_s"] = wall
     result["controller"] = json.loads(info.config_json)["controller"]["name"]
     result["failure"] = failure
+    result["compared_with"] = getattr(args, "compared_with", "currents")
     if child is not None:
         result["controller_exit"] = child.returncode
     print(json.dumps(result, indent=2) if args.json else render_comparison(result, n_steps))
@@ -439,6 +444,9 @@ def render_comparison(r: dict[str, Any], n_steps: int) -> str:
         f"controller {r['controller']}: {r['steps_compared']}/{n_steps} control steps compared, "
         f"{r['identical']} identical, {r['differing']} differing, max |diff| {r['max_abs_diff']:.6g}"
     ]
+    if r.get("compared_with") == "applied":
+        lines.append("(the recording holds no Currents, its controller published plans: compared with the "
+                     "currents its plant applied)")
     if r["first_differing_step"] is not None:
         lines.append(f"first differing step: k={r['first_differing_step']} (steps {r['differing_steps'][:20]})")
     if r["missing_steps"]:

@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 import multiprocessing as mp
 import os
+import signal
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -350,6 +351,10 @@ class InlinePlanner:
 
 
 def _worker(conn, cfg_json: str, net_dict: dict, seed: int, nice: int) -> None:
+    # Started with SIGINT blocked (ProcessPlanner); ignored from here on, the
+    # pending one discarded: the threads torch starts would take it otherwise.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     from . import config as cfgmod
     from .model import ModelNetwork
 
@@ -389,6 +394,12 @@ class ProcessPlanner:
         # one BLAS thread: the machine's cores belong to the nodes with deadlines
         saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
         os.environ.update(dict.fromkeys(saved, "1"))
+        # Ctrl-C reaches the whole process group; the worker must not die of it
+        # mid-import (a traceback, and a run that exits 1, not 130): it starts
+        # with SIGINT blocked, which it keeps across exec, then ignores it, and
+        # this process ends it.  Blocked, not ignored, here: a Ctrl-C meanwhile
+        # stays pending for this process.
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
             self.proc = ctx.Process(
                 target=_worker, args=(child, cfg.to_json(), net.to_dict(), int(seed), nice), daemon=True,
@@ -396,6 +407,7 @@ class ProcessPlanner:
             )
             self.proc.start()
         finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             for k, v in saved.items():
                 if v is None:
                     os.environ.pop(k, None)
@@ -456,6 +468,8 @@ class ProcessPlanner:
 DELAY_FACTOR = 1.5
 DELAY_MARGIN = 2
 RECENT_PLANS = 16
+# From this many recent plan times on, the delay ignores the single worst.
+OUTLIER_AFTER = 4
 # Periods planned past the committed one.  Without it a plan happily leaves
 # the next period a network ignited beyond control (paper-n15, seeds 0:3, 10
 # periods each, lock-step: 7 -> 14 successful periods of 30).
@@ -568,7 +582,13 @@ class AnytimeController:
             return 0 if self.start_on_plan else self.first_delay
         if not self.plan_times:  # the first plan's time went into first_delay
             return self.first_delay
-        return int(math.ceil(DELAY_FACTOR * max(self.plan_times) / self.step_s)) + DELAY_MARGIN + self.transit
+        # The worst recent plan time but one: a single plan starved for seconds (a
+        # busy machine, the niced planner) would otherwise push the next 16 plans
+        # seconds ahead, every step until then without input, and past the end of
+        # a short run no plan at all.
+        times = sorted(self.plan_times)
+        took = times[-2] if len(times) >= OUTLIER_AFTER else times[-1]
+        return int(math.ceil(DELAY_FACTOR * took / self.step_s)) + DELAY_MARGIN + self.transit
 
     def calibrate(self) -> float:
         """Time one full search from rest (before the plant starts) to set the first plan's delay."""

@@ -231,9 +231,17 @@ class ControllerConfig:
 ANYTIME_POLICIES = ("default", "anytime")
 
 
-def plant_executes(cfg: "Config") -> bool:
-    """The plant applies published Plans itself (clock.executor = "plant" on the real-time clock)."""
-    return cfg.clock.mode == "realtime" and cfg.clock.executor == "plant"
+def executor_of(cfg: "Config", policy: str | None = None) -> str:
+    """clock.executor with "auto" resolved for `policy` (default: controller.name): "plant" or "controller"."""
+    if cfg.clock.executor != "auto":
+        return cfg.clock.executor
+    return "plant" if (policy or cfg.controller.name) in ANYTIME_POLICIES else "controller"
+
+
+def plant_executes(cfg: "Config", policy: str | None = None) -> bool:
+    """The plant applies published Plans itself (clock.executor "plant", or "auto" for a policy that plans
+    ahead, on the real-time clock).  `policy`: the policy run (default: the config's controller.name)."""
+    return cfg.clock.mode == "realtime" and executor_of(cfg, policy) == "plant"
 
 
 @dataclass(frozen=True)
@@ -260,8 +268,9 @@ class ClockConfig:
     # plant's own executor applies, at each step, the entry of the newest
     # valid plan covering it, so no step waits for a round trip over the bus.
     # "auto": "plant" for the policies that plan ahead (ANYTIME_POLICIES),
-    # "controller" for the reactive ones; resolved when the config is built,
-    # so the plant's resolved config tells every node which it is.
+    # "controller" for the reactive ones (executor_of).  The plant resolves it
+    # for its own controller.name; a controller node that runs another policy,
+    # which auto would resolve otherwise, refuses to start.
     # Lockstep waits for every step's Currents whatever this says.
     executor: str = "auto"
     # executor = "plant": the control phase's clock starts once the first plan
@@ -455,9 +464,6 @@ def from_dict(data: dict[str, Any], name: str | None = None) -> Config:
         sections[sec] = cls(**{k: _coerce(cls, k, v, sec) for k, v in raw.items()})
     cfg = Config(name=str(data.get("name", name or "custom")), **sections)
     validate(cfg)
-    if cfg.clock.executor == "auto":
-        executor = "plant" if cfg.controller.name in ANYTIME_POLICIES else "controller"
-        cfg = cfg.replace(clock=dataclasses.replace(cfg.clock, executor=executor))
     return cfg
 
 

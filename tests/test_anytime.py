@@ -407,14 +407,16 @@ def test_a_valid_plan_maps_onto_ctrl_order_and_a_withdrawal_is_valid_late():
 
 def test_config_executor_is_validated_and_resolved_by_policy():
     # auto (the default): the plant executes for the policies that plan ahead, the controller answers for the rest
-    assert config.load("paper-n15").clock.executor == "plant"
-    assert config.plant_executes(config.load("paper-n15", ["clock.mode=realtime"]))
-    for reactive in ("random", "constant", "none", "search", "paper"):
-        cfg = config.load("paper-n15", ["clock.mode=realtime", f"controller.name={reactive}"])
-        assert cfg.clock.executor == "controller" and not config.plant_executes(cfg), reactive
-    # resolved once: the plant's config read back keeps its executor whatever policy a node then names
     cfg = config.load("paper-n15", ["clock.mode=realtime"])
-    assert config.from_json(json.dumps(cfg.to_dict())).clock.executor == "plant"
+    assert cfg.clock.executor == "auto" and config.executor_of(cfg) == "plant" and config.plant_executes(cfg)
+    for reactive in ("random", "constant", "none", "search", "paper"):
+        assert config.executor_of(cfg, reactive) == "controller" and not config.plant_executes(cfg, reactive)
+        named = config.load("paper-n15", ["clock.mode=realtime", f"controller.name={reactive}"])
+        assert not config.plant_executes(named), reactive
+    # an explicit executor holds whatever the policy
+    explicit = config.load("paper-n15", ["clock.mode=realtime", "clock.executor=plant"])
+    assert config.plant_executes(explicit, "random")
+    assert config.from_json(json.dumps(cfg.to_dict())).clock.executor == "auto"
     assert not config.plant_executes(config.load("paper-n15", ["clock.mode=realtime", "clock.executor=controller"]))
     assert config.plant_executes(config.load("paper-n15", ["clock.mode=realtime", "clock.executor=plant",
                                                            "controller.name=random"]))
@@ -614,3 +616,38 @@ def test_the_executors_prediction_stands_in_for_the_start_rollout():
 def test_anytime_budget_must_not_be_negative():
     with pytest.raises(config.ConfigError, match="anytime_budget"):
         config.load("paper-n15", ["controller.anytime_budget=-1"])
+
+
+def test_one_starved_plan_does_not_push_the_next_plans_seconds_ahead():
+    cfg, net = setup()
+    ctl = AnytimeController(cfg, net, 1, planner=ThreadPlanner(PlanSearch(cfg, net, 1)), step_s=1e-3)
+    ctl.installed = 1
+    ctl.plan_times.extend([0.05, 0.06, 0.04, 2.0])  # one plan of 2 s, as a busy machine gives the niced planner
+    assert ctl.delay() == int(np.ceil(1.5 * 0.06 / 1e-3)) + 2
+    ctl.plan_times.append(1.8)  # a second one is no outlier: the delay follows it
+    assert ctl.delay() == int(np.ceil(1.5 * 1.8 / 1e-3)) + 2
+    ctl.plan_times.clear()
+    ctl.plan_times.extend([0.05, 2.0])  # too few to tell an outlier
+    assert ctl.delay() == int(np.ceil(1.5 * 2.0 / 1e-3)) + 2
+
+
+def test_the_planner_process_ignores_ctrl_c_its_node_stops_it():
+    # Ctrl-C reaches the whole process group: the planner must not die of it (its node decides)
+    cfg, net = setup()
+    planner = anytime.ProcessPlanner(cfg, net, 1, nice=0)
+    try:
+        os.kill(planner.proc.pid, signal.SIGINT)
+        planner.proc.join(1.0)
+        assert planner.proc.is_alive()
+        req = anytime.Request(1, 0, np.full(net.n, -65.0), np.full(net.n, -13.0), np.empty((0, net.ctrl.size)),
+                              np.zeros(4), 0, 5, [], 8, 1)
+        planner.submit(req)
+        for _ in range(600):
+            if planner.poll():
+                break
+            planner.conn.poll(0.1)
+        else:
+            raise AssertionError("no plan from the planner after SIGINT")
+    finally:
+        planner.close()
+    assert not planner.proc.is_alive()

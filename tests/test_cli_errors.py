@@ -182,3 +182,18 @@ def test_router_on_a_port_in_use(capsys, busy_port):
     assert spikeloop_cli.main(["router", "--listen", f"tcp/127.0.0.1:{busy_port}"]) == 1
     err = capsys.readouterr().err
     assert err.strip() == f"[router] error: cannot start the router on tcp/127.0.0.1:{busy_port}: address already in use", err
+
+
+def test_a_controller_whose_policy_resolves_the_executor_otherwise_is_refused(spawn, port, prefix):
+    """clock.executor auto: the real-time plant of the default policy applies plans; a random controller would
+    answer Currents it never reads, so it is refused in one line instead of starving the plant's watchdog."""
+    plant = spawn.node("plant", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder",
+                       "--wait-timeout", "120", "--clock", "realtime", "--t-end", "200")
+    plant.wait_for_text("waiting for controller", CLI_S)
+    here = ["--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--wait-timeout", "60"]
+    bad = spawn.node("controller", *here, "--controller", "random", label="random-controller")
+    assert bad.wait(CLI_S) == 1, bad.err
+    last = [ln for ln in bad.err.splitlines() if "error:" in ln][-1]
+    assert "applies published plans itself" in last and "--controller random" in last, bad.err
+    assert "Traceback" not in bad.err
+    plant.interrupt()

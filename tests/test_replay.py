@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from spikeloop.messages import Currents, Plan
 from spikeloop.nodes.runtime import free_port, zenoh_config
 from spikeloop.tools.recording import open_recording
 from tests.test_recordings import spikeloop_run, write_recording
@@ -216,6 +217,22 @@ def test_replace_plant_reproduces_a_deterministic_controller(tmp_path):
     assert r["steps_compared"] == n and r["identical"] == n and r["differing"] == 0
     assert r["max_abs_diff"] == 0.0 and r["first_differing_step"] is None and r["failure"] is None
     assert ctl_rc == 0
+
+
+def test_replace_plant_replays_a_real_time_run_whose_controller_published_plans(tmp_path):
+    path = tmp_path / "rt.mcap"
+    run = spikeloop("run", "paper-n15", "--clock", "realtime", "--t-end", "300", "--seed", "1", "--out", str(path),
+                    "--progress", "0", "--set", "faults.on_controller_lost=open_loop", timeout=180)
+    assert run.returncode == 0, run.stderr[-3000:]
+    rec = open_recording(path)
+    assert not rec.decoded(rec.keys().currents, Currents) and rec.decoded(rec.keys().plans, Plan)
+    out = spikeloop("replay", str(path), "--replace", "plant", "--spawn-controller", "--json", "--step-timeout", "60",
+                    timeout=240)
+    assert out.returncode == 0, out.stderr[-3000:]
+    r = json.loads(out.stdout)
+    # the replaying plant waits for Currents: the controller answered on the Currents path, every step
+    assert r["failure"] is None and r["controller_exit"] == 0 and r["compared_with"] == "applied"
+    assert r["steps_compared"] == 300 and not r["missing_steps"]
 
 
 def test_replace_plant_reports_a_different_controller(tmp_path):
