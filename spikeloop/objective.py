@@ -138,8 +138,10 @@ class PeriodCounter:
         self.per = 2 * self.ks
         self.v1, self.v2 = np.asarray(v1), np.asarray(v2)
         self.counts = np.zeros((max(1, self.ke // self.per), 4), dtype=np.int64)
+        self.last_k = -1  # the latest step added: a run stopped early has only the periods it completed
 
     def add(self, k: int, v: np.ndarray) -> None:
+        self.last_k = max(self.last_k, k)
         p = min(k, self.ke - 1) // self.per
         if k > self.ke or p >= self.counts.shape[0]:
             return  # past the end, or the tail of a run that is not a whole number of periods
@@ -154,6 +156,7 @@ class PeriodCounter:
 
     def summary(self) -> dict:
         ok = self.successes() if self.ke >= self.per else np.zeros(0, bool)
+        ok = ok[: (self.last_k + 1) // self.per]  # the periods the run got through
         return {"n": int(ok.size), "success": int(ok.sum()), "rate": float(ok.mean()) if ok.size else None}
 
 

@@ -35,6 +35,9 @@ def test_period_success_counts_each_period_by_table_one():
     fire(45, net.v1)
     fire(60, net.v2)
     assert period_success(v, cfg, net.v1, net.v2) == {"n": 3, "success": 2, "rate": 2 / 3}
+    # a run stopped early (Ctrl-C) counts the periods it got through, not those it never ran
+    assert period_success(v[:45], cfg, net.v1, net.v2) == {"n": 2, "success": 1, "rate": 0.5}
+    assert period_success(v[:40], cfg, net.v1, net.v2)["n"] == 2 and period_success(v[:39], cfg, net.v1, net.v2)["n"] == 1
     one = config.load("paper-n15")
     v1 = v[: one.n_steps + 1]
     assert period_success(v1, one, net.v1, net.v2)["success"] == int(fire_counts(v1, one, net.v1, net.v2).success)
