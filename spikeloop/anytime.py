@@ -468,8 +468,10 @@ class ProcessPlanner:
 DELAY_FACTOR = 1.5
 DELAY_MARGIN = 2
 RECENT_PLANS = 16
-# From this many recent plan times on, the delay ignores the single worst.
+# From this many recent plan times on, the delay ignores the single worst where
+# it is over OUTLIER_RATIO times the next.
 OUTLIER_AFTER = 4
+OUTLIER_RATIO = 3.0
 # Periods planned past the committed one.  Without it a plan happily leaves
 # the next period a network ignited beyond control (paper-n15, seeds 0:3, 10
 # periods each, lock-step: 7 -> 14 successful periods of 30).
@@ -582,12 +584,15 @@ class AnytimeController:
             return 0 if self.start_on_plan else self.first_delay
         if not self.plan_times:  # the first plan's time went into first_delay
             return self.first_delay
-        # The worst recent plan time but one: a single plan starved for seconds (a
-        # busy machine, the niced planner) would otherwise push the next 16 plans
-        # seconds ahead, every step until then without input, and past the end of
-        # a short run no plan at all.
+        # The worst recent plan time, unless it is a lone outlier: a single plan
+        # starved for seconds (a busy machine, the niced planner) would push the
+        # next 16 plans seconds ahead, every step until then without input, and
+        # past the end of a short run no plan at all.  Ordinary spread is kept
+        # (the second-worst in every case lost more steps in 60 s runs: late plans).
         times = sorted(self.plan_times)
-        took = times[-2] if len(times) >= OUTLIER_AFTER else times[-1]
+        took = times[-1]
+        if len(times) >= OUTLIER_AFTER and took > OUTLIER_RATIO * times[-2]:
+            took = times[-2]
         return int(math.ceil(DELAY_FACTOR * took / self.step_s)) + DELAY_MARGIN + self.transit
 
     def calibrate(self) -> float:

@@ -625,7 +625,10 @@ def test_one_starved_plan_does_not_push_the_next_plans_seconds_ahead():
     ctl.plan_times.extend([0.05, 0.06, 0.04, 2.0])  # one plan of 2 s, as a busy machine gives the niced planner
     assert ctl.delay() == int(np.ceil(1.5 * 0.06 / 1e-3)) + 2
     ctl.plan_times.append(1.8)  # a second one is no outlier: the delay follows it
-    assert ctl.delay() == int(np.ceil(1.5 * 1.8 / 1e-3)) + 2
+    assert ctl.delay() == int(np.ceil(1.5 * 2.0 / 1e-3)) + 2
+    ctl.plan_times.clear()
+    ctl.plan_times.extend([0.05, 0.06, 0.04, 0.15])  # ordinary spread: the worst is kept
+    assert ctl.delay() == int(np.ceil(1.5 * 0.15 / 1e-3)) + 2
     ctl.plan_times.clear()
     ctl.plan_times.extend([0.05, 2.0])  # too few to tell an outlier
     assert ctl.delay() == int(np.ceil(1.5 * 2.0 / 1e-3)) + 2
