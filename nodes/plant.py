@@ -532,6 +532,8 @@ class PlantNode:
             "solve_ms": solve_stats(self.solve_ms),
             "latency_ms": latency_stats(self.latency_ms),
             "step_busy_ms": latency_stats(self.busy_ms),
+            # who applied the inputs on the real-time clock (lock-step: the plant waits for Currents)
+            "executor": "controller" if self.realtime else None,
             **(self.executor_summary() if self.executor is not None else {}),
             "periods": periods.summary(),
             "counters": dict(sorted(self.node.counters.counts.items())),

@@ -62,6 +62,7 @@ def test_realtime_run_with_the_default_policy_on_the_controller_executor_plans_a
     assert "answer latency over" in p.stdout and "period success:" in p.stdout
     r = open_recording(out)
     end = r.end_summary()
+    assert end["executor"] == "controller"
     assert end["latency_ms"]["n"] > 0 and end["latency_ms"]["p50"] > 0
     assert end["periods"]["n"] == 150
     ctl = r.counters()["controller"]
