@@ -151,8 +151,8 @@ def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRE
             and lat is not None and lat <= GOALS["latency_p99_ms"]
             and row["gap_points"] is not None and row["gap_points"] <= GOALS["period_gap_points"]
         )
-    resolved = rows[0]["executor"] if rows else resolved_executor(presets[0], executor, controller, sets)
-    return {"seconds": seconds, "baseline_ms": baseline_ms, "goals": GOALS, "executor": resolved, "sets": list(sets),
+    return {"seconds": seconds, "baseline_ms": baseline_ms, "goals": GOALS,
+            "executor": resolved_executor(presets[0], executor, controller, sets), "sets": list(sets),
             "rows": rows}
 
 

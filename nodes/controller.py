@@ -98,10 +98,11 @@ def make_policy(node: runtime.Node, cfg, net: Network, seed: int, closers: list)
 
 
 class Loop:
+    """Observe every step's potentials, answer each control step with Currents."""
+
     # whether this loop answers steps itself (its plan ages are the run's; with the
     # executor next to the plant the plant measures them where plans are applied)
     answers = True
-    """Observe every step's potentials, answer each control step with Currents."""
 
     def __init__(self, node: runtime.Node, cfg, net: Network, ctl):
         self.node, self.cfg, self.net, self.ctl = node, cfg, net, ctl
@@ -303,7 +304,8 @@ def main(args: argparse.Namespace) -> int:
                 return info
             try:
                 cfg = runinfo.local_config(args, info, OWN)
-                why = executor_mismatch(cfgmod.from_json(info.config_json), cfg, policy_name(args, cfg))
+                policy = policy_name(args, cfg)
+                why = executor_mismatch(cfgmod.from_json(info.config_json), cfg, policy)
                 if why:
                     node.log(f"error: {why}")
                     return 1
@@ -319,7 +321,7 @@ def main(args: argparse.Namespace) -> int:
                 node.log(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}")  # KeyError's str() adds quotes
                 return 1
             ctl.reset()
-            loop = (PlanLoop if cfgmod.plant_executes(cfg, policy_name(args, cfg)) else Loop)(node, cfg, net, ctl)
+            loop = (PlanLoop if cfgmod.plant_executes(cfg, policy) else Loop)(node, cfg, net, ctl)
             node.subscribe(node.keys.potentials, "potentials")
             node.subscribe(node.keys.events, "events")
             node.watch(node.keys.alive(NodeName.PLANT), "plant")

@@ -436,7 +436,6 @@ class PlantNode:
 
     def executor_summary(self) -> dict:
         return {
-            "executor": "plant",
             # how long the control phase's clock waited for the first plan (clock.start_on_plan)
             "start_wait_ms": self.start_wait_ms,
             "plan_lead_steps": latency_stats(self.plan_lead),
@@ -533,7 +532,7 @@ class PlantNode:
             "latency_ms": latency_stats(self.latency_ms),
             "step_busy_ms": latency_stats(self.busy_ms),
             # who applied the inputs on the real-time clock (lock-step: the plant waits for Currents)
-            "executor": "controller" if self.realtime else None,
+            "executor": ("plant" if self.executor is not None else "controller") if self.realtime else None,
             **(self.executor_summary() if self.executor is not None else {}),
             "periods": periods.summary(),
             "counters": dict(sorted(self.node.counters.counts.items())),

@@ -359,9 +359,10 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
     info = served_runinfo(rec, args)
     info_bytes = encode(info)
     recorded = {int(m.step): m for _, m in rec.decoded(recorded_keys.currents, Currents)}
+    compared_with = "currents"
     if not recorded:  # its controller published plans: compare with what the plant applied from them
         recorded = {int(m.step): m for _, m in rec.decoded(recorded_keys.applied, Currents) if int(m.step) >= k0}
-        args.compared_with = "applied"
+        compared_with = "applied"
     feed = plant_feed(rec, recorded_keys)
     listen = list(args.listen)
     if args.spawn_controller and not listen and not args.zenoh_config:
@@ -399,6 +400,7 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
                 child.terminate()
                 child.wait(timeout=10)
     result = compare(recorded, live, k0, list(range(k0, k0 + n_steps)))
+    result["compared_with"] = compared_with
     return report_comparison(args, info, result, n_steps, wall, failure, child)
 
 
@@ -407,7 +409,6 @@ def report_comparison(args, info: RunInfo, result: dict[str, Any], n_steps: int,
     result["wall_s"] = wall
     result["controller"] = json.loads(info.config_json)["controller"]["name"]
     result["failure"] = failure
-    result["compared_with"] = getattr(args, "compared_with", "currents")
     if child is not None:
         result["controller_exit"] = child.returncode
     print(json.dumps(result, indent=2) if args.json else render_comparison(result, n_steps))
