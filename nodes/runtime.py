@@ -28,6 +28,13 @@ from . import console
 from .options import DEFAULT_LISTEN
 
 
+# Gossip tries one connection per announcement; when two peers learn of each
+# other at once and both dial, both links can be refused and the pair never
+# links (1 in 10 secure runs under load).  One side dials: every node we
+# configure listens on loopback, so either side can reach the other.
+GOSSIP_AUTOCONNECT = {"to_router": "always", "to_peer": "greater-zid"}
+
+
 def zenoh_config(
     listen: list[str] | None = None,
     connect: list[str] | None = None,
@@ -38,6 +45,7 @@ def zenoh_config(
     conf.insert_json5("mode", json.dumps(mode))
     if not file:
         conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/autoconnect_strategy", json.dumps(GOSSIP_AUTOCONNECT))
     if listen or not file:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen or [DEFAULT_LISTEN])))
     if connect:

@@ -40,6 +40,8 @@ def test_default_session_listens_on_loopback_only_without_multicast():
     conf = runtime.zenoh_config()
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    # of two peers that learn of each other by gossip only one dials (both dialling can leave them unlinked)
+    assert json.loads(conf.get_json("scouting/gossip/autoconnect_strategy"))["to_peer"] == "greater-zid"
     # --connect adds a peer but never widens what a node listens on
     conf = runtime.zenoh_config(connect=["tcp/127.0.0.1:1"])
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]

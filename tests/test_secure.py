@@ -42,6 +42,7 @@ def test_generated_files_are_private_and_every_config_loads(tmp_path):
         listen = json.loads(conf.get_json("listen/endpoints"))
         assert all(e.startswith("tls/127.0.0.1:") for e in listen)
         assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+        assert json.loads(conf.get_json("scouting/gossip/autoconnect_strategy"))["to_peer"] == "greater-zid"
         acl = json.loads(conf.get_json("access_control"))
         assert acl["enabled"] and acl["default_permission"] == "deny"
         (rule,) = [r for r in acl["rules"] if r["id"] == "controller-puts"]

@@ -20,7 +20,8 @@ Three layers, each enough to stop a stranger on its own:
 
 The plant listens on ``tls/127.0.0.1:PORT``; the controller and the recorder
 connect to it and listen on an ephemeral loopback port of their own, which
-gossip passes on so that every pair of peers links directly.  Run::
+gossip passes on so that every pair of peers links directly (the one with
+the greater Zenoh id dials).  Run::
 
     spikeloop secure-config secure/ --prefix demo
     spikeloop plant --zenoh-config secure/plant.json5 --prefix demo --config paper-n15
@@ -45,6 +46,7 @@ import sys
 from pathlib import Path
 
 from spikeloop.messages import DEFAULT_PREFIX, Keys, NodeName
+from spikeloop.nodes import runtime
 
 NODES = (NodeName.PLANT, NodeName.CONTROLLER, NodeName.RECORDER)
 DEFAULT_PORT = 7447
@@ -168,7 +170,10 @@ def node_config(node: str, out: Path, prefix: str, port: int, password: str) -> 
         "mode": "peer",
         "listen": {"endpoints": listen},
         "connect": {"endpoints": connect},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
+        "scouting": {
+            "multicast": {"enabled": False},
+            "gossip": {"enabled": True, "autoconnect_strategy": runtime.GOSSIP_AUTOCONNECT},
+        },
         "transport": {
             "link": {
                 # Only TLS links: a plain tcp/ endpoint in --listen / --connect is refused.
