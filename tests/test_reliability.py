@@ -6,9 +6,11 @@ reproducible moment (printed in the assertion message).
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -172,6 +174,7 @@ def step_of(sample) -> int:
 def test_garbage_from_an_independent_session_is_counted_recorded_and_never_applied(spawn, tmp_path, prefix, port):
     """This process is the peer every node connects to, and a stranger answering the runinfo query with junk."""
     k = Keys(prefix)
+    started = time.monotonic()
     ep = f"tcp/127.0.0.1:{port}"
     path = tmp_path / "g.mcap"
     items = garbage(k)
@@ -243,9 +246,17 @@ def test_garbage_from_an_independent_session_is_counted_recorded_and_never_appli
     recorded = {t: {m.data for _, m in by_suffix(topics, t)} for t in ("controller/currents", "plant/potentials")}
     assert b"\xde\xad\xbe\xef" * 5 in recorded["controller/currents"]
     assert b"\x00\x01\x00\x00garbage" in recorded["plant/potentials"]
-    # One line per reason and key, not one per message.
-    lines = [ln for p in (plant, ctl, rec) for ln in p.err.splitlines() if "rejected input on" in ln]
-    assert 0 < len(lines) < sent_n[0] / 4, len(lines)
+    # Per node and reason a burst of lines, then at most one every `every_s`: not one per message.
+    limit = runtime.RejectLog(None)
+    per_reason = collections.Counter(
+        (name, m.group(1)) for name, p in (("plant", plant), ("controller", ctl), ("recorder", rec))
+        for m in re.finditer(r"rejected input on \S+(?: at step \d+)?: (\w+)", p.err)
+    )
+    assert per_reason and sum(per_reason.values()) < sent_n[0], per_reason
+    allowed = limit.burst + 1 + int((time.monotonic() - started) / limit.every_s)
+    assert max(per_reason.values()) <= allowed, (allowed, per_reason.most_common(3))
+    # ... and some reason was seen more often than it was logged
+    assert any(plant_c[f"rejected.{r}"] > n for (name, r), n in per_reason.items() if name == "plant"), per_reason
 
 
 # -- nodes that die ------------------------------------------------------------------
