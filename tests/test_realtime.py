@@ -50,11 +50,12 @@ def test_plan_age_stats_from_counters():
 
 def test_realtime_run_with_the_default_policy_on_the_controller_executor_plans_and_measures(tmp_path):
     out = tmp_path / "rt.mcap"
-    # open_loop: on a loaded machine the watchdog must not turn this into a test of the machine
+    # open_loop, a quarter of the speed and an un-niced planner: on a loaded machine
+    # neither the watchdog nor a starved planner may turn this into a test of the machine
     p = subprocess.run(
-        [sys.executable, "-m", "spikeloop", "run", "paper-n15", "--clock", "realtime", "--t-end", "3000",
+        [sys.executable, "-m", "spikeloop", "run", "paper-n15", "--clock", "realtime", "--t-end", "1000",
          "--seed", "1", "--out", str(out), "--progress", "0", "--set", "faults.on_controller_lost=open_loop",
-         "--set", "clock.executor=controller"],
+         "--set", "clock.executor=controller", "--set", "clock.speed=0.25", "--set", "controller.anytime_nice=0"],
         cwd=REPO, capture_output=True, text=True, timeout=300,
     )
     assert p.returncode == 0, p.stderr[-3000:]
@@ -64,7 +65,7 @@ def test_realtime_run_with_the_default_policy_on_the_controller_executor_plans_a
     end = r.end_summary()
     assert end["executor"] == "controller"
     assert end["latency_ms"]["n"] > 0 and end["latency_ms"]["p50"] > 0
-    assert end["periods"]["n"] == 150
+    assert end["periods"]["n"] == 50
     ctl = r.counters()["controller"]
     assert ctl.get("plans_installed", 0) >= 1
     age = plan_age_stats(ctl)

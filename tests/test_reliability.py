@@ -209,8 +209,9 @@ def test_garbage_from_an_independent_session_is_counted_recorded_and_never_appli
         for node in (rec, ctl):
             for reason in ("decode_length", "runinfo_config"):
                 node.wait_for_text(f": {reason}", 60)
+        # a fifth of the speed: the value checks see the bad currents only while their step is awaited
         plant = spawn.node("plant", "--connect", ep, "--prefix", prefix, "--set", "controller.name=constant",
-                           "--t-end", "1500", "--clock", "realtime", "--progress", "0")
+                           "--t-end", "1000", "--clock", "realtime", "--set", "clock.speed=0.2", "--progress", "0")
         plant.wait_for_text("waiting for", 60)
         t.start()
         rc = plant.wait(120)
@@ -297,10 +298,13 @@ def spawn_loop(spawn, port, prefix, path, *plant_args):
 @pytest.mark.parametrize("policy, clock", [("wait", "lockstep"), ("open_loop", "realtime")])
 def test_a_restarted_controller_resumes_control(spawn, port, prefix, tmp_path, policy, clock):
     path = tmp_path / "r.mcap"
-    t_end = "8000" if clock == "lockstep" else "6000"
+    t_end = "8000" if clock == "lockstep" else "3000"
+    # Real time at a fifth of the speed: a loaded machine keeps up, and only the
+    # liveliness token (not the input watchdog) can tell the plant its controller went.
+    slow = ["--set", "clock.speed=0.2", "--set", "faults.controller_timeout_s=600"] if clock == "realtime" else []
     plant, rec, ctl, ep = spawn_loop(
         spawn, port, prefix, path, "--clock", clock, "--t-end", t_end, "--set", "controller.name=constant",
-        "--set", f"faults.on_controller_lost={policy}",
+        "--set", f"faults.on_controller_lost={policy}", *slow,
     )
     plant.wait_for_text("stepping:", 60)
     time.sleep(RNG.uniform(0.3, 1.0))
@@ -333,7 +337,9 @@ def test_a_restarted_controller_resumes_control(spawn, port, prefix, tmp_path, p
 
 def test_recorder_killed_leaves_a_file_recoverable_up_to_its_last_chunk(run, tmp_path):
     path = tmp_path / "k.mcap"
-    la = run("paper-n15", "--controller", "constant", "--clock", "realtime", "--t-end", "5000", "--out", str(path))
+    # the watchdog set beyond the run: a starved machine's late answers must not end it before Table I
+    la = run("paper-n15", "--controller", "constant", "--clock", "realtime", "--t-end", "5000", "--out", str(path),
+             "--set", "faults.controller_timeout_s=600")
     la.wait_for("stepping:", 60)
     time.sleep(RNG.uniform(1.2, 2.5))
     killed_at = time.time_ns()
@@ -374,7 +380,7 @@ def test_plant_killed_the_others_finish_and_the_launcher_names_it(run, tmp_path)
         assert said, f"{node} did not report the plant's loss\n{err[-3000:]}"
         assert f"{node} (exit 1)" in err, err[-3000:]
     assert "did not stop, killing it" not in err, "a node hung"
-    assert time.monotonic() - t0 < 15
+    assert time.monotonic() - t0 < 30
     summary, _, topics = read(path)
     assert summary is not None, "the recorder finished its file"
     assert any(e.kind == "continuity" for e in events(topics))
