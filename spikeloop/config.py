@@ -158,6 +158,14 @@ class ControllerConfig:
     # One long search, not independent restarts (measured in README.md,
     # "Control quality").
     first_search_rounds: int = 80
+    # Structured first plans, scored before the first search and its start
+    # where one beats the silent plan: a pulse of one or two V_ctrl neurons at
+    # u_max early in I1 (every start and 1-3 steps), then, after the
+    # pulse_keep of them that ignite V1 least in I2, one V_ctrl neuron or all
+    # of them driven at u_max from the end of I1.  A random search rarely
+    # meets the narrow plans that make V1 fire in I1 without igniting it for
+    # I2 (measured in README.md, "Control quality").  0: none.
+    pulse_keep: int = 10
     # Plans are scored by the episode's fire counts (observed so far plus
     # predicted): objective - violation_weight * (shortfall from Table I's
     # success criterion, counted in fires), so success comes first.
@@ -500,7 +508,7 @@ _RULES: dict[str, dict[str, tuple]] = {
         "iterations": _COUNT, "refine_iterations": _COUNT, "lr": _POSITIVE,
         "adam_eps": _POSITIVE, "refine_adam_eps": _POSITIVE, "init_fraction": _FRACTION,
         "surrogate_sigma": _POSITIVE, "surrogate_v_half": _FINITE,
-        "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT,
+        "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT, "pulse_keep": _COUNT,
         "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),
         "violation_weight": _NONNEG, "anytime_budget": _NONNEG, "anytime_delay": _COUNT, "anytime_nice": (lambda x: 0 <= x <= 19, "an integer 0-19"), "event_tolerance": _FINITE, "steady_rounds": _COUNT,
         "dtype": _one_of("float32", "float64"), "device": (lambda x: bool(x.strip()), "a device name such as cpu or cuda"),

@@ -34,6 +34,7 @@ T decided inputs reach, k = l .. l+T-1, and stop at the end of the episode.
 
 from __future__ import annotations
 
+import itertools
 import warnings
 
 import numpy as np
@@ -262,6 +263,9 @@ class PaperTDUMPC(_MPC):
         return self.plan[0].cpu().numpy().astype(np.float64)
 
 
+PULSE_CHUNK = 2048  # plans per rollout of the structured first plans: bounded memory at any count
+
+
 class DefaultMPC(_MPC):
     """Exact-model search + surrogate-gradient TDU refinement (see module docstring)."""
 
@@ -334,6 +338,47 @@ class DefaultMPC(_MPC):
             mean, sd = elite.mean(0), np.maximum(elite.std(0), (hi - lo) / 20)
         return best, best_score
 
+    def _pulses(self, k: int, v, u, hz: int) -> np.ndarray | None:
+        """The best of the structured first plans (config: pulse_keep), or None where I1 is behind."""
+        c, m = self.cfg.controller, self.model
+        nc = self.net.ctrl.size
+        # rows whose input reaches V1/V2 (two steps on) inside I1, and from the end of I1 on
+        i1_rows = m.k_switch - 1 - k
+        if c.pulse_keep <= 0 or i1_rows < 1 or hz < m.k_switch - k:
+            return None
+        lo, hi = self.lo, self.hi
+        # pairs only where they stay a few thousand plans (the paper's V_ctrl has 5 and 10 neurons)
+        pairs = [list(g) for g in itertools.combinations(range(nc), 2)] if nc <= 16 else []
+        groups = [[i] for i in range(nc)] + pairs
+        heads = []
+        for g in groups:
+            for a in range(i1_rows):
+                for d in (1, 2, 3):
+                    p = np.full((hz, nc), lo)
+                    p[a:a + d, g] = hi
+                    heads.append(p)
+        heads = np.array(heads)
+        chunks = lambda f, x: np.concatenate([f(x[i:i + PULSE_CHUNK]) for i in range(0, len(x), PULSE_CHUNK)])
+        fires = chunks(lambda x: m.fires_exact(v, u, x), heads)
+        in_i1 = targets_v1(k + 1 + np.arange(hz), m.k_switch, m.k_end)
+        i1, ign = fires[:, in_i1].sum(1), fires[:, ~in_i1, 0].sum(1)
+        ok = np.where((i1[:, 0] > 0) & (i1[:, 0] >= 2 * i1[:, 1]))[0]
+        if ok.size == 0:
+            return None
+        keep = ok[np.argsort(ign[ok], kind="stable")[:c.pulse_keep]]
+        tails = []
+        for g in [[i] for i in range(nc)] + [list(range(nc))]:
+            for a in range(max(0, i1_rows - 2), hz):
+                for d in (1, 2, 3, 5, 8, 13):
+                    t = np.full((hz, nc), lo)
+                    t[a:a + d, g] = hi
+                    tails.append(t)
+        tails = np.array(tails)
+        plans = np.maximum(heads[keep][:, None], tails[None]).reshape(-1, hz, nc)
+        plans = np.concatenate([heads[keep], plans])
+        s = chunks(lambda x: self.rate(k, v, u, x), plans)
+        return plans[int(np.argmax(s))].copy()
+
     def _refine(self, k: int, v, u, plan: np.ndarray) -> np.ndarray:
         """Adam on the soft horizon cost with surrogate gradients, from the searched plan."""
         c = self.cfg.controller
@@ -371,6 +416,10 @@ class DefaultMPC(_MPC):
             rounds = c.first_search_rounds if self.plan is None and c.first_search_rounds > 0 else c.search_rounds
             pred = None
         best = start
+        if self.plan is None:
+            pulse = self._pulses(k, v, u, hz)
+            if pulse is not None and self.rate(k, v, u, pulse[None])[0] > self.rate(k, v, u, start[None])[0]:
+                best = start = pulse
         if rounds > 0:
             self.searches += 1
             best, best_score = self._search(k, v, u, start, rounds)

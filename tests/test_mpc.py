@@ -280,3 +280,41 @@ def test_cuda_request_falls_back_to_cpu_with_a_warning():
 
 def test_both_controllers_are_registered():
     assert {"paper", "default"} <= set(controllers.names())
+
+
+def first_solve_parts(seed, extra=()):
+    cfg = config.load("paper-n15", list(extra))
+    ctl = mpc.DefaultMPC(cfg, network.generate(cfg, seed), seed)
+    ctl.reset()
+    _, v, u = state_after_init(cfg, seed)
+    return cfg, ctl, v, u
+
+
+def predicted_fires(ctl, v, u, plan):
+    """Table I's counts (V1, V2 in I1; V1, V2 in I2) the exact model predicts for a whole-run plan from step 0."""
+    f = ctl.model.fires_exact(v, u, plan[None])[0]
+    in_i1 = targets_v1(1 + np.arange(len(f)), ctl.model.k_switch, ctl.model.k_end)
+    return (*f[in_i1].sum(0), *f[~in_i1].sum(0))
+
+
+def test_pulse_plans_find_what_a_random_first_search_misses():
+    # paper-n15 seed 32: the first search alone ends with V1 silent in I1; a
+    # one- or two-neuron pulse early in I1, then a drive from the end of I1, succeeds.
+    cfg, ctl, v, u = first_solve_parts(32)
+    plan = ctl._pulses(0, v, u, cfg.n_steps)
+    assert plan.shape == (cfg.n_steps, 5) and set(np.unique(plan)) <= {ctl.lo, ctl.hi}
+    a1, b1, a2, b2 = predicted_fires(ctl, v, u, plan)
+    assert a1 > 0 and a1 >= 2 * b1 and b2 > 0 and b2 >= 2 * a2, (a1, b1, a2, b2)
+    without = first_solve_parts(32, ["controller.pulse_keep=0"])[1]
+    a1, b1, _, _ = predicted_fires(without, v, u, without._search(0, v, u, np.zeros((cfg.n_steps, 5)), 80)[0])
+    assert not (a1 > 0 and a1 >= 2 * b1), "the search alone already finds I1 here: the test shows nothing"
+    # the first plan starts from the pulse plan: it scores at least as well
+    ctl.act(0, v, u)
+    assert ctl.rate(0, v, u, ctl.plan[None])[0] >= ctl.rate(0, v, u, plan[None])[0]
+
+
+def test_no_pulse_plans_when_switched_off_or_once_i1_is_past():
+    cfg, ctl, v, u = first_solve_parts(32)
+    assert ctl._pulses(cfg.n_steps // 2, v, u, cfg.n_steps // 2) is None
+    cfg, ctl, v, u = first_solve_parts(32, ["controller.pulse_keep=0"])
+    assert ctl._pulses(0, v, u, cfg.n_steps) is None
