@@ -52,6 +52,17 @@ ORDER = (NodeName.PLANT, NodeName.RECORDER, NodeName.CONTROLLER)
 WIND_DOWN_S = 15.0
 
 
+_STDERR = threading.Lock()
+
+
+def say(msg: str) -> None:
+    """One line of the launcher's own on stderr, in one write: the nodes' relayed lines are written
+    by other threads, and print() writes the newline apart, so a line of each could run together."""
+    with _STDERR:
+        sys.stderr.write(msg + "\n")
+        sys.stderr.flush()
+
+
 def port_arg(text: str) -> int:
     try:
         port = int(text)
@@ -154,9 +165,10 @@ class Child:
             if self.bar is not None and sink is sys.stderr:
                 console.err(text)
             else:
-                # one write per line: two readers print at once, and print() writes the newline apart
-                sink.write(text + "\n")
-                sink.flush()
+                # one write per line under one lock: two readers and the launcher print at once
+                with _STDERR:
+                    sink.write(text + "\n")
+                    sink.flush()
 
     # SIGTERM, not SIGINT: both stop a node that runs, but SIGINT to one still
     # importing prints a KeyboardInterrupt traceback, SIGTERM ends it quietly.
@@ -304,7 +316,7 @@ def supervise(nodes: dict[str, Child], failed: list[str], stop) -> None:
             if nd.proc.poll() is not None and nd.failed and n not in failed:
                 failed.append(n)
                 after = " (the plant applies its [faults] policy)" if plant.stepping and n != NodeName.PLANT else ""
-                print(f"spikeloop run: {n} died ({nd.how}){after}", file=sys.stderr, flush=True)
+                say(f"spikeloop run: {n} died ({nd.how}){after}")
         if failed and not plant.stepping:
             break
         if plant.proc.poll() is not None and plant_done_at is None:
@@ -327,7 +339,7 @@ def wind_down(nodes: dict[str, Child]) -> None:
     wait_for(list(nodes.values()), 7.0)
     for nd in nodes.values():
         if nd.proc.poll() is None:
-            print(f"spikeloop run: {nd.name} did not stop, killing it", file=sys.stderr)
+            say(f"spikeloop run: {nd.name} did not stop, killing it")
             nd.proc.kill()
         nd.proc.wait()
         for t in nd.readers:
@@ -349,13 +361,13 @@ def conclude(nodes: dict[str, Child], failed: list[str], summary: dict, name: st
         print("recording: none (no step was recorded)" + (f"; {out} is unchanged" if before else ""))
     if failed:
         codes = ", ".join(f"{n} ({nodes[n].how})" for n in failed)
-        print(f"spikeloop run: failed: {codes}; first to fail: {failed[0]}", file=sys.stderr)
+        say(f"spikeloop run: failed: {codes}; first to fail: {failed[0]}")
         return 1
     if stop.is_set():
-        print("spikeloop run: interrupted; every node stopped", file=sys.stderr)
+        say("spikeloop run: interrupted; every node stopped")
         return 130
     if not summary:
-        print("spikeloop run: the plant ended without a summary", file=sys.stderr)
+        say("spikeloop run: the plant ended without a summary")
         return 1
     return 0
 
@@ -364,7 +376,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         cfg, sets, out = resolve(args)
     except cfgmod.ConfigError as exc:
-        print(f"spikeloop run: {exc}", file=sys.stderr)
+        say(f"spikeloop run: {exc}")
         return 2
     before = outputs.identity(out)
     port = args.port or runtime.free_port()
@@ -383,7 +395,7 @@ def main(args: argparse.Namespace) -> int:
     failed: list[str] = []
     nodes = {NodeName.PLANT: Child(NodeName.PLANT, argvs[NodeName.PLANT], summary, bar)}
     if not wait_listening(port, nodes[NodeName.PLANT].proc, 30.0):
-        print(f"spikeloop run: the plant is not listening on port {port}", file=sys.stderr)
+        say(f"spikeloop run: the plant is not listening on port {port}")
         failed.append(NodeName.PLANT)
     for n in ORDER[1:]:
         if not failed:
