@@ -30,7 +30,7 @@ from .options import DEFAULT_LISTEN
 
 # Gossip tries one connection per announcement; when two peers learn of each
 # other at once and both dial, both links can be refused and the pair never
-# links (1 in 10 secure runs under load).  One side dials: every node we
+# links (the secure test: 3 failures in 32 runs under load).  One side dials: every node we
 # configure listens on loopback, so either side can reach the other.
 GOSSIP_AUTOCONNECT = {"to_router": "always", "to_peer": "greater-zid"}
 

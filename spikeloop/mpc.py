@@ -266,6 +266,11 @@ class PaperTDUMPC(_MPC):
 PULSE_CHUNK = 2048  # plans per rollout of the structured first plans: bounded memory at any count
 
 
+def _chunked(f, plans: np.ndarray) -> np.ndarray:
+    """f over plans in slices of PULSE_CHUNK, concatenated."""
+    return np.concatenate([f(plans[i:i + PULSE_CHUNK]) for i in range(0, len(plans), PULSE_CHUNK)])
+
+
 class DefaultMPC(_MPC):
     """Exact-model search + surrogate-gradient TDU refinement (see module docstring)."""
 
@@ -338,46 +343,41 @@ class DefaultMPC(_MPC):
             mean, sd = elite.mean(0), np.maximum(elite.std(0), (hi - lo) / 20)
         return best, best_score
 
-    def _pulses(self, k: int, v, u, hz: int) -> np.ndarray | None:
-        """The best of the structured first plans (config: pulse_keep), or None where I1 is behind."""
+    def _pulses(self, k: int, v, u, hz: int) -> tuple[np.ndarray, float] | None:
+        """The best of the structured first plans (config: pulse_keep) and its score, or None where I1 is behind."""
         c, m = self.cfg.controller, self.model
         nc = self.net.ctrl.size
         # rows whose input reaches V1/V2 (two steps on) inside I1, and from the end of I1 on
         i1_rows = m.k_switch - 1 - k
         if c.pulse_keep <= 0 or i1_rows < 1 or hz < m.k_switch - k:
             return None
-        lo, hi = self.lo, self.hi
+        singles = [[i] for i in range(nc)]
         # pairs only where they stay a few thousand plans (the paper's V_ctrl has 5 and 10 neurons)
         pairs = [list(g) for g in itertools.combinations(range(nc), 2)] if nc <= 16 else []
-        groups = [[i] for i in range(nc)] + pairs
-        heads = []
-        for g in groups:
-            for a in range(i1_rows):
-                for d in (1, 2, 3):
-                    p = np.full((hz, nc), lo)
-                    p[a:a + d, g] = hi
-                    heads.append(p)
-        heads = np.array(heads)
-        chunks = lambda f, x: np.concatenate([f(x[i:i + PULSE_CHUNK]) for i in range(0, len(x), PULSE_CHUNK)])
-        fires = chunks(lambda x: m.fires_exact(v, u, x), heads)
+        heads = self._blocks(hz, singles + pairs, range(i1_rows), (1, 2, 3))
+        fires = _chunked(lambda x: m.fires_exact(v, u, x), heads)
         in_i1 = targets_v1(k + 1 + np.arange(hz), m.k_switch, m.k_end)
         i1, ign = fires[:, in_i1].sum(1), fires[:, ~in_i1, 0].sum(1)
         ok = np.where((i1[:, 0] > 0) & (i1[:, 0] >= 2 * i1[:, 1]))[0]
         if ok.size == 0:
             return None
-        keep = ok[np.argsort(ign[ok], kind="stable")[:c.pulse_keep]]
-        tails = []
-        for g in [[i] for i in range(nc)] + [list(range(nc))]:
-            for a in range(max(0, i1_rows - 2), hz):
-                for d in (1, 2, 3, 5, 8, 13):
-                    t = np.full((hz, nc), lo)
-                    t[a:a + d, g] = hi
-                    tails.append(t)
-        tails = np.array(tails)
-        plans = np.maximum(heads[keep][:, None], tails[None]).reshape(-1, hz, nc)
-        plans = np.concatenate([heads[keep], plans])
-        s = chunks(lambda x: self.rate(k, v, u, x), plans)
-        return plans[int(np.argmax(s))].copy()
+        kept = heads[ok[np.argsort(ign[ok], kind="stable")[:c.pulse_keep]]]
+        tails = self._blocks(hz, singles + [list(range(nc))], range(max(0, i1_rows - 2), hz), (1, 2, 3, 5, 8, 13))
+        plans = np.concatenate([kept, np.maximum(kept[:, None], tails[None]).reshape(-1, hz, nc)])
+        s = _chunked(lambda x: self.rate(k, v, u, x), plans)
+        best = int(np.argmax(s))
+        return plans[best].copy(), float(s[best])
+
+    def _blocks(self, hz: int, groups, starts, durations) -> np.ndarray:
+        """Plans (B, hz, n_ctrl) at u_min but for one group of V_ctrl neurons at u_max over one block of steps."""
+        plans = []
+        for g in groups:
+            for a in starts:
+                for d in durations:
+                    p = np.full((hz, self.net.ctrl.size), self.lo)
+                    p[a:a + d, g] = self.hi
+                    plans.append(p)
+        return np.array(plans)
 
     def _refine(self, k: int, v, u, plan: np.ndarray) -> np.ndarray:
         """Adam on the soft horizon cost with surrogate gradients, from the searched plan."""
@@ -418,8 +418,8 @@ class DefaultMPC(_MPC):
         best = start
         if self.plan is None:
             pulse = self._pulses(k, v, u, hz)
-            if pulse is not None and self.rate(k, v, u, pulse[None])[0] > self.rate(k, v, u, start[None])[0]:
-                best = start = pulse
+            if pulse is not None and pulse[1] > self.rate(k, v, u, start[None])[0]:
+                best = start = pulse[0]
         if rounds > 0:
             self.searches += 1
             best, best_score = self._search(k, v, u, start, rounds)

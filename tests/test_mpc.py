@@ -301,7 +301,7 @@ def test_pulse_plans_find_what_a_random_first_search_misses():
     # paper-n15 seed 32: the first search alone ends with V1 silent in I1; a
     # one- or two-neuron pulse early in I1, then a drive from the end of I1, succeeds.
     cfg, ctl, v, u = first_solve_parts(32)
-    plan = ctl._pulses(0, v, u, cfg.n_steps)
+    plan, _ = ctl._pulses(0, v, u, cfg.n_steps)
     assert plan.shape == (cfg.n_steps, 5) and set(np.unique(plan)) <= {ctl.lo, ctl.hi}
     a1, b1, a2, b2 = predicted_fires(ctl, v, u, plan)
     assert a1 > 0 and a1 >= 2 * b1 and b2 > 0 and b2 >= 2 * a2, (a1, b1, a2, b2)
