@@ -158,6 +158,13 @@ class ControllerConfig:
     # One long search, not independent restarts (measured in README.md,
     # "Control quality").
     first_search_rounds: int = 80
+    # Rounds the first search goes on for where its plan after
+    # first_search_rounds is predicted to fail (it stops at the first plan
+    # predicted to succeed), on networks where V_ctrl has an excitatory edge
+    # into both modules (network.reachable).  On the N = 30 validation seeds
+    # the longest such search that succeeded took 1,491 rounds; at N = 30 the
+    # full budget is ~25 s.  0: none.
+    rescue_rounds: int = 1920
     # Structured first plans, scored before the first search and its start
     # where one beats the silent plan: a pulse of one or two V_ctrl neurons at
     # u_max early in I1 (every start and 1-3 steps), then, after the
@@ -268,8 +275,10 @@ class ClockConfig:
     staleness_ms: float = 3.0
     hold: bool = True
     # Lockstep: how long the plant waits for valid currents for one step
-    # before it gives up (exit non-zero) rather than hang forever.
-    step_timeout_s: float = 30.0
+    # before it gives up (exit non-zero) rather than hang forever.  The
+    # default controller's first solve takes up to ~25 s at N = 30 where it
+    # searches on (controller.rescue_rounds), more on a loaded machine.
+    step_timeout_s: float = 120.0
     # Realtime: where the inputs are taken step by step.  "controller": the
     # controller answers every step's Potentials with Currents for that step.
     # "plant": the controller publishes Plans (inputs for steps ahead) and the
@@ -508,7 +517,7 @@ _RULES: dict[str, dict[str, tuple]] = {
         "iterations": _COUNT, "refine_iterations": _COUNT, "lr": _POSITIVE,
         "adam_eps": _POSITIVE, "refine_adam_eps": _POSITIVE, "init_fraction": _FRACTION,
         "surrogate_sigma": _POSITIVE, "surrogate_v_half": _FINITE,
-        "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT, "pulse_keep": _COUNT,
+        "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT, "rescue_rounds": _COUNT, "pulse_keep": _COUNT,
         "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),
         "violation_weight": _NONNEG, "anytime_budget": _NONNEG, "anytime_delay": _COUNT, "anytime_nice": (lambda x: 0 <= x <= 19, "an integer 0-19"), "event_tolerance": _FINITE, "steady_rounds": _COUNT,
         "dtype": _one_of("float32", "float64"), "device": (lambda x: bool(x.strip()), "a device name such as cpu or cuda"),

@@ -43,8 +43,8 @@ import torch
 
 from . import izhikevich as izh
 from .config import Config, ConfigError
-from .network import Network, is_sparse
-from .objective import plan_score, stage_cost, targets_v1
+from .network import Network, is_sparse, reachable
+from .objective import meets_criterion, plan_score, stage_cost, targets_v1
 
 
 def _torch_setup(cfg: Config) -> tuple[torch.dtype, torch.device]:
@@ -285,16 +285,25 @@ class DefaultMPC(_MPC):
         # fires observed so far: V1 and V2 on I1, V1 and V2 on I2
         self.seen = np.zeros(4)
         self.refined = 0  # solves in which the gradient refinement won
+        self.reachable = reachable(self.net)
         self.searches = 0  # solves that ran the search (the rest followed the plan)
 
-    def score(self, k: int, fires: np.ndarray) -> np.ndarray:
-        """Exact-model score of plans from their predicted fires (B, H, 2) at steps k+1..k+H."""
+    def counts(self, k: int, fires: np.ndarray) -> np.ndarray:
+        """Whole-run fire counts (B, 4), as Fires: observed so far plus predicted fires (B, H, 2) at k+1..k+H."""
         m = self.model
         in_i1 = targets_v1(k + 1 + np.arange(fires.shape[1]), m.k_switch, m.k_end)
         f = np.empty((fires.shape[0], 4))
         f[:, 0:2] = self.seen[0:2] + fires[:, in_i1].sum(1)
         f[:, 2:4] = self.seen[2:4] + fires[:, ~in_i1].sum(1)
-        return plan_score(f, self.cfg, self.cfg.controller.violation_weight)
+        return f
+
+    def score(self, k: int, fires: np.ndarray) -> np.ndarray:
+        """Exact-model score of plans from their predicted fires (B, H, 2) at steps k+1..k+H."""
+        return plan_score(self.counts(k, fires), self.cfg, self.cfg.controller.violation_weight)
+
+    def _succeeds(self, k: int, v, u, plan: np.ndarray) -> bool:
+        """Whether the exact model predicts that the run meets Table I's criterion under `plan`."""
+        return bool(meets_criterion(self.counts(k, self.model.fires_exact(v, u, plan[None])))[0])
 
     def rate(self, k: int, v, u, plans: np.ndarray) -> np.ndarray:
         """Scores of plans (B, H, n_ctrl) from v, u at step k: the fires the exact model predicts."""
@@ -321,7 +330,9 @@ class DefaultMPC(_MPC):
             return False
         return bool(np.abs(v - self.pred_v[0]).max() <= tol and np.abs(u - self.pred_u[0]).max() <= tol)
 
-    def _search(self, k: int, v, u, best: np.ndarray, rounds: int) -> tuple[np.ndarray, float]:
+    def _search(self, k: int, v, u, best: np.ndarray, rounds: int, settle: int | None = None) -> tuple[np.ndarray, float]:
+        """Cross-entropy search from `best`; with `settle`, it stops after that many rounds
+        once its best plan is predicted to succeed."""
         c = self.cfg.controller
         hz, nc = best.shape
         lo, hi = self.lo, self.hi
@@ -329,7 +340,10 @@ class DefaultMPC(_MPC):
         on = np.clip(0.15 + 0.7 * (best > (lo + hi) / 2), 0.0, 1.0) if self.plan is not None else np.full((hz, nc), 0.5)
         mean, sd = lo + on * (hi - lo), np.full((hz, nc), (hi - lo) / 4)
         n_elite = max(2, int(round(c.elite_fraction * c.candidates)))
-        for _ in range(rounds):
+        ok = settle is not None and self._succeeds(k, v, u, best)
+        for r in range(rounds):
+            if settle is not None and r >= settle and ok:
+                break
             nb = c.candidates // 2
             binary = np.where(self.rng.random((nb, hz, nc)) < on, hi, lo)
             cont = np.clip(mean + sd * self.rng.standard_normal((c.candidates - nb, hz, nc)), lo, hi)
@@ -338,6 +352,7 @@ class DefaultMPC(_MPC):
             order = np.argsort(-s, kind="stable")
             if s[order[0]] > best_score:
                 best, best_score = plans[order[0]].copy(), float(s[order[0]])
+                ok = settle is not None and self._succeeds(k, v, u, best)
             elite = plans[order[:n_elite]]
             on = np.clip(0.7 * (elite > (lo + hi) / 2).mean(0) + 0.3 * on, 0.05, 0.95)
             mean, sd = elite.mean(0), np.maximum(elite.std(0), (hi - lo) / 20)
@@ -420,9 +435,14 @@ class DefaultMPC(_MPC):
             pulse = self._pulses(k, v, u, hz)
             if pulse is not None and pulse[1] > self.rate(k, v, u, start[None])[0]:
                 best = start = pulse[0]
+        settle = None
+        if self.plan is None and c.rescue_rounds > 0 and self.reachable:
+            # The exact model tells whether the first plan succeeds: where it
+            # does not, searching on is worth more than the time it takes.
+            rounds, settle = rounds + c.rescue_rounds, rounds
         if rounds > 0:
             self.searches += 1
-            best, best_score = self._search(k, v, u, start, rounds)
+            best, best_score = self._search(k, v, u, start, rounds, settle)
             if c.refine_iterations > 0:
                 cand = self._refine(k, v, u, best)
                 s = float(self.rate(k, v, u, cand[None])[0])

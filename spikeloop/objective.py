@@ -65,6 +65,12 @@ def fire_counts(v_traj: np.ndarray, cfg: Config, v1, v2) -> Fires:
     )
 
 
+def meets_criterion(counts: np.ndarray) -> np.ndarray:
+    """Table I's criterion on whole-run fire counts (B, 4), columns as Fires: a bool per row."""
+    f = np.asarray(counts)
+    return (f[:, 0] > 0) & (f[:, 0] >= 2 * f[:, 1]) & (f[:, 3] > 0) & (f[:, 3] >= 2 * f[:, 2])
+
+
 def plan_score(counts: np.ndarray, cfg: Config, violation_weight: float) -> np.ndarray:
     """What a plan-scoring controller maximises, from whole-run fire counts (B, 4).
 
@@ -151,8 +157,7 @@ class PeriodCounter:
         self.counts[p, off + 1] += int(f[self.v2].sum())
 
     def successes(self) -> np.ndarray:
-        c = self.counts
-        return (c[:, 0] > 0) & (c[:, 0] >= 2 * c[:, 1]) & (c[:, 3] > 0) & (c[:, 3] >= 2 * c[:, 2])
+        return meets_criterion(self.counts)
 
     def summary(self) -> dict:
         ok = self.successes() if self.ke >= self.per else np.zeros(0, bool)

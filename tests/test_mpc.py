@@ -318,3 +318,42 @@ def test_no_pulse_plans_when_switched_off_or_once_i1_is_past():
     assert ctl._pulses(cfg.n_steps // 2, v, u, cfg.n_steps // 2) is None
     cfg, ctl, v, u = first_solve_parts(32, ["controller.pulse_keep=0"])
     assert ctl._pulses(0, v, u, cfg.n_steps) is None
+
+
+# A small first search (32 plans, 2 rounds, no pulses) fails on most paper-n15
+# networks, so the search going on after it shows in a test of seconds.
+SMALL_FIRST = ["controller.pulse_keep=0", "controller.candidates=32", "controller.first_search_rounds=2"]
+
+
+def first_solve(seed, rescue):
+    """(plan predicted to succeed, rounds scored, plan) of the first solve with rescue_rounds=`rescue`."""
+    cfg, ctl, v, u = first_solve_parts(seed, SMALL_FIRST + [f"controller.rescue_rounds={rescue}"])
+    calls = [0]
+    rate = ctl.rate
+
+    def counted(*a):
+        calls[0] += 1
+        return rate(*a)
+
+    ctl.rate = counted
+    ctl.act(0, v, u)
+    return ctl._succeeds(0, v, u, ctl.plan), calls[0], ctl.plan
+
+
+def test_first_search_goes_on_until_its_plan_is_predicted_to_succeed():
+    ok, calls, _ = first_solve(8, 0)
+    assert not ok and calls == 3  # the start, then 2 rounds
+    ok, calls, _ = first_solve(8, 400)
+    assert ok and 3 < calls < 403, calls  # stopped at the first success, well inside the budget
+
+
+def test_a_first_plan_that_succeeds_is_left_as_it_is():
+    a, b = first_solve(5, 0), first_solve(5, 400)
+    assert a[0] and b[0] and a[1] == b[1] == 3
+    np.testing.assert_array_equal(a[2], b[2])
+
+
+def test_no_further_search_on_a_network_the_structural_test_rules_out():
+    assert not network.reachable(network.generate(config.load("paper-n15"), 7))
+    ok, calls, _ = first_solve(7, 400)
+    assert not ok and calls == 3
