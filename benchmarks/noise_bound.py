@@ -43,9 +43,9 @@ class Clairvoyant(mpc.DefaultMPC):
         self.noise = future_noise(plant_cfg, net.n, seed)
         self.k0 = plant_cfg.init.steps
 
-    def rate(self, k: int, v, u, plans: np.ndarray) -> np.ndarray:
+    def predict(self, k: int, v, u, plans: np.ndarray) -> np.ndarray:
         noise = self.noise[self.k0 + k:self.k0 + k + plans.shape[1]]
-        return self.score(k, self.model.rollout_exact(v, u, plans, keep=False, noise=noise)[0])
+        return self.model.rollout_exact(v, u, plans, keep=False, noise=noise)[0]
 
 
 def bench(presets, seeds: range, std: float = 1.0, log=None) -> dict:

@@ -161,8 +161,9 @@ class ControllerConfig:
     # Rounds the first search goes on for where its plan after
     # first_search_rounds is predicted to fail (it stops at the first plan
     # predicted to succeed), on networks where V_ctrl has an excitatory edge
-    # into both modules (network.reachable).  On the N = 30 validation seeds
-    # the longest such search that succeeded took 1,491 rounds; at N = 30 the
+    # into both modules (network.reachable), where the first solve searches
+    # at all, on the lockstep clock only.  On the N = 30 validation seeds the
+    # longest such search that succeeded took 1,491 rounds; at N = 30 the
     # full budget is ~25 s.  0: none.
     rescue_rounds: int = 1920
     # Structured first plans, scored before the first search and its start

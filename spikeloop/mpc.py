@@ -303,11 +303,16 @@ class DefaultMPC(_MPC):
 
     def _succeeds(self, k: int, v, u, plan: np.ndarray) -> bool:
         """Whether the exact model predicts that the run meets Table I's criterion under `plan`."""
-        return bool(meets_criterion(self.counts(k, self.model.fires_exact(v, u, plan[None])))[0])
+        return bool(meets_criterion(self.counts(k, self.predict(k, v, u, plan[None])))[0])
+
+    def predict(self, k: int, v, u, plans: np.ndarray) -> np.ndarray:
+        """The fires of (V1, V2) that plans (B, H, n_ctrl) from v, u at step k lead to, (B, H, 2): what
+        every score and success test of this controller is taken from."""
+        return self.model.fires_exact(v, u, plans)
 
     def rate(self, k: int, v, u, plans: np.ndarray) -> np.ndarray:
         """Scores of plans (B, H, n_ctrl) from v, u at step k: the fires the exact model predicts."""
-        return self.score(k, self.model.fires_exact(v, u, plans))
+        return self.score(k, self.predict(k, v, u, plans))
 
     def _observe(self, k: int, v: np.ndarray) -> None:
         f = izh.fired(v, self.model.p)
@@ -436,9 +441,10 @@ class DefaultMPC(_MPC):
             if pulse is not None and pulse[1] > self.rate(k, v, u, start[None])[0]:
                 best = start = pulse[0]
         settle = None
-        if self.plan is None and c.rescue_rounds > 0 and self.reachable:
+        if self.plan is None and rounds > 0 and c.rescue_rounds > 0 and self.reachable and self.cfg.clock.mode == "lockstep":
             # The exact model tells whether the first plan succeeds: where it
-            # does not, searching on is worth more than the time it takes.
+            # does not, searching on is worth more than the time it takes, to
+            # a plant that waits for it (a real-time plant's watchdog would not).
             rounds, settle = rounds + c.rescue_rounds, rounds
         if rounds > 0:
             self.searches += 1

@@ -325,9 +325,8 @@ def test_no_pulse_plans_when_switched_off_or_once_i1_is_past():
 SMALL_FIRST = ["controller.pulse_keep=0", "controller.candidates=32", "controller.first_search_rounds=2"]
 
 
-def first_solve(seed, rescue):
-    """(plan predicted to succeed, rounds scored, plan) of the first solve with rescue_rounds=`rescue`."""
-    cfg, ctl, v, u = first_solve_parts(seed, SMALL_FIRST + [f"controller.rescue_rounds={rescue}"])
+def count_rates(ctl):
+    """A one-element list that counts the controller's calls of rate (one per search round, one for the start)."""
     calls = [0]
     rate = ctl.rate
 
@@ -336,6 +335,13 @@ def first_solve(seed, rescue):
         return rate(*a)
 
     ctl.rate = counted
+    return calls
+
+
+def first_solve(seed, rescue):
+    """(plan predicted to succeed, rounds scored, plan) of the first solve with rescue_rounds=`rescue`."""
+    cfg, ctl, v, u = first_solve_parts(seed, SMALL_FIRST + [f"controller.rescue_rounds={rescue}"])
+    calls = count_rates(ctl)
     ctl.act(0, v, u)
     return ctl._succeeds(0, v, u, ctl.plan), calls[0], ctl.plan
 
@@ -347,10 +353,48 @@ def test_first_search_goes_on_until_its_plan_is_predicted_to_succeed():
     assert ok and 3 < calls < 403, calls  # stopped at the first success, well inside the budget
 
 
-def test_a_first_plan_that_succeeds_is_left_as_it_is():
-    a, b = first_solve(5, 0), first_solve(5, 400)
+def test_first_search_goes_on_to_a_plan_the_plant_fires_as_the_task_asks():
+    cfg, ctl, v, u = first_solve_parts(8, SMALL_FIRST + ["controller.rescue_rounds=400"])
+    ctl.act(0, v, u)
+    a1, b1, a2, b2 = predicted_fires(ctl, v, u, ctl.plan)
+    assert a1 > 0 and a1 >= 2 * b1 and b2 > 0 and b2 >= 2 * a2, (a1, b1, a2, b2)
+
+
+@pytest.mark.parametrize("seed", [5, 9])  # 9: the plan succeeds after round 1 of 2; 5: only at round 2
+def test_a_first_plan_that_succeeds_is_left_as_it_is(seed):
+    a, b = first_solve(seed, 0), first_solve(seed, 400)
     assert a[0] and b[0] and a[1] == b[1] == 3
     np.testing.assert_array_equal(a[2], b[2])
+
+
+def second_solve_rounds(rescue, on_plan):
+    """Plans scored by the solve at step 1, after a first solve that fails (paper-n15 seed 0)."""
+    cfg, ctl, v, u = first_solve_parts(0, SMALL_FIRST + [f"controller.rescue_rounds={rescue}"])
+    ctl.act(0, v, u)
+    assert not ctl._succeeds(0, v, u, ctl.plan)
+    v1, u1 = ctl.pred_v[0].copy(), ctl.pred_u[0].copy()
+    if not on_plan:
+        v1 = v1 + 1.0
+    calls = count_rates(ctl)
+    ctl.act(1, v1, u1)
+    return calls[0]
+
+
+@pytest.mark.parametrize("on_plan", [True, False])
+def test_later_solves_do_not_search_on(on_plan):
+    assert second_solve_rounds(0, on_plan) == second_solve_rounds(5, on_plan) == 9  # the start + 8 rounds
+
+
+def test_no_further_search_where_the_first_solve_does_not_search_or_the_clock_is_realtime():
+    assert first_solve(8, 400)[1] > 3  # what the two cases below would do otherwise
+    cfg, ctl, v, u = first_solve_parts(8, SMALL_FIRST[:2] + ["controller.first_search_rounds=0", "controller.search_rounds=0", "controller.rescue_rounds=400"])
+    calls = count_rates(ctl)
+    ctl.act(0, v, u)
+    assert calls[0] <= 1
+    cfg, ctl, v, u = first_solve_parts(8, SMALL_FIRST + ["controller.rescue_rounds=400", "clock.mode=realtime"])
+    calls = count_rates(ctl)
+    ctl.act(0, v, u)
+    assert calls[0] == 3
 
 
 def test_no_further_search_on_a_network_the_structural_test_rules_out():

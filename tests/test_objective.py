@@ -59,6 +59,8 @@ class TestFires:
     )
     def test_success(self, counts, ok):
         assert objective.Fires(*counts).success is ok
+        # the batched form that controllers and the per-period counter use
+        assert objective.meets_criterion(np.array([counts, (0, 0, 0, 0)])).tolist() == [ok, False]
 
 
 def _traj():
