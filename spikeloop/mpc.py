@@ -285,8 +285,13 @@ class DefaultMPC(_MPC):
         # fires observed so far: V1 and V2 on I1, V1 and V2 on I2
         self.seen = np.zeros(4)
         self.refined = 0  # solves in which the gradient refinement won
-        self.reachable = reachable(self.net)
         self.searches = 0  # solves that ran the search (the rest followed the plan)
+        # Rounds the first search may go on for where its plan is predicted to
+        # fail: the exact model tells, and searching on is worth its time to a
+        # plant that waits for it (a real-time plant's watchdog would not), on
+        # a network the structural test does not rule out.
+        lockstep = self.cfg.clock.mode == "lockstep"
+        self.rescue_rounds = self.cfg.controller.rescue_rounds if lockstep and reachable(self.net) else 0
 
     def counts(self, k: int, fires: np.ndarray) -> np.ndarray:
         """Whole-run fire counts (B, 4), as Fires: observed so far plus predicted fires (B, H, 2) at k+1..k+H."""
@@ -435,17 +440,13 @@ class DefaultMPC(_MPC):
         else:
             rounds = c.first_search_rounds if self.plan is None and c.first_search_rounds > 0 else c.search_rounds
             pred = None
-        best = start
+        best, settle = start, None
         if self.plan is None:
             pulse = self._pulses(k, v, u, hz)
             if pulse is not None and pulse[1] > self.rate(k, v, u, start[None])[0]:
                 best = start = pulse[0]
-        settle = None
-        if self.plan is None and rounds > 0 and c.rescue_rounds > 0 and self.reachable and self.cfg.clock.mode == "lockstep":
-            # The exact model tells whether the first plan succeeds: where it
-            # does not, searching on is worth more than the time it takes, to
-            # a plant that waits for it (a real-time plant's watchdog would not).
-            rounds, settle = rounds + c.rescue_rounds, rounds
+            if rounds > 0 and self.rescue_rounds > 0:
+                rounds, settle = rounds + self.rescue_rounds, rounds
         if rounds > 0:
             self.searches += 1
             best, best_score = self._search(k, v, u, start, rounds, settle)
