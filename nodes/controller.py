@@ -154,6 +154,8 @@ class Loop:
         # Clipped exactly as spikeloop.episode.run does, so lock-step runs agree.
         self.out.put(Currents(step, self.ctrl, np.clip(i_ctrl, lo, hi), solve_ms))
         self.acted += 1
+        if self.acted == 1 and getattr(self.ctl, "rescue_note", None):
+            self.node.log(f"first solve took {solve_ms / 1e3:.1f} s: {self.ctl.rescue_note}")
         if not self.anytime:
             return
         self.ctl.after(kc)  # the next plan is asked for only once this step's answer is out

@@ -166,6 +166,14 @@ class ControllerConfig:
     # longest such search that succeeded took 1,491 rounds; at N = 30 the
     # full budget is ~25 s.  0: none.
     rescue_rounds: int = 1920
+    # Where the plan is still predicted to fail after that, up to
+    # rescue_restarts independent searches of restart_rounds each, from the
+    # silent plan, under the same conditions; the first plan predicted to
+    # succeed is taken.  They end in other local optima than the one long
+    # search (measured in README.md, "Control quality"); at N = 30 all of
+    # them take ~50 s.  0: none.
+    rescue_restarts: int = 16
+    restart_rounds: int = 250
     # Structured first plans, scored before the first search and its start
     # where one beats the silent plan: a pulse of one or two V_ctrl neurons at
     # u_max early in I1 (every start and 1-3 steps), then, after the
@@ -277,9 +285,10 @@ class ClockConfig:
     hold: bool = True
     # Lockstep: how long the plant waits for valid currents for one step
     # before it gives up (exit non-zero) rather than hang forever.  The
-    # default controller's first solve takes up to ~25 s at N = 30 where it
-    # searches on (controller.rescue_rounds), more on a loaded machine.
-    step_timeout_s: float = 120.0
+    # default controller's first solve takes up to ~75 s at N = 30 where it
+    # searches on and restarts (controller.rescue_rounds, rescue_restarts),
+    # more on a loaded machine.
+    step_timeout_s: float = 300.0
     # Realtime: where the inputs are taken step by step.  "controller": the
     # controller answers every step's Potentials with Currents for that step.
     # "plant": the controller publishes Plans (inputs for steps ahead) and the
@@ -518,7 +527,7 @@ _RULES: dict[str, dict[str, tuple]] = {
         "iterations": _COUNT, "refine_iterations": _COUNT, "lr": _POSITIVE,
         "adam_eps": _POSITIVE, "refine_adam_eps": _POSITIVE, "init_fraction": _FRACTION,
         "surrogate_sigma": _POSITIVE, "surrogate_v_half": _FINITE,
-        "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT, "rescue_rounds": _COUNT, "pulse_keep": _COUNT,
+        "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT, "rescue_rounds": _COUNT, "rescue_restarts": _COUNT, "restart_rounds": _AT_LEAST_1, "pulse_keep": _COUNT,
         "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),
         "violation_weight": _NONNEG, "anytime_budget": _NONNEG, "anytime_delay": _COUNT, "anytime_nice": (lambda x: 0 <= x <= 19, "an integer 0-19"), "event_tolerance": _FINITE, "steady_rounds": _COUNT,
         "dtype": _one_of("float32", "float64"), "device": (lambda x: bool(x.strip()), "a device name such as cpu or cuda"),

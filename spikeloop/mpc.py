@@ -286,12 +286,12 @@ class DefaultMPC(_MPC):
         self.seen = np.zeros(4)
         self.refined = 0  # solves in which the gradient refinement won
         self.searches = 0  # solves that ran the search (the rest followed the plan)
-        # Rounds the first search may go on for where its plan is predicted to
-        # fail: the exact model tells, and searching on is worth its time to a
-        # plant that waits for it (a real-time plant's watchdog would not), on
-        # a network the structural test does not rule out.
-        lockstep = self.cfg.clock.mode == "lockstep"
-        self.rescue_rounds = self.cfg.controller.rescue_rounds if lockstep and reachable(self.net) else 0
+        self.rescue_note: str | None = None  # what the first solve did where its plan was predicted to fail
+        # Whether the first search may go on, and restart, where its plan is
+        # predicted to fail: the exact model tells, and searching on is worth
+        # its time to a plant that waits for it (a real-time plant's watchdog
+        # would not), on a network the structural test does not rule out.
+        self.rescue = self.cfg.clock.mode == "lockstep" and reachable(self.net)
 
     def counts(self, k: int, fires: np.ndarray) -> np.ndarray:
         """Whole-run fire counts (B, 4), as Fires: observed so far plus predicted fires (B, H, 2) at k+1..k+H."""
@@ -351,9 +351,11 @@ class DefaultMPC(_MPC):
         mean, sd = lo + on * (hi - lo), np.full((hz, nc), (hi - lo) / 4)
         n_elite = max(2, int(round(c.elite_fraction * c.candidates)))
         ok = settle is not None and self._succeeds(k, v, u, best)
+        self.rounds_run = 0
         for r in range(rounds):
             if settle is not None and r >= settle and ok:
                 break
+            self.rounds_run += 1
             nb = c.candidates // 2
             binary = np.where(self.rng.random((nb, hz, nc)) < on, hi, lo)
             cont = np.clip(mean + sd * self.rng.standard_normal((c.candidates - nb, hz, nc)), lo, hi)
@@ -366,6 +368,19 @@ class DefaultMPC(_MPC):
             elite = plans[order[:n_elite]]
             on = np.clip(0.7 * (elite > (lo + hi) / 2).mean(0) + 0.3 * on, 0.05, 0.95)
             mean, sd = elite.mean(0), np.maximum(elite.std(0), (hi - lo) / 20)
+        return best, best_score
+
+    def _restarts(self, k: int, v, u, best: np.ndarray, best_score: float, settle: int) -> tuple[np.ndarray, float]:
+        """Where `best` is still predicted to fail, up to rescue_restarts fresh searches from the silent
+        plan, each stopping at its first plan predicted to succeed; the first such plan replaces `best`."""
+        c = self.cfg.controller
+        if c.rescue_restarts == 0 or self._succeeds(k, v, u, best):
+            return best, best_score
+        silent = np.full_like(best, self.lo)
+        for self.restarts_run in range(1, c.rescue_restarts + 1):
+            plan, score = self._search(k, v, u, silent, c.restart_rounds, min(settle, c.restart_rounds))
+            if self._succeeds(k, v, u, plan):
+                return plan, score
         return best, best_score
 
     def _pulses(self, k: int, v, u, hz: int) -> tuple[np.ndarray, float] | None:
@@ -445,11 +460,19 @@ class DefaultMPC(_MPC):
             pulse = self._pulses(k, v, u, hz)
             if pulse is not None and pulse[1] > self.rate(k, v, u, start[None])[0]:
                 best = start = pulse[0]
-            if rounds > 0 and self.rescue_rounds > 0:
-                rounds, settle = rounds + self.rescue_rounds, rounds
+            if rounds > 0 and self.rescue:
+                rounds, settle = rounds + c.rescue_rounds, rounds
         if rounds > 0:
             self.searches += 1
             best, best_score = self._search(k, v, u, start, rounds, settle)
+            if settle is not None:
+                went_on, self.restarts_run = self.rounds_run - settle, 0
+                best, best_score = self._restarts(k, v, u, best, best_score, settle)
+                if went_on > 0 or self.restarts_run:
+                    outcome = "succeed" if self._succeeds(k, v, u, best) else "fail"
+                    self.rescue_note = (f"the first plan was predicted to fail after {settle} search rounds; the search went on "
+                                        f"for {went_on} more (controller.rescue_rounds) and {self.restarts_run} restarts "
+                                        f"(controller.rescue_restarts): the plan taken is predicted to {outcome}")
             if c.refine_iterations > 0:
                 cand = self._refine(k, v, u, best)
                 s = float(self.rate(k, v, u, cand[None])[0])

@@ -322,7 +322,8 @@ def test_no_pulse_plans_when_switched_off_or_once_i1_is_past():
 
 # A small first search (32 plans, 2 rounds, no pulses) fails on most paper-n15
 # networks, so the search going on after it shows in a test of seconds.
-SMALL_FIRST = ["controller.pulse_keep=0", "controller.candidates=32", "controller.first_search_rounds=2"]
+SMALL_FIRST = ["controller.pulse_keep=0", "controller.candidates=32", "controller.first_search_rounds=2",
+               "controller.rescue_restarts=0"]
 
 
 def count_rates(ctl):
@@ -401,3 +402,57 @@ def test_no_further_search_on_a_network_the_structural_test_rules_out():
     assert not network.reachable(network.generate(config.load("paper-n15"), 7))
     ok, calls, _ = first_solve(7, 400)
     assert not ok and calls == 3
+
+
+# The same small first search, going on for 20 rounds, then up to 6 restarts of
+# 10 rounds each: at most 1 + 22 + 6 * 11 = 89 rates.
+RESTARTS = SMALL_FIRST[:-1] + ["controller.rescue_rounds=20", "controller.restart_rounds=10"]
+
+
+def restarted(seed, restarts, extra=()):
+    """(plan predicted to succeed, rates, plan) of the first solve with `restarts` restarts."""
+    cfg, ctl, v, u = first_solve_parts(seed, RESTARTS + [f"controller.rescue_restarts={restarts}", *extra])
+    calls = count_rates(ctl)
+    ctl.act(0, v, u)
+    return ctl._succeeds(0, v, u, ctl.plan), calls[0], ctl.plan
+
+
+@pytest.mark.parametrize("seed", [16, 17])
+def test_restarts_win_where_the_search_going_on_does_not(seed):
+    assert restarted(seed, 0)[:2] == (False, 23)
+    ok, calls, plan = restarted(seed, 6)
+    assert ok and 23 < calls < 89, calls  # it stopped at the restart that succeeded
+    cfg, ctl, v, u = first_solve_parts(seed, RESTARTS)
+    a1, b1, a2, b2 = predicted_fires(ctl, v, u, plan)
+    assert a1 > 0 and a1 >= 2 * b1 and b2 > 0 and b2 >= 2 * a2, (a1, b1, a2, b2)
+
+
+def test_restarts_that_all_fail_leave_the_searched_plan():
+    # paper-n15 seed 0: no plan found succeeds; every restart runs to its end
+    a, b = restarted(0, 0), restarted(0, 6)
+    assert not a[0] and not b[0] and (a[1], b[1]) == (23, 89)
+    np.testing.assert_array_equal(a[2], b[2])
+
+
+def test_no_restart_where_the_plan_succeeds_or_the_rescue_does_not_apply():
+    a, b = restarted(15, 0), restarted(15, 6)  # seed 15 succeeds while the search goes on
+    assert a[0] and b[0] and a[1] == b[1] < 23
+    np.testing.assert_array_equal(a[2], b[2])
+    assert restarted(7, 6)[1] == 3  # unreachable
+    assert restarted(16, 6, ["clock.mode=realtime"])[1] == 3
+    assert restarted(16, 6, ["controller.first_search_rounds=0", "controller.search_rounds=0"])[1] <= 1
+
+
+def rescue_note(seed, restarts):
+    cfg, ctl, v, u = first_solve_parts(seed, RESTARTS + [f"controller.rescue_restarts={restarts}"])
+    ctl.act(0, v, u)
+    ctl.act(1, ctl.pred_v[0], ctl.pred_u[0])  # a later solve leaves it as it is
+    return ctl.rescue_note
+
+
+def test_the_first_solve_says_what_it_did_where_its_plan_was_predicted_to_fail():
+    assert rescue_note(9, 6) is None  # succeeds inside the first rounds
+    assert "went on for 20 more" in rescue_note(0, 6) and "6 restarts" in rescue_note(0, 6)
+    assert rescue_note(0, 6).endswith("predicted to fail")
+    assert "0 restarts" in rescue_note(15, 6) and rescue_note(15, 6).endswith("predicted to succeed")
+    assert rescue_note(16, 6).endswith("predicted to succeed") and "0 restarts" not in rescue_note(16, 6)
