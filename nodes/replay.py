@@ -62,8 +62,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="--replace plant: override a field of the served config (repeatable)")
     p.add_argument("--spawn-controller", action="store_true",
                    help="--replace plant: start `python -m spikeloop.nodes.controller` connected to this replay")
-    p.add_argument("--step-timeout", type=float, default=120.0, metavar="S",
-                   help="--replace plant: how long to wait for the currents of one step (default 120)")
+    p.add_argument("--step-timeout", type=float, default=300.0, metavar="S",
+                   help="--replace plant: how long to wait for the currents of one step (default 300)")
     p.add_argument("--strict", action="store_true", help="--replace plant: exit 1 when any currents differ")
     p.add_argument("--json", action="store_true", help="--replace plant: print the comparison as JSON")
     options.add_common_args(p, config=False)
@@ -398,7 +398,11 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
         finally:
             if child is not None and child.poll() is None:
                 child.terminate()
-                child.wait(timeout=10)
+                try:
+                    child.wait(timeout=10)
+                except subprocess.TimeoutExpired:  # still starting up (a loaded machine): it must not outlive us
+                    child.kill()
+                    child.wait()
     result = compare(recorded, live, k0, list(range(k0, k0 + n_steps)))
     result["compared_with"] = compared_with
     return report_comparison(args, info, result, n_steps, wall, failure, child)

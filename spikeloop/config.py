@@ -174,6 +174,14 @@ class ControllerConfig:
     # them take ~50 s.  0: none.
     rescue_restarts: int = 16
     restart_rounds: int = 250
+    # Where the plan is predicted to fail even then, head_rounds rounds of a
+    # search over the inputs that reach V1/V2 inside I1 alone, for plans that
+    # meet I1's criterion and leave V1 firing least in I2 without further
+    # input; the pulse_keep best of them are followed by the tails of the
+    # structured first plans, and the best one predicted to succeed is taken.
+    # The long searches fail there by igniting V1 for all of I2 (measured in
+    # README.md, "Control quality").  0: none.
+    head_rounds: int = 200
     # Structured first plans, scored before the first search and its start
     # where one beats the silent plan: a pulse of one or two V_ctrl neurons at
     # u_max early in I1 (every start and 1-3 steps), then, after the
@@ -285,9 +293,9 @@ class ClockConfig:
     hold: bool = True
     # Lockstep: how long the plant waits for valid currents for one step
     # before it gives up (exit non-zero) rather than hang forever.  The
-    # default controller's first solve takes up to ~75 s at N = 30 where it
-    # searches on and restarts (controller.rescue_rounds, rescue_restarts),
-    # more on a loaded machine.
+    # default controller's first solve takes up to ~100 s at N = 30 where it
+    # searches on, restarts and searches I1 alone (controller.rescue_rounds,
+    # rescue_restarts, head_rounds), more on a loaded machine.
     step_timeout_s: float = 300.0
     # Realtime: where the inputs are taken step by step.  "controller": the
     # controller answers every step's Potentials with Currents for that step.
@@ -527,7 +535,8 @@ _RULES: dict[str, dict[str, tuple]] = {
         "iterations": _COUNT, "refine_iterations": _COUNT, "lr": _POSITIVE,
         "adam_eps": _POSITIVE, "refine_adam_eps": _POSITIVE, "init_fraction": _FRACTION,
         "surrogate_sigma": _POSITIVE, "surrogate_v_half": _FINITE,
-        "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT, "rescue_rounds": _COUNT, "rescue_restarts": _COUNT, "restart_rounds": _AT_LEAST_1, "pulse_keep": _COUNT,
+        "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT, "pulse_keep": _COUNT,
+        "rescue_rounds": _COUNT, "rescue_restarts": _COUNT, "restart_rounds": _AT_LEAST_1, "head_rounds": _COUNT,
         "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),
         "violation_weight": _NONNEG, "anytime_budget": _NONNEG, "anytime_delay": _COUNT, "anytime_nice": (lambda x: 0 <= x <= 19, "an integer 0-19"), "event_tolerance": _FINITE, "steady_rounds": _COUNT,
         "dtype": _one_of("float32", "float64"), "device": (lambda x: bool(x.strip()), "a device name such as cpu or cuda"),

@@ -21,7 +21,10 @@ the known network:
     phase as ``objective.fire_counts`` pools them.  Re-planning is event
     triggered: the model is exact, so while the plant stays on the predicted
     path of the current plan the shifted plan is executed as it is, and a
-    deviation (model mismatch) triggers a new search.  The best
+    deviation (model mismatch) triggers a new search.  Where the first
+    solve's plan is predicted to fail, it searches on, restarts, and last
+    searches I1 alone (``rescue_rounds``, ``rescue_restarts``,
+    ``head_rounds``), on the lock-step clock only.  The best
     plan is then refined by Adam on the soft cost with surrogate gradients, and
     the refined plan replaces it only if the exact model scores it higher.
 
@@ -264,6 +267,10 @@ class PaperTDUMPC(_MPC):
 
 
 PULSE_CHUNK = 2048  # plans per rollout of the structured first plans: bounded memory at any count
+# The head search's score (DefaultMPC._heads): a plan that meets I1 scores HEAD_MET less
+# HEAD_IGNITION per V1 fire in I2 (it is kept whatever it scores); one that does not, at most 0.
+HEAD_MET = 1000.0
+HEAD_IGNITION = 10.0
 
 
 def _chunked(f, plans: np.ndarray) -> np.ndarray:
@@ -291,7 +298,9 @@ class DefaultMPC(_MPC):
         # predicted to fail: the exact model tells, and searching on is worth
         # its time to a plant that waits for it (a real-time plant's watchdog
         # would not), on a network the structural test does not rule out.
-        self.rescue = self.cfg.clock.mode == "lockstep" and reachable(self.net)
+        c = self.cfg.controller
+        self.rescue = (self.cfg.clock.mode == "lockstep" and reachable(self.net)
+                       and (c.rescue_rounds > 0 or c.rescue_restarts > 0 or c.head_rounds > 0))
 
     def counts(self, k: int, fires: np.ndarray) -> np.ndarray:
         """Whole-run fire counts (B, 4), as Fires: observed so far plus predicted fires (B, H, 2) at k+1..k+H."""
@@ -372,7 +381,8 @@ class DefaultMPC(_MPC):
 
     def _restarts(self, k: int, v, u, best: np.ndarray, best_score: float, settle: int) -> tuple[np.ndarray, float]:
         """Where `best` is still predicted to fail, up to rescue_restarts fresh searches from the silent
-        plan, each stopping at its first plan predicted to succeed; the first such plan replaces `best`."""
+        plan, each stopping once its plan is predicted to succeed (after `settle` rounds at the least);
+        the first such plan replaces `best`."""
         c = self.cfg.controller
         if c.rescue_restarts == 0 or self._succeeds(k, v, u, best):
             return best, best_score
@@ -401,12 +411,63 @@ class DefaultMPC(_MPC):
         ok = np.where((i1[:, 0] > 0) & (i1[:, 0] >= 2 * i1[:, 1]))[0]
         if ok.size == 0:
             return None
-        kept = heads[ok[np.argsort(ign[ok], kind="stable")[:c.pulse_keep]]]
-        tails = self._blocks(hz, singles + [list(range(nc))], range(max(0, i1_rows - 2), hz), (1, 2, 3, 5, 8, 13))
-        plans = np.concatenate([kept, np.maximum(kept[:, None], tails[None]).reshape(-1, hz, nc)])
-        s = _chunked(lambda x: self.rate(k, v, u, x), plans)
+        plans, s, _ = self._tailed(k, v, u, heads[ok[np.argsort(ign[ok], kind="stable")[:c.pulse_keep]]])
         best = int(np.argmax(s))
         return plans[best].copy(), float(s[best])
+
+    def _tailed(self, k: int, v, u, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The plans `kept` (B, hz, n_ctrl), each alone and after it one V_ctrl neuron or all of them
+        driven at u_max over a block from the end of I1 on; their scores and whether each is
+        predicted to succeed."""
+        hz, nc = kept.shape[1:]
+        i1_rows = self.model.k_switch - 1 - k
+        groups = [[i] for i in range(nc)] + [list(range(nc))]
+        tails = self._blocks(hz, groups, range(max(0, i1_rows - 2), hz), (1, 2, 3, 5, 8, 13))
+        plans = np.concatenate([kept, np.maximum(kept[:, None], tails[None]).reshape(-1, hz, nc)])
+        counts = _chunked(lambda x: self.counts(k, self.predict(k, v, u, x)), plans)
+        return plans, plan_score(counts, self.cfg, self.cfg.controller.violation_weight), meets_criterion(counts)
+
+    def _heads(self, k: int, v, u, hz: int) -> tuple[bool, np.ndarray | None]:
+        """The last resort of a first solve whose every search ended predicted to fail: a search over the
+        input rows up to the end of I1 alone (the rows after them silent), for plans that meet I1's
+        criterion and then leave V1 firing least in I2; the best pulse_keep of them with the tails of
+        the structured first plans.  (Whether it searched, the best-scoring plan predicted to succeed
+        or None.)"""
+        c, m = self.cfg.controller, self.model
+        nc = self.net.ctrl.size
+        i1_rows = m.k_switch - 1 - k
+        if c.head_rounds == 0 or c.pulse_keep == 0 or i1_rows < 1 or hz < m.k_switch - k:
+            return False, None
+        in_i1 = targets_v1(k + 1 + np.arange(hz), m.k_switch, m.k_end)
+
+        def score(plans):
+            f = self.predict(k, v, u, plans)
+            a, b = self.seen[0] + f[:, in_i1, 0].sum(1), self.seen[1] + f[:, in_i1, 1].sum(1)
+            met = (a > 0) & (a >= 2 * b)
+            # I1 met first, then fewer V1 fires in I2 (each V2 fire there counts a tenth of one);
+            # short of I1, the nearer V1 is to twice V2's fires the better
+            return met, np.where(met, HEAD_MET - HEAD_IGNITION * f[:, ~in_i1, 0].sum(1) + f[:, ~in_i1, 1].sum(1),
+                                 np.where(a > 0, HEAD_IGNITION * (a - 2 * b), -HEAD_MET / 10))
+
+        on = np.full((hz, nc), 0.3)
+        n_elite = max(2, int(round(c.elite_fraction * c.candidates)))
+        found: dict[bytes, tuple[float, np.ndarray]] = {}
+        for _ in range(c.head_rounds):
+            plans = np.where(self.rng.random((c.candidates, hz, nc)) < on, self.hi, self.lo)
+            plans[:, i1_rows:] = self.lo
+            met, s = score(plans)
+            order = np.argsort(-s, kind="stable")
+            for i in order[:n_elite]:
+                if met[i]:
+                    found[plans[i].tobytes()] = (float(s[i]), plans[i].copy())
+            on = np.clip(0.7 * (plans[order[:n_elite]] > (self.lo + self.hi) / 2).mean(0) + 0.3 * on, 0.02, 0.98)
+        if not found:
+            return True, None
+        kept = np.array([p for _, p in sorted(found.values(), key=lambda x: -x[0])[:c.pulse_keep]])
+        plans, s, ok = self._tailed(k, v, u, kept)
+        order = np.argsort(-s, kind="stable")
+        order = order[ok[order]]
+        return True, (plans[order[0]].copy() if order.size else None)
 
     def _blocks(self, hz: int, groups, starts, durations) -> np.ndarray:
         """Plans (B, hz, n_ctrl) at u_min but for one group of V_ctrl neurons at u_max over one block of steps."""
@@ -466,19 +527,31 @@ class DefaultMPC(_MPC):
             self.searches += 1
             best, best_score = self._search(k, v, u, start, rounds, settle)
             if settle is not None:
-                went_on, self.restarts_run = self.rounds_run - settle, 0
-                best, best_score = self._restarts(k, v, u, best, best_score, settle)
-                if went_on > 0 or self.restarts_run:
-                    outcome = "succeed" if self._succeeds(k, v, u, best) else "fail"
-                    self.rescue_note = (f"the first plan was predicted to fail after {settle} search rounds; the search went on "
-                                        f"for {went_on} more (controller.rescue_rounds) and {self.restarts_run} restarts "
-                                        f"(controller.rescue_restarts): the plan taken is predicted to {outcome}")
+                went_on, self.restarts_run, headed = self.rounds_run - settle, 0, False
+                if not self._succeeds(k, v, u, best):
+                    # Where nothing beyond the long search succeeds, the episode goes on as if it had
+                    # not been tried: later solves draw what they would have drawn.
+                    state = self.rng.bit_generator.state
+                    best, best_score = self._restarts(k, v, u, best, best_score, settle)
+                    if not self._succeeds(k, v, u, best):
+                        headed, plan = self._heads(k, v, u, hz)
+                        if plan is not None:
+                            best, best_score = plan, float(self.rate(k, v, u, plan[None])[0])
+                        else:
+                            self.rng.bit_generator.state = state
             if c.refine_iterations > 0:
                 cand = self._refine(k, v, u, best)
                 s = float(self.rate(k, v, u, cand[None])[0])
                 if s > best_score:
                     best, best_score = cand, s
                     self.refined += 1
+            if settle is not None and (went_on > 0 or self.restarts_run or headed):
+                outcome = "succeed" if self._succeeds(k, v, u, best) else "fail"
+                restarts = f"{self.restarts_run} restarts (controller.rescue_restarts)" if self.restarts_run else "no restart"
+                head = ", then searched I1 alone (controller.head_rounds)" if headed else ""
+                self.rescue_note = (f"the first plan was predicted to fail after {settle} search rounds; the search went on "
+                                    f"for {went_on} more (controller.rescue_rounds), {restarts}{head}: "
+                                    f"the plan taken is predicted to {outcome}")
         if pred is None or best is not start:
             pred = m.trajectory(v, u, best)
         self.plan = best

@@ -45,7 +45,7 @@ INT_FIELDS = fields_of("int")
 MINIMUM = {
     ("synapse", "tau"): 1, ("init", "steps"): 0, ("controller", "horizon"): 1, ("controller", "iterations"): 0,
     ("controller", "refine_iterations"): 0, ("controller", "candidates"): 1, ("controller", "search_rounds"): 0,
-    ("controller", "first_search_rounds"): 0, ("controller", "rescue_rounds"): 0, ("controller", "rescue_restarts"): 0, ("controller", "restart_rounds"): 1, ("controller", "steady_rounds"): 0, ("controller", "seed_offset"): 0,
+    ("controller", "first_search_rounds"): 0, ("controller", "rescue_rounds"): 0, ("controller", "rescue_restarts"): 0, ("controller", "restart_rounds"): 1, ("controller", "head_rounds"): 0, ("controller", "steady_rounds"): 0, ("controller", "seed_offset"): 0,
     ("noise", "seed_offset"): 0,
 }
 

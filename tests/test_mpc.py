@@ -323,7 +323,7 @@ def test_no_pulse_plans_when_switched_off_or_once_i1_is_past():
 # A small first search (32 plans, 2 rounds, no pulses) fails on most paper-n15
 # networks, so the search going on after it shows in a test of seconds.
 SMALL_FIRST = ["controller.pulse_keep=0", "controller.candidates=32", "controller.first_search_rounds=2",
-               "controller.rescue_restarts=0"]
+               "controller.rescue_restarts=0", "controller.head_rounds=0"]
 
 
 def count_rates(ctl):
@@ -406,7 +406,7 @@ def test_no_further_search_on_a_network_the_structural_test_rules_out():
 
 # The same small first search, going on for 20 rounds, then up to 6 restarts of
 # 10 rounds each: at most 1 + 22 + 6 * 11 = 89 rates.
-RESTARTS = SMALL_FIRST[:-1] + ["controller.rescue_rounds=20", "controller.restart_rounds=10"]
+RESTARTS = SMALL_FIRST[:-2] + ["controller.head_rounds=0", "controller.rescue_rounds=20", "controller.restart_rounds=10"]
 
 
 def restarted(seed, restarts, extra=()):
@@ -454,5 +454,51 @@ def test_the_first_solve_says_what_it_did_where_its_plan_was_predicted_to_fail()
     assert rescue_note(9, 6) is None  # succeeds inside the first rounds
     assert "went on for 20 more" in rescue_note(0, 6) and "6 restarts" in rescue_note(0, 6)
     assert rescue_note(0, 6).endswith("predicted to fail")
-    assert "0 restarts" in rescue_note(15, 6) and rescue_note(15, 6).endswith("predicted to succeed")
-    assert rescue_note(16, 6).endswith("predicted to succeed") and "0 restarts" not in rescue_note(16, 6)
+    assert "no restart" in rescue_note(15, 6) and rescue_note(15, 6).endswith("predicted to succeed")
+    assert rescue_note(16, 6).endswith("predicted to succeed") and "no restart" not in rescue_note(16, 6)
+    assert "I1 alone" not in rescue_note(0, 6)  # the head search is off in RESTARTS
+
+
+# Two restarts, then 40 rounds of the head search with the 3 best heads.
+HEADS = RESTARTS + ["controller.rescue_restarts=2", "controller.pulse_keep=3"]
+
+
+def headed(seed, rounds):
+    cfg, ctl, v, u = first_solve_parts(seed, HEADS + [f"controller.head_rounds={rounds}"])
+    calls = count_rates(ctl)
+    ctl.act(0, v, u)
+    return ctl._succeeds(0, v, u, ctl.plan), calls[0], ctl.plan, ctl.rescue_note
+
+
+@pytest.mark.parametrize("seed", [17, 20])
+def test_the_head_search_wins_where_every_search_fails(seed):
+    assert not headed(seed, 0)[0]
+    ok, _, plan, note = headed(seed, 40)
+    assert ok and "searched I1 alone" in note and note.endswith("predicted to succeed")
+    cfg, ctl, v, u = first_solve_parts(seed, HEADS)
+    a1, b1, a2, b2 = predicted_fires(ctl, v, u, plan)
+    assert a1 > 0 and a1 >= 2 * b1 and b2 > 0 and b2 >= 2 * a2, (a1, b1, a2, b2)
+
+
+def test_a_head_search_that_finds_nothing_leaves_the_plan_and_one_that_is_not_needed_does_not_run():
+    a, b = headed(0, 0), headed(0, 40)
+    assert not a[0] and not b[0] and b[3].endswith("predicted to fail")
+    np.testing.assert_array_equal(a[2], b[2])
+    a, b = headed(15, 0), headed(15, 40)  # succeeds while the search goes on
+    assert a[0] and b[0] and a[1] == b[1] and "I1 alone" not in b[3]
+    np.testing.assert_array_equal(a[2], b[2])
+
+
+def test_a_rescue_that_finds_nothing_leaves_the_whole_episode_as_it_was():
+    # paper-n15 seed 0: neither the restarts nor the head search succeed; every
+    # later solve must draw what it would have drawn without them
+    inputs = []
+    for extra in (["controller.rescue_restarts=0", "controller.head_rounds=0"],
+                  ["controller.rescue_restarts=2", "controller.head_rounds=40"]):
+        cfg, ctl, v, u = first_solve_parts(0, HEADS + extra)
+        seq = [ctl.act(0, v, u)]
+        for k in range(1, 6):
+            seq.append(ctl.act(k, ctl.pred_v[0] + (0.5 if k == 3 else 0.0), ctl.pred_u[0]))  # k = 3 off the path
+        inputs.append(np.array(seq))
+    assert "I1 alone" in ctl.rescue_note and ctl.rescue_note.endswith("predicted to fail")
+    np.testing.assert_array_equal(inputs[0], inputs[1])

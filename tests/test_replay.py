@@ -226,7 +226,7 @@ def test_replace_plant_replays_a_real_time_run_whose_controller_published_plans(
     assert run.returncode == 0, run.stderr[-3000:]
     rec = open_recording(path)
     assert not rec.decoded(rec.keys().currents, Currents) and rec.decoded(rec.keys().plans, Plan)
-    out = spikeloop("replay", str(path), "--replace", "plant", "--spawn-controller", "--json", "--step-timeout", "60",
+    out = spikeloop("replay", str(path), "--replace", "plant", "--spawn-controller", "--json", "--step-timeout", "60", "--wait-timeout", "60",
                     timeout=240)
     assert out.returncode == 0, out.stderr[-3000:]
     r = json.loads(out.stdout)
@@ -249,7 +249,7 @@ def test_replace_plant_reports_a_different_controller(tmp_path):
 def test_replace_plant_reproduces_a_real_run_with_the_default_controller(tmp_path):
     path = tmp_path / "real.mcap"
     spikeloop_run(path, seed=3, controller="default")
-    out = spikeloop("replay", str(path), "--replace", "plant", "--spawn-controller", "--json", timeout=180)
+    out = spikeloop("replay", str(path), "--replace", "plant", "--spawn-controller", "--json", "--wait-timeout", "60", timeout=180)
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout)
     n = open_recording(path).run().config.n_steps
