@@ -94,7 +94,10 @@ def make_policy(node: runtime.Node, cfg, net: Network, seed: int, closers: list)
             ctl.transit = PLAN_TRANSIT  # its plans go to the plant's executor, over the bus
             ctl.start_on_plan = cfg.clock.start_on_plan
         return ctl
-    return controllers.make(cfg, net, seed, name)
+    ctl = controllers.make(cfg, net, seed, name)
+    if hasattr(ctl, "cancelled"):  # a long first solve gives way to Ctrl-C / SIGTERM
+        ctl.cancelled = node.stop.is_set
+    return ctl
 
 
 class Loop:

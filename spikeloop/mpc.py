@@ -208,6 +208,10 @@ def shifted(plans: np.ndarray, hz: int) -> np.ndarray:
 class _MPC:
     """What both controllers hold: the model on the known network and the input bounds."""
 
+    # Set by whoever runs the controller (a node on a stop signal): while it returns True the
+    # long first-solve searches give up at their next round and act() answers with what it has.
+    cancelled = staticmethod(lambda: False)
+
     def __init__(self, cfg: Config, net: Network, seed: int):
         self.cfg, self.net = cfg, net
         dtype, dev = _torch_setup(cfg)
@@ -362,7 +366,7 @@ class DefaultMPC(_MPC):
         ok = settle is not None and self._succeeds(k, v, u, best)
         self.rounds_run = 0
         for r in range(rounds):
-            if settle is not None and r >= settle and ok:
+            if (settle is not None and r >= settle and ok) or self.cancelled():
                 break
             self.rounds_run += 1
             nb = c.candidates // 2
@@ -388,6 +392,8 @@ class DefaultMPC(_MPC):
             return best, best_score
         silent = np.full_like(best, self.lo)
         for self.restarts_run in range(1, c.rescue_restarts + 1):
+            if self.cancelled():
+                break
             plan, score = self._search(k, v, u, silent, c.restart_rounds, min(settle, c.restart_rounds))
             if self._succeeds(k, v, u, plan):
                 return plan, score
@@ -453,6 +459,8 @@ class DefaultMPC(_MPC):
         n_elite = max(2, int(round(c.elite_fraction * c.candidates)))
         found: dict[bytes, tuple[float, np.ndarray]] = {}
         for _ in range(c.head_rounds):
+            if self.cancelled():
+                break
             plans = np.where(self.rng.random((c.candidates, hz, nc)) < on, self.hi, self.lo)
             plans[:, i1_rows:] = self.lo
             met, s = score(plans)
@@ -545,9 +553,12 @@ class DefaultMPC(_MPC):
                 if s > best_score:
                     best, best_score = cand, s
                     self.refined += 1
-            if settle is not None and (went_on > 0 or self.restarts_run or headed):
+            if settle is not None and self.cancelled():
+                self.rescue_note = "the first solve was cut short by a stop signal"
+            elif settle is not None and (went_on > 0 or self.restarts_run or headed):
                 outcome = "succeed" if self._succeeds(k, v, u, best) else "fail"
-                restarts = f"{self.restarts_run} restarts (controller.rescue_restarts)" if self.restarts_run else "no restart"
+                n = self.restarts_run
+                restarts = f"{n} restart{'s' if n > 1 else ''} (controller.rescue_restarts)" if n else "no restart"
                 head = ", then searched I1 alone (controller.head_rounds)" if headed else ""
                 self.rescue_note = (f"the first plan was predicted to fail after {settle} search rounds; the search went on "
                                     f"for {went_on} more (controller.rescue_rounds), {restarts}{head}: "

@@ -502,3 +502,13 @@ def test_a_rescue_that_finds_nothing_leaves_the_whole_episode_as_it_was():
         inputs.append(np.array(seq))
     assert "I1 alone" in ctl.rescue_note and ctl.rescue_note.endswith("predicted to fail")
     np.testing.assert_array_equal(inputs[0], inputs[1])
+
+
+def test_a_cancelled_first_solve_answers_at_once():
+    # paper-n15 seed 0 at the default budgets: the first solve would run every stage (~30 s)
+    cfg, ctl, v, u = first_solve_parts(0)
+    calls = count_rates(ctl)
+    ctl.cancelled = lambda: True
+    i = ctl.act(0, v, u)
+    assert i.shape == (5,) and calls[0] <= 3 and ctl.plan is not None
+    assert ctl.rescue_note == "the first solve was cut short by a stop signal"
