@@ -1,6 +1,6 @@
 """Identification and control with an identified model, measured (seeds 0:10, paper-n15 / paper-n30).
 
-    OMP_NUM_THREADS=1 python -m spikeloop.benchmarks.identification [--part ident|control|all] [--seeds 0:10]
+    OMP_NUM_THREADS=1 python -m spikeloop.benchmarks.identification [--part ident|control|robust|all] [--seeds 0:10]
 """
 
 from __future__ import annotations
@@ -74,18 +74,45 @@ def control_rows(presets, seeds):
             res["noise + jitter (identified model, 2 s)"].append(
                 episode.run(cfg, seed, "default", plant_cfg=noisy, model=fit.model))
             res["noise + jitter, no control"].append(episode.run(cfg, seed, "none", plant_cfg=noisy))
-        for k, eps in res.items():
-            row = {"preset": preset, "plant / model": k, "success": sum(e.success for e in eps), "of": len(eps),
-                   "median_objective": float(np.median([e.objective for e in eps])),
-                   "failed_seeds": [e.seed for e in eps if not e.success]}
-            print(json.dumps(row), flush=True)
-            rows.append(row)
+        rows += summary_rows(preset, res)
+    return rows
+
+
+def robust_rows(presets, seeds):
+    """The noisy plants of control_rows with the controller planning against the process noise
+    (controller.noise_std=1.0): given the true network, and given the identified model."""
+    rows = []
+    for preset in presets:
+        cfg = config.load(preset, ["controller.noise_std=1.0"])
+        plants = {"noise.current_std=1.0": config.load(preset, ["noise.current_std=1.0"]),
+                  "noise + jitter (true network)": config.load(preset, NOISY)}
+        res = {f"{k}, against the noise": [] for k in plants}
+        res["noise + jitter (identified model, 2 s), against the noise"] = []
+        for seed in seeds:
+            for k, pc in plants.items():
+                res[f"{k}, against the noise"].append(episode.run(cfg, seed, "default", plant_cfg=pc))
+            ep, _ = explore(preset, seed, 2000, NOISY)
+            res["noise + jitter (identified model, 2 s), against the noise"].append(episode.run(
+                cfg, seed, "default", plant_cfg=plants["noise + jitter (true network)"],
+                model=identify.from_episode(ep).model))
+        rows += summary_rows(preset, res)
+    return rows
+
+
+def summary_rows(preset, res):
+    rows = []
+    for k, eps in res.items():
+        row = {"preset": preset, "plant / model": k, "success": sum(e.success for e in eps), "of": len(eps),
+               "median_objective": float(np.median([e.objective for e in eps])),
+               "failed_seeds": [e.seed for e in eps if not e.success]}
+        print(json.dumps(row), flush=True)
+        rows.append(row)
     return rows
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", default="all", choices=["ident", "control", "all"])
+    ap.add_argument("--part", default="all", choices=["ident", "control", "robust", "all"])
     ap.add_argument("--seeds", default="0:10")
     ap.add_argument("--presets", default="paper-n15,paper-n30")
     a = ap.parse_args()
@@ -95,6 +122,8 @@ def main():
         ident_rows(presets, seeds)
     if a.part in ("control", "all"):
         control_rows(presets, seeds)
+    if a.part in ("robust", "all"):
+        robust_rows(presets, seeds)
 
 
 if __name__ == "__main__":

@@ -1,16 +1,18 @@
 """What bounds control under process noise: the default controller against one that knows the noise.
 
 For every seed, the default controller (exact network, in-process) on three
-plants: the nominal one; the plant with process noise (``noise.current_std``);
-and the same noisy plant with a **clairvoyant** controller, the default one
-told at every step the noise the plant will add over its horizon.  A
+plants: the nominal one; the plant with process noise (``noise.current_std``),
+planning as on the nominal one and planning against the noise's std
+(``controller.noise_std``, "robust"); and the same noisy plant with a
+**clairvoyant** controller, the default one told at every step the noise the
+plant will add over its horizon.  A
 clairvoyant controller cannot be built; it is a bound.  Where it succeeds and
 the real one fails, a successful input existed for that very noise
 realisation, and what the real controller lacks is the future noise, not a
 model or a search; where it fails too, the noisy network itself leaves the
 task out of reach, whatever the controller.
 
-    python -m spikeloop.benchmarks.noise_bound [--presets paper-n15 paper-n30] [--seeds 0:10] [--std 1.0]
+    python -m spikeloop.benchmarks.noise_bound [--presets paper-n15 paper-n30] [--seeds 0:10] [--std 1.0] [--set FIELD=VALUE ...]
 """
 
 from __future__ import annotations
@@ -48,41 +50,48 @@ class Clairvoyant(mpc.DefaultMPC):
         return self.model.rollout_exact(v, u, plans, keep=False, noise=noise)[0]
 
 
-def bench(presets, seeds: range, std: float = 1.0, log=None) -> dict:
+def bench(presets, seeds: range, std: float = 1.0, log=None, sets=()) -> dict:
+    """sets: config overrides (FIELD=VALUE) of every run, the plant's and the controller's."""
     rows = []
     for preset in presets:
-        cfg = config.load(preset)
-        noisy = config.load(preset, [f"noise.current_std={std:g}"])
+        cfg = config.load(preset, list(sets))
+        noisy = config.load(preset, list(sets) + [f"noise.current_std={std:g}"])
+        robust = config.load(preset, list(sets) + [f"controller.noise_std={std:g}"])
         controllers.register("clairvoyant", lambda c, net, seed, noisy=noisy: Clairvoyant(c, net, seed, noisy))
         try:
-            rows += [run_seed(preset, seed, cfg, noisy, log) for seed in seeds]
+            rows += [run_seed(preset, seed, cfg, noisy, robust, log) for seed in seeds]
         finally:
             controllers.REGISTRY.pop("clairvoyant", None)
     return {"std": std, "rows": rows}
 
 
-def run_seed(preset: str, seed: int, cfg: Config, noisy: Config, log=None) -> dict:
-    """One seed's three runs: nominal plant, noisy plant, noisy plant with the clairvoyant controller."""
+CASES = ("nominal", "noisy", "robust", "clairvoyant")
+
+
+def run_seed(preset: str, seed: int, cfg: Config, noisy: Config, robust: Config, log=None) -> dict:
+    """One seed's runs: nominal plant; noisy plant, with the controller planning as on the nominal one,
+    with it planning against the noise (robust: its config) and with the clairvoyant controller."""
     row = {"preset": preset, "seed": seed}
-    for case, plant_cfg, name in (("nominal", None, None), ("noisy", noisy, None), ("clairvoyant", noisy, "clairvoyant")):
-        ep = episode.run(cfg, seed, name, plant_cfg=plant_cfg)
+    runs = (("nominal", cfg, None, None), ("noisy", cfg, noisy, None), ("robust", robust, noisy, None),
+            ("clairvoyant", cfg, noisy, "clairvoyant"))
+    for case, ctl_cfg, plant_cfg, name in runs:
+        ep = episode.run(ctl_cfg, seed, name, plant_cfg=plant_cfg)
         row[case] = {"success": ep.success, "objective": ep.objective, "fires": ep.fires.as_dict()}
     if log:
         log(f"noise_bound: {preset} seed {seed}: " + ", ".join(
-            f"{c} {'yes' if row[c]['success'] else 'no'} ({row[c]['objective']})" for c in ("nominal", "noisy", "clairvoyant")))
+            f"{c} {'yes' if row[c]['success'] else 'no'} ({row[c]['objective']})" for c in CASES))
     return row
 
 
 def format_rows(r: dict) -> list[str]:
     lines = [f"process noise current_std = {r['std']:g}: success (objective) per seed",
-             f"{'preset':<10} {'seed':>4}  {'nominal':>10}  {'noisy':>10}  {'clairvoyant':>11}"]
-    cases = ("nominal", "noisy", "clairvoyant")
+             f"{'preset':<10} {'seed':>4}" + "".join(f"  {c:>11}" for c in CASES)]
     for x in r["rows"]:
-        cells = [f"{'yes' if x[c]['success'] else 'no'} ({x[c]['objective']})" for c in cases]
-        lines.append(f"{x['preset']:<10} {x['seed']:>4}  {cells[0]:>10}  {cells[1]:>10}  {cells[2]:>11}")
+        cells = [f"{'yes' if x[c]['success'] else 'no'} ({x[c]['objective']})" for c in CASES]
+        lines.append(f"{x['preset']:<10} {x['seed']:>4}" + "".join(f"  {c:>11}" for c in cells))
     for preset in dict.fromkeys(x["preset"] for x in r["rows"]):
         rs = [x for x in r["rows"] if x["preset"] == preset]
-        tot = "  ".join(f"{c} {sum(x[c]['success'] for x in rs)}/{len(rs)}" for c in cases)
+        tot = "  ".join(f"{c} {sum(x[c]['success'] for x in rs)}/{len(rs)}" for c in CASES)
         lines.append(f"{preset}: {tot}")
     return lines
 
@@ -94,16 +103,19 @@ def main(argv=None) -> int:
     ap.add_argument("--presets", nargs="+", default=["paper-n15", "paper-n30"])
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 10), metavar="A:B")
     ap.add_argument("--std", type=float, default=1.0, help="noise.current_std of the noisy plant (> 0)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a config override of every run, the plant's and the controller's (repeatable)")
     args = ap.parse_args(argv)
     if not args.std > 0 or not np.isfinite(args.std):
         ap.error(f"--std must be a positive number, got {args.std:g}")
     for preset in args.presets:  # a bad preset is one line before any run
         try:
-            config.load(preset)
+            config.load(preset, args.set)
         except config.ConfigError as exc:
             ap.error(str(exc))
     try:
-        r = bench(args.presets, args.seeds, args.std, log=lambda m: print(m, file=sys.stderr, flush=True))
+        r = bench(args.presets, args.seeds, args.std, log=lambda m: print(m, file=sys.stderr, flush=True),
+                  sets=args.set)
     except KeyboardInterrupt:
         print("noise_bound: interrupted", file=sys.stderr)
         return 130

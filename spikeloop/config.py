@@ -194,6 +194,17 @@ class ControllerConfig:
     # predicted): objective - violation_weight * (shortfall from Table I's
     # success criterion, counted in fires), so success comes first.
     violation_weight: float = 30.0
+    # The process noise (std of the input current's noise, as
+    # noise.current_std) the default controller plans against.  Above 0, a
+    # plan's score is its chance of success over noise_paths sampled noise
+    # paths, common to every plan of a solve, then its chance of meeting I1's
+    # criterion, then its mean score over them, and the first solve neither
+    # goes on, restarts nor searches I1 alone (rescue_rounds ...: they rest on
+    # an exact prediction).  The mean score alone favours plans that keep V1
+    # quiet in I1 (measured in README.md, "The unknown plant").  0: plans are
+    # scored on the noiseless prediction.
+    noise_std: float = 0.0
+    noise_paths: int = 16
     # Event-triggered re-planning ("default"): while the observed v and the
     # reconstructed u stay within event_tolerance of what the current plan
     # predicted, the controller follows that plan and runs only steady_rounds
@@ -538,7 +549,7 @@ _RULES: dict[str, dict[str, tuple]] = {
         "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT, "pulse_keep": _COUNT,
         "rescue_rounds": _COUNT, "rescue_restarts": _COUNT, "restart_rounds": _AT_LEAST_1, "head_rounds": _COUNT,
         "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),
-        "violation_weight": _NONNEG, "anytime_budget": _NONNEG, "anytime_delay": _COUNT, "anytime_nice": (lambda x: 0 <= x <= 19, "an integer 0-19"), "event_tolerance": _FINITE, "steady_rounds": _COUNT,
+        "violation_weight": _NONNEG, "noise_std": _NONNEG, "noise_paths": _AT_LEAST_1, "anytime_budget": _NONNEG, "anytime_delay": _COUNT, "anytime_nice": (lambda x: 0 <= x <= 19, "an integer 0-19"), "event_tolerance": _FINITE, "steady_rounds": _COUNT,
         "dtype": _one_of("float32", "float64"), "device": (lambda x: bool(x.strip()), "a device name such as cpu or cuda"),
         "seed_offset": _COUNT, "constant": _FINITE,
         "tdu_plans": _AT_LEAST_1, "tdu_first_iterations": _COUNT, "tdu_iterations": _COUNT,

@@ -275,6 +275,14 @@ PULSE_CHUNK = 2048  # plans per rollout of the structured first plans: bounded m
 # HEAD_IGNITION per V1 fire in I2 (it is kept whatever it scores); one that does not, at most 0.
 HEAD_MET = 1000.0
 HEAD_IGNITION = 10.0
+# A plan's score under controller.noise_std, over the sampled noise paths: ROBUST_SUCCESS times
+# its chance of success, ROBUST_I1 times its chance of meeting I1's criterion, and its mean
+# score scaled by ROBUST_MEAN (these two order plans of equal chance: where no plan found has any,
+# the mean score alone would keep V1 quiet in I1, a certain failure).
+ROBUST_SUCCESS = 1000.0
+ROBUST_I1 = 100.0
+ROBUST_MEAN = 0.1
+NOISE_PATHS_STREAM = 0x6E6F6973  # the sampled noise paths' own stream: the search's draws stay as they are
 
 
 def _chunked(f, plans: np.ndarray) -> np.ndarray:
@@ -303,8 +311,10 @@ class DefaultMPC(_MPC):
         # its time to a plant that waits for it (a real-time plant's watchdog
         # would not), on a network the structural test does not rule out.
         c = self.cfg.controller
-        self.rescue = (self.cfg.clock.mode == "lockstep" and reachable(self.net)
+        self.rescue = (self.cfg.clock.mode == "lockstep" and reachable(self.net) and c.noise_std == 0
                        and (c.rescue_rounds > 0 or c.rescue_restarts > 0 or c.head_rounds > 0))
+        self.noise_rng = np.random.default_rng([*self.seed, NOISE_PATHS_STREAM])
+        self.noise_at: tuple[int, int] | None = None  # the (step, horizon) the sampled paths were drawn for
 
     def counts(self, k: int, fires: np.ndarray) -> np.ndarray:
         """Whole-run fire counts (B, 4), as Fires: observed so far plus predicted fires (B, H, 2) at k+1..k+H."""
@@ -329,8 +339,32 @@ class DefaultMPC(_MPC):
         return self.model.fires_exact(v, u, plans)
 
     def rate(self, k: int, v, u, plans: np.ndarray) -> np.ndarray:
-        """Scores of plans (B, H, n_ctrl) from v, u at step k: the fires the exact model predicts."""
+        """Scores of plans (B, H, n_ctrl) from v, u at step k: the fires the exact model predicts,
+        or, under controller.noise_std, the fires it predicts on sampled noise paths."""
+        if self.cfg.controller.noise_std > 0:
+            per = max(1, PULSE_CHUNK // self.cfg.controller.noise_paths)
+            return np.concatenate([self._robust(k, v, u, plans[i:i + per]) for i in range(0, len(plans), per)])
         return self.score(k, self.predict(k, v, u, plans))
+
+    def _robust(self, k: int, v, u, plans: np.ndarray) -> np.ndarray:
+        """Chance of success over the solve's noise paths, then of meeting I1's criterion, then
+        mean score over them, per plan.
+
+        Every plan of one solve meets the same paths, so their differences are
+        the plans', not the draws'."""
+        c = self.cfg.controller
+        b, hz, _ = plans.shape
+        m = c.noise_paths
+        if self.noise_at != (k, hz):
+            self.paths = self.noise_rng.normal(0.0, c.noise_std, (hz, 1, m, v.size))
+            self.noise_at = (k, hz)
+        noise = np.broadcast_to(self.paths, (hz, b, m, v.size)).reshape(hz, b * m, v.size)
+        fires = self.model.rollout_exact(v, u, np.repeat(plans, m, axis=0), keep=False, noise=noise)[0]
+        f = self.counts(k, fires)
+        chance = meets_criterion(f).reshape(b, m).mean(1)
+        i1 = ((f[:, 0] > 0) & (f[:, 0] >= 2 * f[:, 1])).reshape(b, m).mean(1)
+        mean = plan_score(f, self.cfg, c.violation_weight).reshape(b, m).mean(1)
+        return ROBUST_SUCCESS * chance + ROBUST_I1 * i1 + ROBUST_MEAN * mean
 
     def _observe(self, k: int, v: np.ndarray) -> None:
         f = izh.fired(v, self.model.p)

@@ -512,3 +512,72 @@ def test_a_cancelled_first_solve_answers_at_once():
     i = ctl.act(0, v, u)
     assert i.shape == (5,) and calls[0] <= 3 and ctl.plan is not None
     assert ctl.rescue_note == "the first solve was cut short by a stop signal"
+
+
+# -- planning against process noise (controller.noise_std) ----------------------------------
+
+ROBUST = ["controller.noise_std=1.0", "controller.noise_paths=8"]
+
+
+def test_under_noise_std_a_plan_scores_its_chances_of_success_and_of_i1_over_the_sampled_paths():
+    from spikeloop.objective import meets_criterion, plan_score
+
+    cfg, ctl, v, u = first_solve_parts(0, ROBUST)
+    rng = np.random.default_rng(5)
+    plans = rng.choice([ctl.lo, ctl.hi], size=(6, cfg.n_steps, ctl.net.ctrl.size), p=[0.8, 0.2])
+    got = ctl.rate(0, v, u, plans)
+    assert ctl.paths.shape == (cfg.n_steps, 1, 8, 15) and 0.5 < ctl.paths.std() < 1.5
+    for plan, score in zip(plans, got):
+        counts = np.array([ctl.counts(0, ctl.model.rollout_exact(v, u, plan[None], keep=False,
+                                                                 noise=ctl.paths[:, 0, j])[0])[0] for j in range(8)])
+        i1 = (counts[:, 0] > 0) & (counts[:, 0] >= 2 * counts[:, 1])
+        want = (mpc.ROBUST_SUCCESS * meets_criterion(counts).mean() + mpc.ROBUST_I1 * i1.mean()
+                + mpc.ROBUST_MEAN * plan_score(counts, cfg, cfg.controller.violation_weight).mean())
+        assert score == pytest.approx(want, abs=1e-9)
+    # a plan the exact model says succeeds has chance 1 under a noise too small to move a fire
+    _, nominal, v, u = first_solve_parts(1)
+    nominal.act(0, v, u)
+    assert nominal._succeeds(0, v, u, nominal.plan)
+    tiny = first_solve_parts(1, ["controller.noise_std=1e-9"])[1]
+    want = mpc.ROBUST_SUCCESS + mpc.ROBUST_I1 + mpc.ROBUST_MEAN * nominal.rate(0, v, u, nominal.plan[None])[0]
+    assert tiny.rate(0, v, u, nominal.plan[None])[0] == pytest.approx(want)
+
+
+def test_the_plans_of_one_solve_meet_the_same_noise_paths():
+    _, ctl, v, u = first_solve_parts(1, ["controller.noise_std=1.0"])  # 16 paths: 128 plans a rollout
+    rng = np.random.default_rng(2)
+    plans = rng.choice([ctl.lo, ctl.hi], size=(300, 20, 5), p=[0.7, 0.3])
+    together = ctl.rate(0, v, u, plans)
+    alone = np.array([ctl.rate(0, v, u, p[None])[0] for p in plans[::37]])
+    assert np.array_equal(together[::37], alone)
+    assert len(set(np.round(together, 6))) > 5  # the plans differ: a test that can fail
+    before = ctl.paths.copy()
+    ctl.rate(1, v, u, plans[:2, 1:])  # the next solve draws new paths
+    assert not np.array_equal(ctl.paths, before[1:])
+
+
+def test_noise_std_leaves_the_search_draws_as_they_are_and_turns_the_rescue_off():
+    plain = first_solve_parts(0)[1]
+    _, robust, v, u = first_solve_parts(0, ROBUST)
+    assert plain.rescue and not robust.rescue
+    assert plain.rng.bit_generator.state == robust.rng.bit_generator.state
+    robust.rate(0, v, u, np.zeros((3, 20, 5)))
+    assert plain.rng.bit_generator.state == robust.rng.bit_generator.state
+
+
+def test_control_against_process_noise_is_seeded():
+    small = ROBUST + ["controller.pulse_keep=0", "controller.candidates=32", "controller.first_search_rounds=4",
+                      "controller.search_rounds=2", "controller.noise_paths=4"]
+    cfg = config.load("paper-n15", small)
+    noisy = config.load("paper-n15", ["noise.current_std=1.0"])
+    a, b = (episode.run(cfg, 3, plant_cfg=noisy) for _ in range(2))
+    assert np.array_equal(a.i_ctrl, b.i_ctrl) and np.array_equal(a.v, b.v)
+    blind = episode.run(config.load("paper-n15", small[2:]), 3, plant_cfg=noisy)
+    assert not np.array_equal(blind.i_ctrl, a.i_ctrl)
+
+
+@pytest.mark.parametrize("field, value, what", [("noise_std", "-1", "controller.noise_std"),
+                                                ("noise_paths", "0", "controller.noise_paths")])
+def test_bad_noise_planning_settings_are_refused(field, value, what):
+    with pytest.raises(config.ConfigError, match=what):
+        config.load("paper-n15", [f"controller.{field}={value}"])

@@ -237,26 +237,28 @@ def test_the_exact_model_told_the_plants_process_noise_predicts_the_noisy_plant_
     assert not np.array_equal(blind[0], np.array(vs))  # the noise matters: a test that can fail
 
 
-def test_noise_bound_runs_the_three_cases_and_leaves_the_registry_as_it_was():
+def test_noise_bound_runs_the_four_cases_and_leaves_the_registry_as_it_was():
     from spikeloop.benchmarks import noise_bound
 
     before = set(controllers.REGISTRY)
-    r = noise_bound.bench(["paper-n15"], range(1, 2))
+    r = noise_bound.bench(["paper-n15"], range(1, 2), sets=["controller.noise_paths=2"])
     assert set(controllers.REGISTRY) == before
     (row,) = r["rows"]
-    assert {"nominal", "noisy", "clairvoyant"} <= set(row)
+    assert {"nominal", "noisy", "robust", "clairvoyant"} <= set(row)
+    assert row["robust"]["fires"] != row["noisy"]["fires"]  # it plans otherwise on the same plant
     # the nominal case is the plain evaluate run of the seed
     ep = episode.run(config.load("paper-n15"), 1)
     assert row["nominal"]["objective"] == ep.objective and row["nominal"]["success"] == ep.success
     assert row["noisy"]["fires"] != row["nominal"]["fires"]
     text = "\n".join(noise_bound.format_rows(r))
-    assert "paper-n15: nominal" in text and "clairvoyant" in text
+    assert "paper-n15: nominal" in text and "robust" in text and "clairvoyant" in text
 
 
 def test_noise_bound_refuses_bad_input_in_one_line(capsys):
     from spikeloop.benchmarks import noise_bound
 
-    for argv, what in ((["--std", "0"], "--std must be a positive number"), (["--presets", "nope"], "unknown preset")):
+    for argv, what in ((["--std", "0"], "--std must be a positive number"), (["--presets", "nope"], "unknown preset"),
+                       (["--set", "controller.noise_paths=0"], "controller.noise_paths")):
         with pytest.raises(SystemExit) as e:
             noise_bound.main(argv)
         assert e.value.code == 2 and what in capsys.readouterr().err
