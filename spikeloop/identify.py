@@ -245,12 +245,17 @@ def identify(
         a_est = search_a(weights, kept, stages=FINAL_STAGES)
     w_final = np.zeros((n, n))
     b_est, d_est = np.full(n, np.nan), np.full(n, np.nan)
+    p, a_, d_ = _pad(vf, fires_f, a_est[None], dt)
+    resid, resid_slope = [], []
     for i, (coef, _, _) in enumerate(fit(a_est[None], weights, kept)):
         coef = coef[0]
         w_final[i, kept[i]] = coef[kz:]
         if params is None:
             b_est[i] = coef[1]
             d_est[i] = coef[2] if n_fires[i] > 0 else np.nan
+        z, y = design(i, p, a_, d_, rows_of[i])
+        resid.append(y - np.concatenate([z[0], drive[rows_of[i]][:, kept[i]]], axis=1) @ coef)
+        resid_slope.append(slope[rows_of[i], i])
 
     # neuron parameters
     if params is not None:
@@ -277,7 +282,25 @@ def identify(
     if t_fit < t_all:
         quality.update(one_step_error(model, v[t_fit:], i_ext[t_fit:]))
     quality["silent_neurons"] = np.flatnonzero(n_fires < min_fires).tolist()
+    quality.update(noise_levels(np.concatenate(resid), np.concatenate(resid_slope), dt))
     return Fit(model, quality, coef_w, t_stat, n_fires)
+
+
+def noise_levels(resid: np.ndarray, slope: np.ndarray, dt: float) -> dict[str, float]:
+    """The plant's noise told from the final fit's residuals (current units, the steps without a fire).
+
+    A residual's variance is current_std^2 + v_std^2 / dt^2 (the process noise
+    and the noise of v[k+1]) + slope v_std^2 (the noise of v[k], through
+    1 / dt + F'(v[k])): a line in the slope, fitted to the squared residuals
+    of all neurons at once.  Modelling error counts as noise here.
+    """
+    if resid.size < 10:
+        return {}
+    x = np.column_stack([np.ones_like(slope), slope])
+    (s0, s1), *_ = np.linalg.lstsq(x, resid ** 2, rcond=None)
+    v_var = max(float(s1), 0.0)
+    return {"current_noise_std": float(np.sqrt(max(float(s0) - v_var / dt ** 2, 0.0))),
+            "v_noise_std": float(np.sqrt(v_var))}
 
 
 def _trim(x: np.ndarray, frac: float = 0.1) -> np.ndarray:

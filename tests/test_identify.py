@@ -65,6 +65,14 @@ def test_the_noisy_jittered_plant_is_identified(noiseless):
     assert r["precision"] == 1.0 and r["recall"] == 1.0, r
     assert r["weight_mae"] < 0.5 and r["a_rel_error"] < 0.1 and r["c_rel_error"] < 0.02, r
     assert fit.quality["holdout_rmse_mv"] < 10 < fit.quality["holdout_rmse_hold_mv"], fit.quality
+    # the noise levels the plant drew (current 1.0, v 0.5), told from the residuals
+    assert fit.quality["current_noise_std"] == pytest.approx(1.0, rel=0.15), fit.quality
+    assert fit.quality["v_noise_std"] == pytest.approx(0.5, rel=0.15), fit.quality
+
+
+def test_a_noiseless_recording_shows_no_noise(noiseless):
+    q = identify.from_episode(noiseless[1]).quality
+    assert q["current_noise_std"] < 1e-3 and q["v_noise_std"] < 1e-3, q
 
 
 def test_identification_uses_only_the_recorded_arrays(noiseless):

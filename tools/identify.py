@@ -105,6 +105,10 @@ def render(out: dict) -> str:
                      f"median |error| {q['holdout_median_abs_mv']:.3g} (holding v instead: RMSE {q['holdout_rmse_hold_mv']:.3g})")
     if q["silent_neurons"]:
         lines.append(f"silent neurons (too few fires: their out-edges cannot be identified): {q['silent_neurons']}")
+    if "current_noise_std" in q:
+        lines.append(f"noise told from the residuals: current std {q['current_noise_std']:.2g}, v std {q['v_noise_std']:.2g}"
+                     + (f" (to plan against the current's: --set controller.noise_std={q['current_noise_std']:.2g})"
+                        if q["current_noise_std"] > 0.05 else ""))
     if "truth" in out:
         t = out["truth"]
         lines.append(f"against {out['truth_of']}: precision {t['precision']:.3f}, recall {t['recall']:.3f}"
