@@ -51,9 +51,12 @@ def decoded(topics, suffix, cls):
 
 @pytest.fixture(scope="module")
 def paper_run(tmp_path_factory):
-    """One lock-step paper-n15 run with the real default controller, shared by the tests below."""
+    """One lock-step paper-n15 run with the real default controller, shared by the tests below.
+
+    Seed 1: its first plan is predicted to succeed, so the first solve does not
+    search on for half a minute as on seed 0 (each run below would pay it)."""
     d = tmp_path_factory.mktemp("paper")
-    rc, out, err = launch(["paper-n15", "--seed", "0", "--out", str(d / "a.mcap")], 150, d)
+    rc, out, err = launch(["paper-n15", "--seed", "1", "--out", str(d / "a.mcap")], 150, d)
     return {"rc": rc, "out": out, "err": err, "path": d / "a.mcap", "dir": d}
 
 
@@ -75,7 +78,7 @@ def test_lockstep_paper_run_exits_0_with_a_finished_recording(paper_run):
 def test_distributed_run_equals_the_in_process_episode(paper_run):
     assert paper_run["rc"] == 0
     _, meta, topics = read(paper_run["path"])
-    ep = episode.run(config.from_json(meta["spikeloop.run"]["config_json"]), 0)
+    ep = episode.run(config.from_json(meta["spikeloop.run"]["config_json"]), 1)
     v = np.array([p.v for p in decoded(topics, "plant/potentials", Potentials)])[INIT:]
     np.testing.assert_array_equal(v, ep.v)  # bit for bit, not approximately
     applied = np.array([c.amplitude for c in decoded(topics, "plant/applied", Currents)[INIT:]])
@@ -89,7 +92,7 @@ def test_distributed_run_equals_the_in_process_episode(paper_run):
 def test_two_lockstep_runs_have_identical_payloads(paper_run):
     assert paper_run["rc"] == 0
     d = paper_run["dir"]
-    rc, _, err = launch(["paper-n15", "--seed", "0", "--out", str(d / "b.mcap")], 150, d)
+    rc, _, err = launch(["paper-n15", "--seed", "1", "--out", str(d / "b.mcap")], 150, d)
     assert rc == 0, err[-3000:]
     _, _, a = read(paper_run["path"])
     _, _, b = read(d / "b.mcap")

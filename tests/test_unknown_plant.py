@@ -19,6 +19,11 @@ pytestmark = pytest.mark.slow
 CLI = [sys.executable, "-m", "spikeloop"]
 
 
+# Seed 0's first plan is predicted to fail: without the first solve's rescue stages a run of it is
+# half a minute shorter, and what the tests below compare is the same.
+QUICK = ("--set", "controller.rescue_rounds=0", "--set", "controller.rescue_restarts=0", "--set", "controller.head_rounds=0")
+
+
 def spikeloop(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run([*CLI, *args], capture_output=True, text=True, cwd=REPO, timeout=timeout)
 
@@ -46,6 +51,8 @@ def test_identify_recovers_the_network_of_a_noiseless_recording(exploration, tmp
     assert cli.main(["identify", str(exploration), "--out", str(out)]) == 2
     assert "exists" in capsys.readouterr().err
     assert cli.main(["identify", str(exploration), "--out", str(out), "--overwrite"]) == 0
+    text = capsys.readouterr().out
+    assert "noise told from the residuals" in text and "controller.noise_std" not in text, text  # a noiseless plant
 
 
 def test_identify_refuses_what_is_not_a_recording(tmp_path, capsys):
@@ -113,7 +120,7 @@ def test_controller_refuses_a_model_of_another_network(exploration, tmp_path):
 def test_plant_set_changes_the_plant_and_not_the_controllers_model(tmp_path):
     path = tmp_path / "hard.mcap"
     p = spikeloop("run", "paper-n15", "--controller", "default", "--t-end", "20", "--plant-set", "synapse.model=hard",
-                  "--out", str(path))
+                  "--out", str(path), *QUICK)
     assert p.returncode == 0, p.stderr
     assert open_recording(path).run().config.synapse.model == "hard"  # the plant ran what it was told
     assert "planning with the model" in p.stderr and "nominal-model.json" in p.stderr, p.stderr
@@ -124,10 +131,10 @@ def test_control_with_an_identified_model_over_the_bus(exploration, tmp_path):
     model = tmp_path / "model.json"
     assert spikeloop("identify", str(exploration), "--out", str(model)).returncode == 0
     out = tmp_path / "controlled.mcap"
-    p = spikeloop("run", "paper-n15", "--t-end", "20", "--private", "--model", str(model), "--out", str(out))
+    p = spikeloop("run", "paper-n15", "--t-end", "20", "--private", "--model", str(model), "--out", str(out), *QUICK)
     assert p.returncode == 0, p.stderr
     # noiselessly identified, the model is the network: the run is the exact-model run, step for step
-    q = spikeloop("run", "paper-n15", "--t-end", "20", "--out", str(tmp_path / "exact.mcap"))
+    q = spikeloop("run", "paper-n15", "--t-end", "20", "--out", str(tmp_path / "exact.mcap"), *QUICK)
     assert q.returncode == 0, q.stderr
     a, b = (open_recording(f).trajectory() for f in (out, tmp_path / "exact.mcap"))
     assert np.allclose(a.applied, b.applied, atol=1e-6), (a.applied, b.applied)
