@@ -113,3 +113,19 @@ def test_plant_set_and_identify(capsys):
     assert ident["explore_ms"] == 300 and len(ident["per_seed"]) == 1 and 0.9 <= ident["precision_mean"] <= 1.0
     assert cli.main(["evaluate", "paper-n15", "--seeds", "0:1", "--identify", "5"]) == 2
     assert "--identify 5" in capsys.readouterr().err
+
+
+def test_the_report_says_whether_the_controller_plans_against_the_plants_process_noise(capsys):
+    small = ["--no-progress", "--seeds", "1:2", "--plant-set", "noise.current_std=0.5"] + sum(
+        (["--set", s] for s in SETS + ["controller.pulse_keep=0", "controller.first_search_rounds=2",
+                                       "controller.noise_paths=2"]), [])
+    assert cli.main(["evaluate", "paper-n15", *small]) == 0
+    assert "the controller plans as if there were none (--set controller.noise_std=0.5 plans against it)" in (
+        capsys.readouterr().out)
+    res = run_json(capsys, ["paper-n15", *small, "--set", "controller.noise_std=0.5", "--json"])
+    assert res["process_noise"] == {"plant_std": 0.5, "planned_std": 0.5}
+    assert cli.main(["evaluate", "paper-n15", *small, "--set", "controller.noise_std=0.5"]) == 0
+    assert "the controller plans against std 0.5" in capsys.readouterr().out
+    # a controller that plans nothing is told nothing
+    blind = run_json(capsys, ["paper-n15", *small, "--controller", "none", "--json"])
+    assert "process_noise" not in blind and blind["plant_differs"] == {"noise.current_std": [0.0, 0.5]}

@@ -96,6 +96,10 @@ def identified(plant_cfg: config.Config, seed: int, explore_ms: float):
     return fit.model, quality
 
 
+# The controllers whose plan scores controller.noise_std puts on sampled noise paths.
+NOISE_AWARE = ("default", "search", "tdu")
+
+
 def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool = True,
              plant_cfg: config.Config | None = None, identify_ms: float | None = None) -> dict[str, Any]:
     """Table I over `seeds`: the controller (planning with cfg, or with a model identified from
@@ -121,6 +125,8 @@ def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool =
     out = {"config": cfg.name, "controller": controller, "seed_range": [seeds.start, seeds.stop]}
     if plant_cfg is not None:
         out["plant_differs"] = plant_differences(cfg, plant_cfg)
+    if pcfg.noise.current_std > 0 and controller in NOISE_AWARE:
+        out["process_noise"] = {"plant_std": pcfg.noise.current_std, "planned_std": cfg.controller.noise_std}
     if identify_ms is not None:
         out["identification"] = {"explore_ms": identify_ms, "per_seed": fits, **{
             f"{k}_mean": float(np.mean([f[k] for f in fits])) for k in ("precision", "recall", "recall_identifiable")}}
@@ -145,11 +151,19 @@ def _fmt_fires(f: dict[str, Any]) -> str:
     return f"{f['v1_i1']:>5g} {f['v2_i1']:>5g} {f['v1_i2']:>5g} {f['v2_i2']:>5g}"
 
 
+def _noise_line(n: dict[str, float]) -> str:
+    if n["planned_std"] > 0:
+        return f"  process noise on the plant: current std {n['plant_std']:g}; the controller plans against std {n['planned_std']:g}"
+    return (f"  process noise on the plant: current std {n['plant_std']:g}; the controller plans as if there were none "
+            f"(--set controller.noise_std={n['plant_std']:g} plans against it)")
+
+
 def render(res: dict[str, Any]) -> str:
     lines = [
         f"{res['config']}  controller={res['controller']}  seeds {res['seed_range'][0]}:{res['seed_range'][1]}",
         *(["  the plant differs from the controller's model in: " + ", ".join(
             f"{k} {a!r} -> {b!r}" for k, (a, b) in res["plant_differs"].items())] if res.get("plant_differs") else []),
+        *([_noise_line(res["process_noise"])] if res.get("process_noise") else []),
         *([f"  planning with models identified from {res['identification']['explore_ms']:g} ms of random input: "
            f"edge precision {res['identification']['precision_mean']:.3f}, recall {res['identification']['recall_mean']:.3f} "
            f"(of identifiable edges {res['identification']['recall_identifiable_mean']:.3f}), means over seeds"]
