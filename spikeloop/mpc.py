@@ -561,7 +561,8 @@ class DefaultMPC(_MPC):
         best, settle = start, None
         if self.plan is None:
             pulse = self._pulses(k, v, u, hz)
-            if pulse is not None and pulse[1] > self.rate(k, v, u, start[None])[0]:
+            # rate(), not the pulse's own score: under controller.noise_std the two are on other scales
+            if pulse is not None and self.rate(k, v, u, pulse[0][None])[0] > self.rate(k, v, u, start[None])[0]:
                 best = start = pulse[0]
             if rounds > 0 and self.rescue:
                 rounds, settle = rounds + c.rescue_rounds, rounds
