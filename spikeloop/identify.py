@@ -59,6 +59,12 @@ FIRE_DROP = 30.0
 A_GRID = np.geomspace(0.005, 1.0, 48)
 REFINE_POINTS = 16
 FINAL_STAGES = 8  # the last search: a to about 1e-6 relative
+# The noise levels (noise_levels) are told from at least this many fitted steps.
+NOISE_MIN_STEPS = 200
+# Measurement noise alone reads as current noise of 0.55-0.65 times its std (paper-n15, 2 s of
+# random input at v_std 0.5, 1 and 2, no process noise): a current estimate below this
+# multiple of the v estimate may be measurement noise only.
+V_NOISE_LEAK = 0.7
 
 
 @dataclass
@@ -282,7 +288,8 @@ def identify(
     if t_fit < t_all:
         quality.update(one_step_error(model, v[t_fit:], i_ext[t_fit:]))
     quality["silent_neurons"] = np.flatnonzero(n_fires < min_fires).tolist()
-    quality.update(noise_levels(np.concatenate(resid), np.concatenate(resid_slope), dt))
+    if t_fit >= NOISE_MIN_STEPS:
+        quality.update(noise_levels(np.concatenate(resid), np.concatenate(resid_slope), dt))
     return Fit(model, quality, coef_w, t_stat, n_fires)
 
 
@@ -292,7 +299,8 @@ def noise_levels(resid: np.ndarray, slope: np.ndarray, dt: float) -> dict[str, f
     A residual's variance is current_std^2 + v_std^2 / dt^2 (the process noise
     and the noise of v[k+1]) + slope v_std^2 (the noise of v[k], through
     1 / dt + F'(v[k])): a line in the slope, fitted to the squared residuals
-    of all neurons at once.  Modelling error counts as noise here.
+    of all neurons at once.  Modelling error counts as noise here, and so
+    does part of the measurement noise (V_NOISE_LEAK).
     """
     if resid.size < 10:
         return {}

@@ -124,3 +124,28 @@ def test_a_model_for_another_plant_is_refused(noiseless):
     fit = identify.from_episode(ep)
     with pytest.raises(ValueError, match="neurons"):
         episode.run(config.load("paper-n15"), 0, "default", model=fit.model)
+
+
+@pytest.mark.parametrize("cur, vs, want", [
+    (1.0, 0.5, "--set controller.noise_std=1"),
+    (0.32, 0.49, "measurement noise alone reads as a current std this large"),  # v noise only, measured
+    (1e-9, 1e-9, "current std 1e-09, v std 1e-09\n"),
+])
+def test_identify_suggests_planning_against_process_noise_only_where_it_is_told(cur, vs, want):
+    from spikeloop.tools.identify import render
+
+    q = {"edges": 3, "fit_steps": 400, "silent_neurons": [], "current_noise_std": cur, "v_noise_std": vs}
+    text = render({"n": 9, "steps": 400, "model": "m.json", "fit": q}) + "\n"
+    assert want in text, text
+    assert ("controller.noise_std" in text) == (cur == 1.0)
+
+
+def test_a_short_recording_tells_no_noise():
+    cfg = small_cfg(NOISY[:1] + ["task.t_e=100", "task.t_s=50"])
+    ep = exploration(small_cfg(["task.t_e=100", "task.t_s=50"]), 3, cfg)
+    fit = identify.from_episode(ep)
+    assert "current_noise_std" not in fit.quality and fit.quality["fit_steps"] < identify.NOISE_MIN_STEPS
+    from spikeloop.tools.identify import render
+
+    text = render({"n": 9, "steps": 110, "model": "m.json", "fit": fit.quality})
+    assert f"noise: not told from {fit.quality['fit_steps']} fitted steps" in text, text

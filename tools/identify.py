@@ -106,9 +106,16 @@ def render(out: dict) -> str:
     if q["silent_neurons"]:
         lines.append(f"silent neurons (too few fires: their out-edges cannot be identified): {q['silent_neurons']}")
     if "current_noise_std" in q:
-        lines.append(f"noise told from the residuals: current std {q['current_noise_std']:.2g}, v std {q['v_noise_std']:.2g}"
-                     + (f" (to plan against the current's: --set controller.noise_std={q['current_noise_std']:.2g})"
-                        if q["current_noise_std"] > 0.05 else ""))
+        cur, vs = q["current_noise_std"], q["v_noise_std"]
+        if cur > identify.V_NOISE_LEAK * vs + 0.05:
+            hint = f" (to plan against the current's: --set controller.noise_std={cur:.2g})"
+        elif cur > 0.05:
+            hint = " (measurement noise alone reads as a current std this large: no process noise is told)"
+        else:
+            hint = ""
+        lines.append(f"noise told from the residuals: current std {cur:.2g}, v std {vs:.2g}{hint}")
+    else:
+        lines.append(f"noise: not told from {q['fit_steps']} fitted steps (it takes {identify.NOISE_MIN_STEPS})")
     if "truth" in out:
         t = out["truth"]
         lines.append(f"against {out['truth_of']}: precision {t['precision']:.3f}, recall {t['recall']:.3f}"
