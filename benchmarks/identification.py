@@ -111,13 +111,14 @@ def summary_rows(preset, res):
 
 
 def main():
+    from spikeloop.benchmarks.realtime import parse_seeds
+
     ap = argparse.ArgumentParser()
     ap.add_argument("--part", default="all", choices=["ident", "control", "robust", "all"])
-    ap.add_argument("--seeds", default="0:10")
+    ap.add_argument("--seeds", type=parse_seeds, default=range(0, 10), metavar="A:B")
     ap.add_argument("--presets", default="paper-n15,paper-n30")
     a = ap.parse_args()
-    lo, hi = map(int, a.seeds.split(":"))
-    seeds, presets = range(lo, hi), a.presets.split(",")
+    seeds, presets = a.seeds, a.presets.split(",")
     if a.part in ("ident", "all"):
         ident_rows(presets, seeds)
     if a.part in ("control", "all"):

@@ -55,8 +55,8 @@ def bench(presets, seeds: range, std: float = 1.0, log=None, sets=()) -> dict:
     rows = []
     for preset in presets:
         cfg = config.load(preset, list(sets))
-        noisy = config.load(preset, list(sets) + [f"noise.current_std={std:g}"])
-        robust = config.load(preset, list(sets) + [f"controller.noise_std={std:g}"])
+        noisy = config.load(preset, list(sets) + [f"noise.current_std={std!r}"])
+        robust = config.load(preset, list(sets) + [f"controller.noise_std={std!r}"])
         controllers.register("clairvoyant", lambda c, net, seed, noisy=noisy: Clairvoyant(c, net, seed, noisy))
         try:
             rows += [run_seed(preset, seed, cfg, noisy, robust, log) for seed in seeds]
@@ -108,6 +108,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not args.std > 0 or not np.isfinite(args.std):
         ap.error(f"--std must be a positive number, got {args.std:g}")
+    for item in args.set:  # the columns are defined by these: a --set of them would blur them
+        field = item.split("=", 1)[0].strip()
+        if field in ("noise.current_std", "controller.noise_std"):
+            ap.error(f"--set {field}: the columns set it (from --std)")
     for preset in args.presets:  # a bad preset is one line before any run
         try:
             config.load(preset, args.set)

@@ -196,11 +196,11 @@ class ControllerConfig:
     violation_weight: float = 30.0
     # The process noise (std of the input current's noise, as
     # noise.current_std) the default controller plans against.  Above 0, a
-    # plan's score is its chance of success over noise_paths sampled noise
-    # paths, common to every plan of a solve, then its chance of meeting I1's
-    # criterion, then its mean score over them, and the first solve neither
-    # goes on, restarts nor searches I1 alone (rescue_rounds ...: they rest on
-    # an exact prediction).  The mean score alone favours plans that keep V1
+    # plan's score is a weighted sum over noise_paths sampled noise paths,
+    # common to every plan of a solve: its chance of success, its chance of
+    # meeting I1's criterion and its mean score (mpc.ROBUST_*), and the first
+    # solve neither goes on, restarts nor searches I1 alone (rescue_rounds
+    # ...: they rest on an exact prediction).  The mean score alone favours plans that keep V1
     # quiet in I1 (measured in README.md, "The unknown plant").  0: plans are
     # scored on the noiseless prediction.
     noise_std: float = 0.0
@@ -549,7 +549,8 @@ _RULES: dict[str, dict[str, tuple]] = {
         "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT, "pulse_keep": _COUNT,
         "rescue_rounds": _COUNT, "rescue_restarts": _COUNT, "restart_rounds": _AT_LEAST_1, "head_rounds": _COUNT,
         "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),
-        "violation_weight": _NONNEG, "noise_std": _NONNEG, "noise_paths": _AT_LEAST_1, "anytime_budget": _NONNEG, "anytime_delay": _COUNT, "anytime_nice": (lambda x: 0 <= x <= 19, "an integer 0-19"), "event_tolerance": _FINITE, "steady_rounds": _COUNT,
+        "violation_weight": _NONNEG, "noise_std": (lambda x: _finite(x) and 0 <= x <= 100, "a number 0-100"),
+        "noise_paths": (lambda x: 1 <= x <= 1024, "an integer 1-1024"), "anytime_budget": _NONNEG, "anytime_delay": _COUNT, "anytime_nice": (lambda x: 0 <= x <= 19, "an integer 0-19"), "event_tolerance": _FINITE, "steady_rounds": _COUNT,
         "dtype": _one_of("float32", "float64"), "device": (lambda x: bool(x.strip()), "a device name such as cpu or cuda"),
         "seed_offset": _COUNT, "constant": _FINITE,
         "tdu_plans": _AT_LEAST_1, "tdu_first_iterations": _COUNT, "tdu_iterations": _COUNT,

@@ -277,8 +277,10 @@ HEAD_MET = 1000.0
 HEAD_IGNITION = 10.0
 # A plan's score under controller.noise_std, over the sampled noise paths: ROBUST_SUCCESS times
 # its chance of success, ROBUST_I1 times its chance of meeting I1's criterion, and its mean
-# score scaled by ROBUST_MEAN (these two order plans of equal chance: where no plan found has any,
-# the mean score alone would keep V1 quiet in I1, a certain failure).
+# score scaled by ROBUST_MEAN.  A weighted sum: on most plans the chances decide, but a mean
+# score over 600 better outweighs one path of success in 16.  Where no plan found has any chance
+# of success, the mean score alone would keep V1 quiet in I1, a certain failure (measured, with
+# the weights 0.3 and 0.03 of the mean, in README.md, "The unknown plant").
 ROBUST_SUCCESS = 1000.0
 ROBUST_I1 = 100.0
 ROBUST_MEAN = 0.1
@@ -347,8 +349,8 @@ class DefaultMPC(_MPC):
         return self.score(k, self.predict(k, v, u, plans))
 
     def _robust(self, k: int, v, u, plans: np.ndarray) -> np.ndarray:
-        """Chance of success over the solve's noise paths, then of meeting I1's criterion, then
-        mean score over them, per plan.
+        """The weighted sum of the chance of success over the solve's noise paths, the chance of
+        meeting I1's criterion and the mean score over them (ROBUST_*), per plan.
 
         Every plan of one solve meets the same paths, so their differences are
         the plans', not the draws'."""

@@ -577,7 +577,9 @@ def test_control_against_process_noise_is_seeded():
 
 
 @pytest.mark.parametrize("field, value, what", [("noise_std", "-1", "controller.noise_std"),
-                                                ("noise_paths", "0", "controller.noise_paths")])
+                                                ("noise_std", "1e308", "controller.noise_std must be a number 0-100"),
+                                                ("noise_paths", "0", "controller.noise_paths"),
+                                                ("noise_paths", "100000000", "an integer 1-1024")])
 def test_bad_noise_planning_settings_are_refused(field, value, what):
     with pytest.raises(config.ConfigError, match=what):
         config.load("paper-n15", [f"controller.{field}={value}"])

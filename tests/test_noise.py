@@ -258,7 +258,8 @@ def test_noise_bound_refuses_bad_input_in_one_line(capsys):
     from spikeloop.benchmarks import noise_bound
 
     for argv, what in ((["--std", "0"], "--std must be a positive number"), (["--presets", "nope"], "unknown preset"),
-                       (["--set", "controller.noise_paths=0"], "controller.noise_paths")):
+                       (["--set", "controller.noise_paths=0"], "controller.noise_paths"),
+                       (["--set", "controller.noise_std=0.5"], "--set controller.noise_std: the columns set it")):
         with pytest.raises(SystemExit) as e:
             noise_bound.main(argv)
         assert e.value.code == 2 and what in capsys.readouterr().err
