@@ -47,7 +47,7 @@ import torch
 from . import izhikevich as izh
 from .config import Config, ConfigError
 from .network import Network, is_sparse, reachable
-from .objective import meets_criterion, plan_score, stage_cost, targets_v1
+from .objective import meets_criterion, phase_met, plan_score, stage_cost, targets_v1
 
 
 def _torch_setup(cfg: Config) -> tuple[torch.dtype, torch.device]:
@@ -316,7 +316,8 @@ class DefaultMPC(_MPC):
         self.rescue = (self.cfg.clock.mode == "lockstep" and reachable(self.net) and c.noise_std == 0
                        and (c.rescue_rounds > 0 or c.rescue_restarts > 0 or c.head_rounds > 0))
         self.noise_rng = np.random.default_rng([*self.seed, NOISE_PATHS_STREAM])
-        self.noise_at: tuple[int, int] | None = None  # the (step, horizon) the sampled paths were drawn for
+        self.paths: np.ndarray | None = None  # controller.noise_std: the solve's noise paths (hz, 1, paths, n)
+        self.noise_at: tuple[int, int] | None = None  # the (step, horizon) they were drawn for
 
     def counts(self, k: int, fires: np.ndarray) -> np.ndarray:
         """Whole-run fire counts (B, 4), as Fires: observed so far plus predicted fires (B, H, 2) at k+1..k+H."""
@@ -364,7 +365,7 @@ class DefaultMPC(_MPC):
         fires = self.model.rollout_exact(v, u, np.repeat(plans, m, axis=0), keep=False, noise=noise)[0]
         f = self.counts(k, fires)
         chance = meets_criterion(f).reshape(b, m).mean(1)
-        i1 = ((f[:, 0] > 0) & (f[:, 0] >= 2 * f[:, 1])).reshape(b, m).mean(1)
+        i1 = phase_met(f[:, 0], f[:, 1]).reshape(b, m).mean(1)
         mean = plan_score(f, self.cfg, c.violation_weight).reshape(b, m).mean(1)
         return ROBUST_SUCCESS * chance + ROBUST_I1 * i1 + ROBUST_MEAN * mean
 
@@ -450,7 +451,7 @@ class DefaultMPC(_MPC):
         fires = _chunked(lambda x: m.fires_exact(v, u, x), heads)
         in_i1 = targets_v1(k + 1 + np.arange(hz), m.k_switch, m.k_end)
         i1, ign = fires[:, in_i1].sum(1), fires[:, ~in_i1, 0].sum(1)
-        ok = np.where((i1[:, 0] > 0) & (i1[:, 0] >= 2 * i1[:, 1]))[0]
+        ok = np.where(phase_met(i1[:, 0], i1[:, 1]))[0]
         if ok.size == 0:
             return None
         plans, s, _ = self._tailed(k, v, u, heads[ok[np.argsort(ign[ok], kind="stable")[:c.pulse_keep]]])
@@ -485,7 +486,7 @@ class DefaultMPC(_MPC):
         def score(plans):
             f = self.predict(k, v, u, plans)
             a, b = self.seen[0] + f[:, in_i1, 0].sum(1), self.seen[1] + f[:, in_i1, 1].sum(1)
-            met = (a > 0) & (a >= 2 * b)
+            met = phase_met(a, b)
             # I1 met first, then fewer V1 fires in I2 (each V2 fire there counts a tenth of one);
             # short of I1, the nearer V1 is to twice V2's fires the better
             return met, np.where(met, HEAD_MET - HEAD_IGNITION * f[:, ~in_i1, 0].sum(1) + f[:, ~in_i1, 1].sum(1),
@@ -512,6 +513,22 @@ class DefaultMPC(_MPC):
         order = np.argsort(-s, kind="stable")
         order = order[ok[order]]
         return True, (plans[order[0]].copy() if order.size else None)
+
+    def _rescue(self, k: int, v, u, best: np.ndarray, best_score: float, settle: int, hz: int):
+        """Where the long search's plan is predicted to fail: the restarts, then the head search.
+        (plan, score, whether the head search ran.)  Where neither succeeds, the episode goes on as if
+        they had not been tried: later solves draw what they would have drawn."""
+        if self._succeeds(k, v, u, best):
+            return best, best_score, False
+        state = self.rng.bit_generator.state
+        best, best_score = self._restarts(k, v, u, best, best_score, settle)
+        if self._succeeds(k, v, u, best):
+            return best, best_score, False
+        headed, plan = self._heads(k, v, u, hz)
+        if plan is None:
+            self.rng.bit_generator.state = state
+            return best, best_score, headed
+        return plan, float(self.rate(k, v, u, plan[None])[0]), headed
 
     def _blocks(self, hz: int, groups, starts, durations) -> np.ndarray:
         """Plans (B, hz, n_ctrl) at u_min but for one group of V_ctrl neurons at u_max over one block of steps."""
@@ -572,18 +589,8 @@ class DefaultMPC(_MPC):
             self.searches += 1
             best, best_score = self._search(k, v, u, start, rounds, settle)
             if settle is not None:
-                went_on, self.restarts_run, headed = self.rounds_run - settle, 0, False
-                if not self._succeeds(k, v, u, best):
-                    # Where nothing beyond the long search succeeds, the episode goes on as if it had
-                    # not been tried: later solves draw what they would have drawn.
-                    state = self.rng.bit_generator.state
-                    best, best_score = self._restarts(k, v, u, best, best_score, settle)
-                    if not self._succeeds(k, v, u, best):
-                        headed, plan = self._heads(k, v, u, hz)
-                        if plan is not None:
-                            best, best_score = plan, float(self.rate(k, v, u, plan[None])[0])
-                        else:
-                            self.rng.bit_generator.state = state
+                went_on, self.restarts_run = self.rounds_run - settle, 0
+                best, best_score, headed = self._rescue(k, v, u, best, best_score, settle, hz)
             if c.refine_iterations > 0:
                 cand = self._refine(k, v, u, best)
                 s = float(self.rate(k, v, u, cand[None])[0])

@@ -41,9 +41,7 @@ class Fires:
     @property
     def success(self) -> bool:
         """Table I's criterion: the targeted module fires, at least twice as often as the other."""
-        return bool(
-            self.v1_i1 > 0 and self.v1_i1 >= 2 * self.v2_i1 and self.v2_i2 > 0 and self.v2_i2 >= 2 * self.v1_i2
-        )
+        return bool(phase_met(self.v1_i1, self.v2_i1) and phase_met(self.v2_i2, self.v1_i2))
 
     def as_dict(self) -> dict[str, int]:
         return {"v1_i1": self.v1_i1, "v2_i1": self.v2_i1, "v1_i2": self.v1_i2, "v2_i2": self.v2_i2}
@@ -65,10 +63,15 @@ def fire_counts(v_traj: np.ndarray, cfg: Config, v1, v2) -> Fires:
     )
 
 
+def phase_met(target, other):
+    """One phase of Table I's criterion: the targeted module fires, at least twice as often as the other."""
+    return (target > 0) & (target >= 2 * other)
+
+
 def meets_criterion(counts: np.ndarray) -> np.ndarray:
     """Table I's criterion on whole-run fire counts (B, 4), columns as Fires: a bool per row."""
     f = np.asarray(counts)
-    return (f[:, 0] > 0) & (f[:, 0] >= 2 * f[:, 1]) & (f[:, 3] > 0) & (f[:, 3] >= 2 * f[:, 2])
+    return phase_met(f[:, 0], f[:, 1]) & phase_met(f[:, 3], f[:, 2])
 
 
 def plan_score(counts: np.ndarray, cfg: Config, violation_weight: float) -> np.ndarray:
