@@ -114,10 +114,17 @@ class ControllerConfig:
     # I1 keeps V1 busy well into I2, which a 10-step window seen from step 0
     # cannot see.
     full_horizon: bool = True
-    # Input bounds, enforced by projection.  Negative currents are not useful
-    # here: with the Euler map a strongly hyperpolarised neuron overshoots
-    # upwards and fires (v^2 term), so u_min stays 0.
-    u_min: float = 0.0
+    # Input bounds: the plant refuses currents outside them and the planners
+    # project onto them.  A plan holds the V_ctrl neurons it does not drive at
+    # u_min below rest, so that the excitatory edges inside V_ctrl (about half
+    # of all pairs) do not fire them too and reach the module that should stay
+    # quiet (validation seeds: success 33 -> 34 of 34 reachable at N = 15, 24
+    # -> 25 of 25 at N = 30; measured in README.md, "Control quality").  Not
+    # much deeper: the Euler map's rest point under a constant current I < 0
+    # loses stability near I = -25, and at -40 a held neuron overshoots
+    # upwards and fires (v^2 term).  "paper" and "random" use max(u_min, 0):
+    # the paper's reading and the exploration recordings are non-negative.
+    u_min: float = -10.0
     u_max: float = 40.0
     # TDU (gradient) part.  iterations ("paper"): Adam steps per
     # incremental-learning stage (stages use horizons 1, 2, .., T).

@@ -58,13 +58,14 @@ class ConstantControl(NoControl):
 
 
 class RandomControl(NoControl):
-    """Uniform random currents within the input bounds, seeded."""
+    """Uniform random currents within [max(u_min, 0), u_max], seeded."""
 
     name = "random"
 
     def __init__(self, cfg: Config, net: Network, seed: int):
         super().__init__(cfg, net, seed)
-        self.lo, self.hi = cfg.controller.u_min, cfg.controller.u_max
+        # excitatory only, as the exploration recordings behind identify's measured numbers
+        self.lo, self.hi = max(cfg.controller.u_min, 0.0), cfg.controller.u_max
         self.seed = [int(seed), cfg.controller.seed_offset]
         self.reset()
 

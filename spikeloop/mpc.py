@@ -9,7 +9,7 @@ the known network:
     inputs I_ctrl[l .. l+T-1] of V_ctrl are learned by Adam through the soft
     model unrolled T steps from the observed v and the reconstructed u, with
     incremental learning (horizons 1, 2, .., T, keeping what was learned),
-    projection onto [u_min, u_max] after each update, and a warm start from the
+    projection onto [max(u_min, 0), u_max] after each update, and a warm start from the
     previous solution shifted by one step.
 
 ``default``
@@ -229,6 +229,11 @@ class PaperTDUMPC(_MPC):
     """The paper's TDU-MPC (see module docstring)."""
 
     name = "paper"
+
+    def __init__(self, cfg: Config, net: Network, seed: int):
+        super().__init__(cfg, net, seed)
+        # the paper's inputs read as stimulation currents, [0, u_max], as its measured budget sweep
+        self.lo = max(self.lo, 0.0)
 
     def reset(self) -> None:
         self.plan: torch.Tensor | None = None

@@ -112,11 +112,16 @@ def test_the_model_round_trips_through_model_json(noiseless, tmp_path):
 def test_a_controller_plans_with_an_identified_model(noiseless):
     cfg, ep = noiseless
     fit = identify.from_episode(ep)
-    task = small_cfg(["task.t_e=20", "task.t_s=10", "controller.first_search_rounds=8"])
+    # Inputs within the exploration's [0, u_max]: the identified model is the true one to 1e-4 on the
+    # states it saw, so the plans, hence the runs, agree.  Below rest (the default u_min) a near tie
+    # between two plans can fall the other way, so there both runs must succeed.
+    task = small_cfg(["task.t_e=20", "task.t_s=10", "controller.first_search_rounds=8", "controller.u_min=0"])
     with_truth = episode.run(task, 3, "default")
     with_model = episode.run(task, 3, "default", model=fit.model)
-    # the identified model is the true one to 1e-4: the plans, hence the runs, agree
     assert with_model.objective == with_truth.objective
+    assert np.array_equal(with_model.i_ctrl, with_truth.i_ctrl)
+    held = small_cfg(["task.t_e=20", "task.t_s=10", "controller.first_search_rounds=8"])
+    assert episode.run(held, 3, "default", model=fit.model).success and episode.run(held, 3, "default").success
 
 
 def test_a_model_for_another_plant_is_refused(noiseless):

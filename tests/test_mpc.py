@@ -297,15 +297,21 @@ def predicted_fires(ctl, v, u, plan):
     return (*f[in_i1].sum(0), *f[~in_i1].sum(0))
 
 
+# The rescue stages' scenarios below were found with the input bound at 0, before the
+# controller held undriven V_ctrl neurons below rest: held, the search alone wins most
+# of them, so they would test nothing.  The stages' code does not depend on the bound.
+UNHELD = ["controller.u_min=0"]
+
+
 def test_pulse_plans_find_what_a_random_first_search_misses():
     # paper-n15 seed 32: the first search alone ends with V1 silent in I1; a
     # one- or two-neuron pulse early in I1, then a drive from the end of I1, succeeds.
-    cfg, ctl, v, u = first_solve_parts(32)
+    cfg, ctl, v, u = first_solve_parts(32, UNHELD)
     plan, _ = ctl._pulses(0, v, u, cfg.n_steps)
     assert plan.shape == (cfg.n_steps, 5) and set(np.unique(plan)) <= {ctl.lo, ctl.hi}
     a1, b1, a2, b2 = predicted_fires(ctl, v, u, plan)
     assert a1 > 0 and a1 >= 2 * b1 and b2 > 0 and b2 >= 2 * a2, (a1, b1, a2, b2)
-    without = first_solve_parts(32, ["controller.pulse_keep=0"])[1]
+    without = first_solve_parts(32, UNHELD + ["controller.pulse_keep=0"])[1]
     a1, b1, _, _ = predicted_fires(without, v, u, without._search(0, v, u, np.zeros((cfg.n_steps, 5)), 80)[0])
     assert not (a1 > 0 and a1 >= 2 * b1), "the search alone already finds I1 here: the test shows nothing"
     # the first plan starts from the pulse plan: it scores at least as well
@@ -322,7 +328,7 @@ def test_no_pulse_plans_when_switched_off_or_once_i1_is_past():
 
 # A small first search (32 plans, 2 rounds, no pulses) fails on most paper-n15
 # networks, so the search going on after it shows in a test of seconds.
-SMALL_FIRST = ["controller.pulse_keep=0", "controller.candidates=32", "controller.first_search_rounds=2",
+SMALL_FIRST = UNHELD + ["controller.pulse_keep=0", "controller.candidates=32", "controller.first_search_rounds=2",
                "controller.rescue_restarts=0", "controller.head_rounds=0"]
 
 
@@ -583,3 +589,42 @@ def test_control_against_process_noise_is_seeded():
 def test_bad_noise_planning_settings_are_refused(field, value, what):
     with pytest.raises(config.ConfigError, match=what):
         config.load("paper-n15", [f"controller.{field}={value}"])
+
+
+class _Replay:
+    """Applies a fixed sequence of inputs, one row a step."""
+
+    def __init__(self, rows):
+        self.rows = rows
+
+    def reset(self):
+        pass
+
+    def act(self, k, v, u):
+        return self.rows[k]
+
+
+def test_the_search_holds_undriven_neurons_below_rest_and_needs_it():
+    # paper-n15 seed 104 (a validation seed): lost at u_min = 0, won with the default bound
+    cfg = config.load("paper-n15")
+    assert cfg.controller.u_min < 0
+    ep = episode.run(cfg, 104)
+    assert ep.success and ep.i_ctrl.min() == cfg.controller.u_min, ep.fires
+    # the same inputs with every held entry at 0 instead: the plant is exact, so the run replays
+    # bit for bit but for the holds, and V_ctrl's undriven neurons now fire and spoil it
+    held = np.maximum(ep.i_ctrl, 0.0)
+    controllers.register("_test_replay", lambda c, n, s: _Replay(held))
+    try:
+        unheld = episode.run(cfg, 104, "_test_replay")
+    finally:
+        controllers.REGISTRY.pop("_test_replay")
+    ctrl_fires = lambda e: int((e.v[:, e.net.ctrl] >= cfg.neuron.v_peak).sum())
+    assert not unheld.success and ctrl_fires(unheld) > ctrl_fires(ep), (unheld.fires, ctrl_fires(unheld), ctrl_fires(ep))
+
+
+@pytest.mark.parametrize("name", ["paper", "random"])
+def test_paper_and_random_inputs_stay_non_negative_under_a_negative_bound(name):
+    cfg = config.load("paper-n15", ["controller.iterations=2"])
+    assert cfg.controller.u_min < 0
+    ep = episode.run(cfg, 1, name)
+    assert ep.i_ctrl.min() >= 0.0 and ep.i_ctrl.max() <= cfg.controller.u_max

@@ -73,7 +73,7 @@ def test_reasons_are_counter_names():
 def test_spec_from_config_and_network():
     cfg = config.load("paper-n15")
     spec = safety.InputSpec.of(cfg, generate(cfg, 0))
-    assert spec.n == 15 and spec.ctrl.tolist() == [0, 1, 2, 3, 4] and (spec.u_min, spec.u_max) == (0.0, 40.0)
+    assert spec.n == 15 and spec.ctrl.tolist() == [0, 1, 2, 3, 4] and (spec.u_min, spec.u_max) == (-10.0, 40.0)
 
 
 # -- nodes against this process ----------------------------------------------

@@ -147,7 +147,7 @@ def garbage(k: Keys) -> list[tuple[str, bytes, str]]:
         lambda s: Currents(s, np.array([0, 1, 2, 3, 99], dtype=np.uint32), np.ones(5)),
         lambda s: Currents(s, np.array([0, 1, 2, 3, 7], dtype=np.uint32), np.ones(5)),
         lambda s: Currents(s, ctrl, np.full(5, CFG.controller.u_max * 10)),
-        lambda s: Currents(s, ctrl, np.full(5, -1.0)),
+        lambda s: Currents(s, ctrl, np.full(5, CFG.controller.u_min - 1.0)),
         lambda s: Currents(s, np.array([0, 1], dtype=np.uint32), np.ones(2) * np.nan),
         lambda s: Currents(2**62, ctrl, np.ones(5)),  # far future
         # a step already gone (always in the past: a valid message for the awaited step from a stranger

@@ -80,7 +80,7 @@ def test_tdu_is_registered_deterministic_and_in_bounds():
     a = episode.run(cfg, 3, "tdu")
     b = episode.run(cfg, 3, "tdu")
     np.testing.assert_array_equal(a.i_ctrl, b.i_ctrl)
-    assert a.i_ctrl.min() >= 0.0 and a.i_ctrl.max() <= 40.0
+    assert a.i_ctrl.min() >= cfg.controller.u_min and a.i_ctrl.max() <= cfg.controller.u_max
 
 
 @pytest.mark.slow
