@@ -229,7 +229,8 @@ class PlanSearch:
         c = self.cfg.controller
         lo, hi = self.lo, self.hi
         hz, nc = best.shape
-        on = np.clip(0.15 + 0.7 * (best > (lo + hi) / 2), 0.0, 1.0) if best.any() else np.full((hz, nc), 0.5)
+        # a start that drives nothing (all at the bound) tells nothing: sample every entry evenly
+        on = np.clip(0.15 + 0.7 * (best > (lo + hi) / 2), 0.0, 1.0) if (best > lo).any() else np.full((hz, nc), 0.5)
         mean, sd = lo + on * (hi - lo), np.full((hz, nc), (hi - lo) / 4)
         n_elite = max(2, int(round(c.elite_fraction * req.candidates)))
         ok = stopped = False

@@ -104,7 +104,7 @@ class TDUMPC(DefaultMPC):
         b = c.tdu_plans
         p_on = self.rng.uniform(0.02, c.tdu_start_density, size=(b, 1, 1))
         starts = np.where(self.rng.random((b, hz, nc)) < p_on, self.hi, self.lo)
-        starts[0] = self.lo  # no stimulation is always a candidate
+        starts[0] = self.lo  # every V_ctrl neuron held is always a candidate
         return starts
 
     def _optimise(self, k: int, v, u, starts: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
