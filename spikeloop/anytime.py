@@ -109,7 +109,9 @@ class PlanSearch:
 
         self.cfg, self.net = cfg, net
         self.model = Model(cfg, net)
-        self.lo, self.hi = cfg.controller.u_min, cfg.controller.u_max
+        # Not held below rest: on the real-time clock the hold measured worse (more late steps, no
+        # more periods won; README.md, "Real-time control"), so [max(u_min, 0), u_max] as before.
+        self.lo, self.hi = max(cfg.controller.u_min, 0.0), cfg.controller.u_max
         self.period, self.k_end = 2 * cfg.switch_step, cfg.n_steps
         self.rng = np.random.default_rng([int(seed), int(cfg.controller.seed_offset), 1])
         # wall time of one search round per step of horizon, as this process measures it (contention

@@ -115,15 +115,17 @@ class ControllerConfig:
     # cannot see.
     full_horizon: bool = True
     # Input bounds: the plant refuses currents outside them and the planners
-    # project onto them.  A plan holds the V_ctrl neurons it does not drive at
-    # u_min below rest, so that the excitatory edges inside V_ctrl (about half
-    # of all pairs) do not fire them too and reach the module that should stay
-    # quiet (validation seeds: success 33 -> 34 of 34 reachable at N = 15, 24
-    # -> 25 of 25 at N = 30; measured in README.md, "Control quality").  Not
-    # much deeper: the Euler map's rest point under a constant current I < 0
-    # loses stability near I = -25, and at -40 a held neuron overshoots
-    # upwards and fires (v^2 term).  "paper" and "random" use max(u_min, 0):
-    # the paper's reading and the exploration recordings are non-negative.
+    # ("default", "tdu") project onto them.  A plan holds the V_ctrl
+    # neurons it does not drive at u_min below rest, so that the excitatory
+    # edges inside V_ctrl (p_in = 1/2) do not fire them too and reach the
+    # module that should stay quiet (validation seeds: success 33 -> 34 of 34
+    # reachable at N = 15, 24 -> 25 of 25 at N = 30; measured in README.md,
+    # "Held below rest").  Not deeper than U_MIN_LIMIT (-25): the Euler map's
+    # rest point under a constant current loses stability there, and at -40 a
+    # held neuron overshoots upwards and fires (v^2 term).  "paper", "random"
+    # and "anytime" use [max(u_min, 0), u_max]: the paper's reading, the
+    # exploration recordings behind identify's measured numbers, and the
+    # real-time clock, where the hold measured worse.
     u_min: float = -10.0
     u_max: float = 40.0
     # TDU (gradient) part.  iterations ("paper"): Adam steps per
@@ -142,7 +144,7 @@ class ControllerConfig:
     incremental: bool = True
     warm_start: bool = True
     # First-call initialisation of the "paper" plan, as a fraction of
-    # [u_min, u_max]: an all-zero plan leaves the control neurons at rest where
+    # [max(u_min, 0), u_max]: an all-zero plan leaves the control neurons at rest where
     # the cost's gradient vanishes.
     init_fraction: float = 0.5
     # "default" backward pass: the forward drive is the paper's sigmoid
@@ -529,6 +531,9 @@ def _finite(x: float) -> bool:
 _POSITIVE = (lambda x: _finite(x) and x > 0, "a finite number > 0")
 _NONNEG = (lambda x: _finite(x) and x >= 0, "a finite number >= 0")
 _FINITE = (_finite, "a finite number")
+# Under a constant current below about -25 the Euler map's rest point of a held
+# neuron loses stability (README.md, "Held below rest"): no deeper input bound.
+U_MIN_LIMIT = -25.0
 _FRACTION = (lambda x: _finite(x) and 0 <= x <= 1, "in [0, 1]")
 _COUNT = (lambda x: x >= 0, "an integer >= 0")
 _AT_LEAST_1 = (lambda x: x >= 1, "an integer >= 1")
@@ -549,7 +554,9 @@ _RULES: dict[str, dict[str, tuple]] = {
     "task": {"t_s": _POSITIVE, "t_e": _POSITIVE, "objective": _one_of(*TASK_OBJECTIVES), "i1_weight": _POSITIVE},
     "controller": {
         "name": (lambda x: bool(x.strip()), "a non-empty name"),
-        "horizon": _AT_LEAST_1, "u_min": _FINITE, "u_max": _FINITE,
+        "horizon": _AT_LEAST_1,
+        "u_min": (lambda x: _finite(x) and x >= U_MIN_LIMIT, f"a finite number >= {U_MIN_LIMIT:g} (below it the Euler map's rest point is unstable)"),
+        "u_max": (lambda x: _finite(x) and x > 0, "a finite number > 0"),
         "iterations": _COUNT, "refine_iterations": _COUNT, "lr": _POSITIVE,
         "adam_eps": _POSITIVE, "refine_adam_eps": _POSITIVE, "init_fraction": _FRACTION,
         "surrogate_sigma": _POSITIVE, "surrogate_v_half": _FINITE,

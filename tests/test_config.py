@@ -64,6 +64,8 @@ class TestConfig:
             ("clock.mode=fast", "clock.mode"),
             ("controller.horizon=0", "controller.horizon"),
             ("controller.u_min=50", "u_min"),
+            ("controller.u_min=-26", "rest point is unstable"),
+            ("controller.u_max=0", "u_max"),
             ("init.distribution=cauchy", "init.distribution"),
             ("t_e=40", "section.field"),
             ("task.t_e", "FIELD=VALUE"),

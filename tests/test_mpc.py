@@ -628,3 +628,11 @@ def test_paper_and_random_inputs_stay_non_negative_under_a_negative_bound(name):
     assert cfg.controller.u_min < 0
     ep = episode.run(cfg, 1, name)
     assert ep.i_ctrl.min() >= 0.0 and ep.i_ctrl.max() <= cfg.controller.u_max
+
+
+def test_the_real_time_planner_does_not_hold_below_rest():
+    from spikeloop import anytime
+
+    cfg = config.load("paper-n15")
+    assert cfg.controller.u_min < 0
+    assert anytime.PlanSearch(cfg, network.generate(cfg, 0), 0).lo == 0.0

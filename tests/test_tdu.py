@@ -80,7 +80,11 @@ def test_tdu_is_registered_deterministic_and_in_bounds():
     a = episode.run(cfg, 3, "tdu")
     b = episode.run(cfg, 3, "tdu")
     np.testing.assert_array_equal(a.i_ctrl, b.i_ctrl)
-    assert a.i_ctrl.min() >= cfg.controller.u_min and a.i_ctrl.max() <= cfg.controller.u_max
+    # the episode clips what it applies, so the bound is checked on the controller's own plan
+    ctl = controllers.make(cfg, a.net, 3, "tdu")
+    ctl.reset()
+    ctl.act(0, a.v[0], izh.params_from(cfg).b * a.v[0])
+    assert ctl.plan.min() >= cfg.controller.u_min and ctl.plan.max() <= cfg.controller.u_max
 
 
 @pytest.mark.slow
