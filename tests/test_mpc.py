@@ -636,3 +636,16 @@ def test_the_real_time_planner_does_not_hold_below_rest():
     cfg = config.load("paper-n15")
     assert cfg.controller.u_min < 0
     assert anytime.PlanSearch(cfg, network.generate(cfg, 0), 0).lo == 0.0
+
+
+def test_the_rescue_stages_run_at_the_default_bound():
+    # the stage tests above are pinned to u_min = 0; paper-n15 seed 0 fails at any bound, so here
+    # every stage runs with V_ctrl held below rest and must keep its plan inside the bounds
+    held = [x for x in HEADS if x not in UNHELD] + ["controller.head_rounds=40"]
+    cfg, ctl, v, u = first_solve_parts(0, held)
+    assert ctl.lo == cfg.controller.u_min < 0
+    ctl.act(0, v, u)
+    note = ctl.rescue_note
+    assert "went on for 20 more" in note and "2 restarts" in note and "I1 alone" in note, note
+    assert note.endswith("predicted to fail")
+    assert ctl.plan.min() >= ctl.lo and ctl.plan.max() <= ctl.hi and (ctl.plan == ctl.lo).any()
