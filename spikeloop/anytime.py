@@ -56,7 +56,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import izhikevich as izh
-from .config import Config, ConfigError
+from .config import Config, ConfigError, unheld_bounds
 from .network import Network
 from .objective import targets_v1
 
@@ -111,7 +111,7 @@ class PlanSearch:
         self.model = Model(cfg, net)
         # Not held below rest: on the real-time clock the hold measured worse (more late steps, no
         # more periods won; README.md, "Real-time control"), so [max(u_min, 0), u_max] as before.
-        self.lo, self.hi = max(cfg.controller.u_min, 0.0), cfg.controller.u_max
+        self.lo, self.hi = unheld_bounds(cfg)
         self.period, self.k_end = 2 * cfg.switch_step, cfg.n_steps
         self.rng = np.random.default_rng([int(seed), int(cfg.controller.seed_offset), 1])
         # wall time of one search round per step of horizon, as this process measures it (contention

@@ -290,6 +290,12 @@ def executor_of(cfg: "Config", policy: str | None = None) -> str:
     return "plant" if (policy or cfg.controller.name) in ANYTIME_POLICIES else "controller"
 
 
+def unheld_bounds(cfg: "Config") -> tuple[float, float]:
+    """[max(u_min, 0), u_max]: the input range of the policies that do not hold V_ctrl below rest
+    ("paper", "random", "anytime"; see controller.u_min)."""
+    return max(cfg.controller.u_min, 0.0), cfg.controller.u_max
+
+
 def plant_executes(cfg: "Config", policy: str | None = None) -> bool:
     """The plant applies published Plans itself (clock.executor "plant", or "auto" for a policy that plans
     ahead, on the real-time clock).  `policy`: the policy run (default: the config's controller.name)."""

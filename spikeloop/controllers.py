@@ -18,7 +18,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from .config import Config
+from .config import Config, unheld_bounds
 from .network import Network
 
 
@@ -65,7 +65,7 @@ class RandomControl(NoControl):
     def __init__(self, cfg: Config, net: Network, seed: int):
         super().__init__(cfg, net, seed)
         # excitatory only, as the exploration recordings behind identify's measured numbers
-        self.lo, self.hi = max(cfg.controller.u_min, 0.0), cfg.controller.u_max
+        self.lo, self.hi = unheld_bounds(cfg)
         self.seed = [int(seed), cfg.controller.seed_offset]
         self.reset()
 

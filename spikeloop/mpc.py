@@ -45,7 +45,7 @@ import scipy.sparse as sp
 import torch
 
 from . import izhikevich as izh
-from .config import Config, ConfigError
+from .config import Config, ConfigError, unheld_bounds
 from .network import Network, is_sparse, reachable
 from .objective import meets_criterion, phase_met, plan_score, stage_cost, targets_v1
 
@@ -233,7 +233,7 @@ class PaperTDUMPC(_MPC):
     def __init__(self, cfg: Config, net: Network, seed: int):
         super().__init__(cfg, net, seed)
         # the paper's inputs read as stimulation currents, [0, u_max], as its measured budget sweep
-        self.lo = max(self.lo, 0.0)
+        self.lo, self.hi = unheld_bounds(cfg)
 
     def reset(self) -> None:
         self.plan: torch.Tensor | None = None
