@@ -270,6 +270,9 @@ def test_info_counts_equal_the_messages_written(rec, capsys):
     assert cli.main(["info", str(path)]) == 0
     text = capsys.readouterr().out
     assert "spikeloop/plant/potentials" in text and "finished" in text
+    c = made["cfg"].controller
+    assert out["run"]["inputs"] == [c.u_min, c.u_max]
+    assert f"inputs [{c.u_min:g}, {c.u_max:g}]" in text
 
 
 def _png_size(path: Path) -> tuple[int, int]:
@@ -289,6 +292,9 @@ def test_report_table_and_plots(rec, tmp_path, capsys):
     assert out["steps"] == made["cfg"].n_steps
     assert out["end_event_agrees"] is True
     assert out["solve_ms"]["count"] == made["cfg"].n_steps
+    c = made["cfg"].controller
+    assert out["inputs"] == {"u_min": c.u_min, "u_max": c.u_max,
+                             "requested": [float(ep.i_ctrl.min()), float(ep.i_ctrl.max())]}
     files = [Path(p) for p in out["plots"]]
     assert {p.name for p in files} == set(report_cmd.PLOTS)
     for p in files:
@@ -297,6 +303,7 @@ def test_report_table_and_plots(rec, tmp_path, capsys):
     assert cli.main(["report", str(path)]) == 0
     text = capsys.readouterr().out
     assert "5-9" in text and "10-14" in text and f"objective {ep.objective}" in text
+    assert f"inputs: bounds [{c.u_min:g}, {c.u_max:g}] (controller.u_min, u_max), requested [" in text
 
 
 def test_report_of_a_different_controller_differs(tmp_path, capsys):

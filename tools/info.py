@@ -78,6 +78,7 @@ def summarize(path: str) -> dict[str, Any]:
         "t_s_ms": cfg.task.t_s,
         "t_e_ms": cfg.task.t_e,
         "dt_ms": cfg.neuron.dt,
+        "inputs": [cfg.controller.u_min, cfg.controller.u_max],
         "source": meta.source,
     }
     steps = sorted({int(m.step) for _, m in r.iter_decoded(Keys(meta.prefix).potentials, Potentials)})
@@ -119,6 +120,7 @@ def render(s: dict[str, Any]) -> str:
             )
         lines.append(
             f"     T_s {run['t_s_ms']:g} ms, T_e {run['t_e_ms']:g} ms, dt {run['dt_ms']:g} ms, "
+            f"inputs [{run['inputs'][0]:g}, {run['inputs'][1]:g}], "
             f"prefix {run['prefix']}, fingerprint {run['fingerprint']}, version {run['version']}"
         )
         st = s["steps"]

@@ -343,6 +343,8 @@ class RunStats:
     missing_potentials: list[int]
     counters: dict[str, dict[str, int]]
     end: dict[str, Any] | None
+    # the smallest and largest current the controller asked for at a control step, None where none
+    input_range: tuple[float, float] | None = None
 
     @property
     def complete(self) -> bool:
@@ -667,6 +669,7 @@ class RecordingReader:
         counters: dict[str, dict[str, int]] = {}
         end: dict[str, Any] | None = None
         end_seen = False
+        lo, hi = np.inf, -np.inf
         for ch, _, msg in self._stream(diag | events | pot | cur, decode=True):
             if msg is None:
                 continue
@@ -679,13 +682,15 @@ class RecordingReader:
                 at = steps.currents(msg, taken)
                 if at is not None and at[0] == "control":
                     solve[at[1]] = msg.solve_ms
+                    if msg.amplitude.size:
+                        lo, hi = min(lo, float(msg.amplitude.min())), max(hi, float(msg.amplitude.max()))
             elif ch.id in diag:
                 counters[msg.node] = _counts(msg)
             elif ch.id in events and not end_seen and msg.node == NodeName.PLANT and msg.kind == EventKind.END:
                 end_seen, end = True, _end_detail(msg)
         return RunStats(
             fires=fires.fires, periods=periods.summary(), solve_ms=solve, missing_potentials=steps.missing,
-            counters=counters, end=end,
+            counters=counters, end=end, input_range=(lo, hi) if lo <= hi else None,
         )
 
     def counters(self) -> dict[str, dict[str, int]]:

@@ -93,6 +93,9 @@ def analyse(r: RecordingReader) -> dict[str, Any]:
         "margins": dict(zip(("i1", "i2"), fires.margins)),
         "success": fires.success,
         "solve_ms": _stats(solve),
+        # the bounds the plant enforces, and what the controller asked for within them
+        "inputs": {"u_min": cfg.controller.u_min, "u_max": cfg.controller.u_max,
+                   "requested": None if st.input_range is None else list(st.input_range)},
         # the fraction of schedule periods meeting Table I's criterion, from the potentials
         "periods": st.periods,
         "latency_ms": (end or {}).get("latency_ms"),
@@ -138,6 +141,13 @@ def _stats(x: np.ndarray) -> dict[str, Any]:
     }
 
 
+def inputs_text(inputs: dict[str, Any]) -> str:
+    """The input bounds of a run (controller.u_min, u_max) and the range of the currents requested in it."""
+    text = f"inputs: bounds [{inputs['u_min']:g}, {inputs['u_max']:g}] (controller.u_min, u_max)"
+    req = inputs.get("requested")
+    return text + (f", requested [{req[0]:g}, {req[1]:g}]" if req else ", no currents requested on record")
+
+
 def render(a: dict[str, Any]) -> str:
     f = a["fires"]
     t_s, t_e = a["t_s_ms"], a["t_e_ms"]
@@ -162,6 +172,7 @@ def render(a: dict[str, Any]) -> str:
         f"objective {a['objective']}, success {'yes' if a['success'] else 'no'}",
         margins_text(f, a["preset"]),
     ]
+    lines.append(inputs_text(a["inputs"]))
     s = a["solve_ms"]
     if s["count"]:
         lines.append(
@@ -386,7 +397,10 @@ def plot_inputs(meta: RunMeta, data: FigureData, out: Path, formats=("png",)) ->
     for r, ax in enumerate(axes):
         _mark_phases(ax, meta, label=r == 0)
         ax.set_ylim(min(cc.u_min, 0.0), cc.u_max * 1.08)
-        ax.set_yticks([cc.u_min, cc.u_max] if rows > 1 else ax.get_yticks())
+        # 0 marked where the bounds straddle it: a held neuron (below 0) reads apart from an undriven one
+        ax.set_yticks(sorted({cc.u_min, 0.0, cc.u_max}) if rows > 1 else ax.get_yticks())
+        if cc.u_min < 0:
+            ax.axhline(0.0, color="0.6", lw=0.5, zorder=0)
         ax.tick_params(labelsize=7)
     axes[0].set_xlim(0, meta.config.task.t_e)
     axes[-1].set_xlabel("time (ms)")
