@@ -191,6 +191,15 @@ class ControllerConfig:
     # The long searches fail there by igniting V1 for all of I2 (measured in
     # README.md, "Control quality").  0: none.
     head_rounds: int = 200
+    # Where even the head search finds no plan predicted to succeed, up to
+    # evolve_rounds generations of an evolutionary search over sparse plans
+    # (a few V_ctrl inputs above u_min, graded or at u_max), mutated one
+    # entry or one shift at a time, scored lexicographically: success, then
+    # I1's criterion, then V2 - 2 V1 in I2.  It stops at the first plan
+    # predicted to succeed.  The cross-entropy searches move whole rows and
+    # lose the one graded pulse that fires V1 without V2 (measured in
+    # README.md, "Control quality").  0: none.
+    evolve_rounds: int = 1500
     # Structured first plans, scored before the first search and its start
     # where one beats the silent plan: a pulse of one or two V_ctrl neurons at
     # u_max early in I1 (every start and 1-3 steps), then, after the
@@ -567,7 +576,7 @@ _RULES: dict[str, dict[str, tuple]] = {
         "adam_eps": _POSITIVE, "refine_adam_eps": _POSITIVE, "init_fraction": _FRACTION,
         "surrogate_sigma": _POSITIVE, "surrogate_v_half": _FINITE,
         "candidates": _AT_LEAST_1, "search_rounds": _COUNT, "first_search_rounds": _COUNT, "pulse_keep": _COUNT,
-        "rescue_rounds": _COUNT, "rescue_restarts": _COUNT, "restart_rounds": _AT_LEAST_1, "head_rounds": _COUNT,
+        "rescue_rounds": _COUNT, "rescue_restarts": _COUNT, "restart_rounds": _AT_LEAST_1, "head_rounds": _COUNT, "evolve_rounds": _COUNT,
         "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),
         "violation_weight": _NONNEG, "noise_std": (lambda x: _finite(x) and 0 <= x <= 100, "a number 0-100"),
         "noise_paths": (lambda x: 1 <= x <= 1024, "an integer 1-1024"), "anytime_budget": _NONNEG, "anytime_delay": _COUNT, "anytime_nice": (lambda x: 0 <= x <= 19, "an integer 0-19"), "event_tolerance": _FINITE, "steady_rounds": _COUNT,

@@ -286,6 +286,11 @@ HEAD_IGNITION = 10.0
 # score over 600 better outweighs one path of success in 16.  Where no plan found has any chance
 # of success, the mean score alone would keep V1 quiet in I1, a certain failure (measured, with
 # the weights 0.3 and 0.03 of the mean, in README.md, "The unknown plant").
+# The evolutionary search's score (DefaultMPC._evolve): success first, then I1's criterion, then
+# V2 - 2 V1 in I2; short of I1, EVOLVE_STEP per V1 fire (up to 3) less EVOLVE_STEP * 2/3 per V2 fire.
+EVOLVE_SUCCESS = 1000.0
+EVOLVE_I1 = 400.0
+EVOLVE_STEP = 30.0
 ROBUST_SUCCESS = 1000.0
 ROBUST_I1 = 100.0
 ROBUST_MEAN = 0.1
@@ -313,13 +318,14 @@ class DefaultMPC(_MPC):
         self.refined = 0  # solves in which the gradient refinement won
         self.searches = 0  # solves that ran the search (the rest followed the plan)
         self.rescue_note: str | None = None  # what the first solve did where its plan was predicted to fail
+        self.evolve_run = 0  # generations of the first solve's evolutionary search (controller.evolve_rounds)
         # Whether the first search may go on, and restart, where its plan is
         # predicted to fail: the exact model tells, and searching on is worth
         # its time to a plant that waits for it (a real-time plant's watchdog
         # would not), on a network the structural test does not rule out.
         c = self.cfg.controller
         self.rescue = (self.cfg.clock.mode == "lockstep" and reachable(self.net) and c.noise_std == 0
-                       and (c.rescue_rounds > 0 or c.rescue_restarts > 0 or c.head_rounds > 0))
+                       and (c.rescue_rounds > 0 or c.rescue_restarts > 0 or c.head_rounds > 0 or c.evolve_rounds > 0))
         self.noise_rng = np.random.default_rng([*self.seed, NOISE_PATHS_STREAM])
         self.paths: np.ndarray | None = None  # controller.noise_std: the solve's noise paths (hz, 1, paths, n)
         self.noise_at: tuple[int, int] | None = None  # the (step, horizon) they were drawn for
@@ -531,9 +537,59 @@ class DefaultMPC(_MPC):
             return best, best_score, False
         headed, plan = self._heads(k, v, u, hz)
         if plan is None:
+            plan = self._evolve(k, v, u, best)
+        if plan is None:
             self.rng.bit_generator.state = state
             return best, best_score, headed
         return plan, float(self.rate(k, v, u, plan[None])[0]), headed
+
+    def _evolve(self, k: int, v, u, best: np.ndarray) -> np.ndarray | None:
+        """The last resort of a first solve: an evolutionary search over sparse plans (config:
+        evolve_rounds), from `best` and random plans with a few inputs above u_min; the first plan
+        predicted to succeed, or None."""
+        c = self.cfg.controller
+        hz, nc = best.shape
+        lo, hi, rng = self.lo, self.hi, self.rng
+        b = c.candidates
+        n_keep = max(2, int(round(c.elite_fraction * b)))
+
+        def score(plans):
+            f = self.counts(k, _chunked(lambda x: self.predict(k, v, u, x), plans))
+            ok, i1 = meets_criterion(f), phase_met(f[:, 0], f[:, 1])
+            s = EVOLVE_SUCCESS * ok + EVOLVE_I1 * i1 + np.where(
+                i1, f[:, 3] - 2 * f[:, 2], EVOLVE_STEP * np.minimum(f[:, 0], 3) - EVOLVE_STEP * 2 / 3 * f[:, 1])
+            # ties broken at random: equal scores are common and the population must not collapse on one
+            return ok, s + 1e-3 * rng.random(len(s))
+
+        pop = np.full((b, hz, nc), lo)
+        pop[0] = best
+        for i in range(1, b):
+            n = int(rng.integers(1, 12))
+            hh, jj = rng.integers(hz, size=n), rng.integers(nc, size=n)
+            pop[i, hh, jj] = np.where(rng.random(n) < 0.5, rng.uniform(lo, hi, n), hi)
+        ok, s = score(pop)
+        rows = np.arange(hz)
+        for self.evolve_run in range(1, c.evolve_rounds + 1):
+            if ok.any() or self.cancelled():
+                break
+            kids = pop[np.argsort(-s)[:n_keep]][rng.integers(n_keep, size=b)]
+            times = rng.integers(1, 4, size=b)
+            for r in range(3):
+                idx = np.flatnonzero(times > r)
+                hh, jj, op = rng.integers(hz, size=idx.size), rng.integers(nc, size=idx.size), rng.random(idx.size)
+                cur = kids[idx, hh, jj]
+                step = np.clip(cur + rng.normal(0, 8, idx.size), lo, hi)
+                sh = op >= 0.85  # one V_ctrl neuron's row shifted by a step, below
+                kids[idx, hh, jj] = np.where(op < 0.35, hi, np.where(op < 0.6, lo, np.where(sh, cur, step)))
+                if sh.any():
+                    i, j = idx[sh], jj[sh]
+                    src = (rows[None] - rng.choice([-1, 1], size=i.size)[:, None]) % hz
+                    kids[i[:, None], rows[None], j[:, None]] = kids[i[:, None], src, j[:, None]]
+            kok, ks = score(kids)
+            allp, alls, allok = np.concatenate([pop, kids]), np.concatenate([s, ks]), np.concatenate([ok, kok])
+            order = np.argsort(-alls)[:b]
+            pop, s, ok = allp[order], alls[order], allok[order]
+        return pop[int(np.flatnonzero(ok)[0])].copy() if ok.any() else None
 
     def _blocks(self, hz: int, groups, starts, durations) -> np.ndarray:
         """Plans (B, hz, n_ctrl) at u_min but for one group of V_ctrl neurons at u_max over one block of steps."""
@@ -594,7 +650,7 @@ class DefaultMPC(_MPC):
             self.searches += 1
             best, best_score = self._search(k, v, u, start, rounds, settle)
             if settle is not None:
-                went_on, self.restarts_run = self.rounds_run - settle, 0
+                went_on, self.restarts_run, self.evolve_run = self.rounds_run - settle, 0, 0
                 best, best_score, headed = self._rescue(k, v, u, best, best_score, settle, hz)
             if c.refine_iterations > 0:
                 cand = self._refine(k, v, u, best)
@@ -604,11 +660,13 @@ class DefaultMPC(_MPC):
                     self.refined += 1
             if settle is not None and self.cancelled():
                 self.rescue_note = "the first solve was cut short by a stop signal"
-            elif settle is not None and (went_on > 0 or self.restarts_run or headed):
+            elif settle is not None and (went_on > 0 or self.restarts_run or headed or self.evolve_run):
                 outcome = "succeed" if self._succeeds(k, v, u, best) else "fail"
                 n = self.restarts_run
                 restarts = f"{n} restart{'s' if n > 1 else ''} (controller.rescue_restarts)" if n else "no restart"
                 head = ", then searched I1 alone (controller.head_rounds)" if headed else ""
+                if self.evolve_run:
+                    head += f", then evolved sparse plans for {self.evolve_run} generations (controller.evolve_rounds)"
                 self.rescue_note = (f"the first plan was predicted to fail after {settle} search rounds; the search went on "
                                     f"for {went_on} more (controller.rescue_rounds), {restarts}{head}: "
                                     f"the plan taken is predicted to {outcome}")

@@ -37,8 +37,8 @@ def test_quick_controller_part_measures_both_controllers_against_the_paper(contr
             assert row["paper_solve_ms"] == paper_s * 1e3
             assert row["speedup_vs_paper"] == pytest.approx(row["paper_solve_ms"] / row["median_solve_ms"])
             assert row["success_rate"] in (0.0, 1.0)
-    # README: seed 0 of paper-n15 is one the default controller fails on.
-    assert c["paper-n15/default"]["success_rate"] == 0.0
+    # README: seed 0 of paper-n15 is won only by the first solve's last rescue stage (the evolution).
+    assert c["paper-n15/default"]["success_rate"] == 1.0
 
 
 def test_text_rendering_of_the_same_figures(controller_part):

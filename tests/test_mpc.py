@@ -329,7 +329,7 @@ def test_no_pulse_plans_when_switched_off_or_once_i1_is_past():
 # A small first search (32 plans, 2 rounds, no pulses) fails on most paper-n15
 # networks, so the search going on after it shows in a test of seconds.
 SMALL_FIRST = UNHELD + ["controller.pulse_keep=0", "controller.candidates=32", "controller.first_search_rounds=2",
-               "controller.rescue_restarts=0", "controller.head_rounds=0"]
+               "controller.evolve_rounds=0", "controller.rescue_restarts=0", "controller.head_rounds=0"]
 
 
 def count_rates(ctl):
@@ -495,18 +495,51 @@ def test_a_head_search_that_finds_nothing_leaves_the_plan_and_one_that_is_not_ne
     np.testing.assert_array_equal(a[2], b[2])
 
 
+# The default bound and budgets, but for the search going on, the restarts and the head search.
+EVOLVE_ONLY = ["controller.rescue_rounds=0", "controller.rescue_restarts=0", "controller.head_rounds=0"]
+
+
+def evolved(seed, rounds, extra=EVOLVE_ONLY):
+    cfg, ctl, v, u = first_solve_parts(seed, [*extra, f"controller.evolve_rounds={rounds}"])
+    ctl.act(0, v, u)
+    return cfg, ctl, v, u
+
+
+def test_the_evolution_wins_where_the_first_search_fails():
+    # paper-n15 seed 0: the 80-round first search ends predicted to fail (as do the long search,
+    # the restarts and the head search, above)
+    cfg, ctl, v, u = evolved(0, 0)
+    assert not ctl._succeeds(0, v, u, ctl.plan) and ctl.rescue_note is None
+    cfg, ctl, v, u = evolved(0, 400)
+    assert ctl._succeeds(0, v, u, ctl.plan), ctl.rescue_note
+    assert "evolved sparse plans" in ctl.rescue_note and ctl.rescue_note.endswith("predicted to succeed")
+    assert 0 < ctl.evolve_run < 400  # it stopped at the first plan predicted to succeed
+    a1, b1, a2, b2 = predicted_fires(ctl, v, u, ctl.plan)
+    assert a1 > 0 and a1 >= 2 * b1 and b2 > 0 and b2 >= 2 * a2, (a1, b1, a2, b2)
+    assert ctl.plan.min() >= ctl.lo and ctl.plan.max() <= ctl.hi
+
+
+def test_no_evolution_where_an_earlier_stage_succeeds_or_the_rescue_does_not_apply():
+    cfg, ctl, v, u = evolved(17, 400, HEADS + ["controller.head_rounds=40"])  # the head search wins here (above)
+    assert ctl._succeeds(0, v, u, ctl.plan) and ctl.evolve_run == 0 and "evolved" not in ctl.rescue_note
+    for extra in (["clock.mode=realtime"], ["controller.noise_std=1.0", "controller.candidates=32"]):
+        cfg, ctl, v, u = evolved(0, 400, EVOLVE_ONLY + extra)
+        assert ctl.evolve_run == 0 and ctl.rescue_note is None
+
+
 def test_a_rescue_that_finds_nothing_leaves_the_whole_episode_as_it_was():
-    # paper-n15 seed 0: neither the restarts nor the head search succeed; every
-    # later solve must draw what it would have drawn without them
+    # paper-n15 seed 0: neither the restarts, the head search nor two generations of the
+    # evolution succeed; every later solve must draw what it would have drawn without them
     inputs = []
     for extra in (["controller.rescue_restarts=0", "controller.head_rounds=0"],
-                  ["controller.rescue_restarts=2", "controller.head_rounds=40"]):
+                  ["controller.rescue_restarts=2", "controller.head_rounds=40", "controller.evolve_rounds=2"]):
         cfg, ctl, v, u = first_solve_parts(0, HEADS + extra)
         seq = [ctl.act(0, v, u)]
         for k in range(1, 6):
             seq.append(ctl.act(k, ctl.pred_v[0] + (0.5 if k == 3 else 0.0), ctl.pred_u[0]))  # k = 3 off the path
         inputs.append(np.array(seq))
-    assert "I1 alone" in ctl.rescue_note and ctl.rescue_note.endswith("predicted to fail")
+    assert "I1 alone" in ctl.rescue_note and "evolved sparse plans for 2 generations" in ctl.rescue_note
+    assert ctl.rescue_note.endswith("predicted to fail")
     np.testing.assert_array_equal(inputs[0], inputs[1])
 
 

@@ -21,7 +21,8 @@ CLI = [sys.executable, "-m", "spikeloop"]
 
 # Seed 0's first plan is predicted to fail: without the first solve's rescue stages a run of it is
 # half a minute shorter, and what the tests below compare is the same.
-QUICK = ("--set", "controller.rescue_rounds=0", "--set", "controller.rescue_restarts=0", "--set", "controller.head_rounds=0")
+QUICK = ("--set", "controller.rescue_rounds=0", "--set", "controller.rescue_restarts=0", "--set", "controller.head_rounds=0",
+         "--set", "controller.evolve_rounds=0")
 
 
 def spikeloop(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
