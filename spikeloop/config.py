@@ -191,14 +191,17 @@ class ControllerConfig:
     # The long searches fail there by igniting V1 for all of I2 (measured in
     # README.md, "Control quality").  0: none.
     head_rounds: int = 200
-    # Where even the head search finds no plan predicted to succeed, up to
-    # evolve_rounds generations of an evolutionary search over sparse plans
-    # (a few V_ctrl inputs above u_min, graded or at u_max), mutated one
-    # entry or one shift at a time, scored lexicographically: success, then
-    # I1's criterion, then V2 - 2 V1 in I2.  It stops at the first plan
-    # predicted to succeed.  The cross-entropy searches move whole rows and
-    # lose the one graded pulse that fires V1 without V2 (measured in
-    # README.md, "Control quality").  0: none.
+    # Where the first search's plan is predicted to fail after its rounds,
+    # before the search goes on: up to evolve_rounds generations of an
+    # evolutionary search over sparse plans (a few V_ctrl inputs above u_min,
+    # graded or at u_max), mutated in one to three entries (or rotated rows)
+    # at a time, ranked by success, then I1's criterion, then V2 - 2 V1 in
+    # I2.  It stops at the first plan predicted to succeed; where none is
+    # found the search goes on as if it had not run.  The cross-entropy
+    # searches draw whole plans and miss the rare one that fires V1 without
+    # V2: on paper-n15 seed 0 this takes 0.4 s where the stages after it took
+    # 20 s and lost; where it finds nothing it costs up to ~8 s at N = 15
+    # (measured in README.md, "Control quality").  0: none.
     evolve_rounds: int = 1500
     # Structured first plans, scored before the first search and its start
     # where one beats the silent plan: a pulse of one or two V_ctrl neurons at

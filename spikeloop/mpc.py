@@ -22,9 +22,10 @@ the known network:
     triggered: the model is exact, so while the plant stays on the predicted
     path of the current plan the shifted plan is executed as it is, and a
     deviation (model mismatch) triggers a new search.  Where the first
-    solve's plan is predicted to fail, it searches on, restarts, and last
-    searches I1 alone (``rescue_rounds``, ``rescue_restarts``,
-    ``head_rounds``), on the lock-step clock only.  The best
+    solve's plan is predicted to fail, it evolves sparse plans, then searches
+    on, restarts, and last searches I1 alone (``evolve_rounds``,
+    ``rescue_rounds``, ``rescue_restarts``, ``head_rounds``), on the
+    lock-step clock only.  The best
     plan is then refined by Adam on the soft cost with surrogate gradients, and
     the refined plan replaces it only if the exact model scores it higher.
 
@@ -286,11 +287,11 @@ HEAD_IGNITION = 10.0
 # score over 600 better outweighs one path of success in 16.  Where no plan found has any chance
 # of success, the mean score alone would keep V1 quiet in I1, a certain failure (measured, with
 # the weights 0.3 and 0.03 of the mean, in README.md, "The unknown plant").
-# The evolutionary search's score (DefaultMPC._evolve): success first, then I1's criterion, then
+# The evolutionary search's ranking (DefaultMPC._evolve): success first, then I1's criterion, then
 # V2 - 2 V1 in I2; short of I1, EVOLVE_STEP per V1 fire (up to 3) less EVOLVE_STEP * 2/3 per V2 fire.
-EVOLVE_SUCCESS = 1000.0
-EVOLVE_I1 = 400.0
 EVOLVE_STEP = 30.0
+# An entry's move, as a fraction of u_max - u_min (8 in [-10, 40]).
+EVOLVE_MOVE = 0.16
 ROBUST_SUCCESS = 1000.0
 ROBUST_I1 = 100.0
 ROBUST_MEAN = 0.1
@@ -319,6 +320,8 @@ class DefaultMPC(_MPC):
         self.searches = 0  # solves that ran the search (the rest followed the plan)
         self.rescue_note: str | None = None  # what the first solve did where its plan was predicted to fail
         self.evolve_run = 0  # generations of the first solve's evolutionary search (controller.evolve_rounds)
+        self.first_evolve = True  # it runs once, in the first solve's first search (not in its restarts)
+        self.evolve_won = False  # its plan was taken
         # Whether the first search may go on, and restart, where its plan is
         # predicted to fail: the exact model tells, and searching on is worth
         # its time to a plant that waits for it (a real-time plant's watchdog
@@ -429,6 +432,17 @@ class DefaultMPC(_MPC):
             elite = plans[order[:n_elite]]
             on = np.clip(0.7 * (elite > (lo + hi) / 2).mean(0) + 0.3 * on, 0.05, 0.95)
             mean, sd = elite.mean(0), np.maximum(elite.std(0), (hi - lo) / 20)
+            if settle is not None and r == settle - 1 and not ok and self.first_evolve:
+                # the first solve's plan is predicted to fail after its rounds: the evolution
+                # first, which wins such networks in a fraction of the long search's time; where
+                # it finds nothing the search goes on as if it had not run
+                self.first_evolve = False
+                state = self.rng.bit_generator.state
+                plan = self._evolve(k, v, u, best)
+                if plan is not None:
+                    self.evolve_won = True
+                    return plan, float(self.rate(k, v, u, plan[None])[0])
+                self.rng.bit_generator.state = state
         return best, best_score
 
     def _restarts(self, k: int, v, u, best: np.ndarray, best_score: float, settle: int) -> tuple[np.ndarray, float]:
@@ -537,26 +551,29 @@ class DefaultMPC(_MPC):
             return best, best_score, False
         headed, plan = self._heads(k, v, u, hz)
         if plan is None:
-            plan = self._evolve(k, v, u, best)
-        if plan is None:
             self.rng.bit_generator.state = state
             return best, best_score, headed
         return plan, float(self.rate(k, v, u, plan[None])[0]), headed
 
     def _evolve(self, k: int, v, u, best: np.ndarray) -> np.ndarray | None:
-        """The last resort of a first solve: an evolutionary search over sparse plans (config:
-        evolve_rounds), from `best` and random plans with a few inputs above u_min; the first plan
-        predicted to succeed, or None."""
+        """The first solve's evolutionary search over sparse plans (config: evolve_rounds), from
+        `best` and random plans with a few inputs above u_min; the first plan predicted to succeed,
+        or None."""
         c = self.cfg.controller
+        if c.evolve_rounds == 0:
+            return None
         hz, nc = best.shape
         lo, hi, rng = self.lo, self.hi, self.rng
-        b = c.candidates
-        n_keep = max(2, int(round(c.elite_fraction * b)))
+        b = max(2, c.candidates)
+        n_keep = min(b, max(2, int(round(c.elite_fraction * b))))
+        # a weight above any value of the inner terms, so that the ranking stays lexicographic
+        # however many fires a run can hold
+        span = 2 * (3 * EVOLVE_STEP + EVOLVE_STEP * (self.net.v1.size + self.net.v2.size) * (hz + 1 + self.seen.sum())) + 1
 
         def score(plans):
             f = self.counts(k, _chunked(lambda x: self.predict(k, v, u, x), plans))
             ok, i1 = meets_criterion(f), phase_met(f[:, 0], f[:, 1])
-            s = EVOLVE_SUCCESS * ok + EVOLVE_I1 * i1 + np.where(
+            s = span * (2 * ok + i1) + np.where(
                 i1, f[:, 3] - 2 * f[:, 2], EVOLVE_STEP * np.minimum(f[:, 0], 3) - EVOLVE_STEP * 2 / 3 * f[:, 1])
             # ties broken at random: equal scores are common and the population must not collapse on one
             return ok, s + 1e-3 * rng.random(len(s))
@@ -569,7 +586,7 @@ class DefaultMPC(_MPC):
             pop[i, hh, jj] = np.where(rng.random(n) < 0.5, rng.uniform(lo, hi, n), hi)
         ok, s = score(pop)
         rows = np.arange(hz)
-        for self.evolve_run in range(1, c.evolve_rounds + 1):
+        for gen in range(1, c.evolve_rounds + 1):
             if ok.any() or self.cancelled():
                 break
             kids = pop[np.argsort(-s)[:n_keep]][rng.integers(n_keep, size=b)]
@@ -578,8 +595,8 @@ class DefaultMPC(_MPC):
                 idx = np.flatnonzero(times > r)
                 hh, jj, op = rng.integers(hz, size=idx.size), rng.integers(nc, size=idx.size), rng.random(idx.size)
                 cur = kids[idx, hh, jj]
-                step = np.clip(cur + rng.normal(0, 8, idx.size), lo, hi)
-                sh = op >= 0.85  # one V_ctrl neuron's row shifted by a step, below
+                step = np.clip(cur + rng.normal(0, EVOLVE_MOVE * (hi - lo), idx.size), lo, hi)
+                sh = op >= 0.85  # one V_ctrl neuron's row rotated by a step, below
                 kids[idx, hh, jj] = np.where(op < 0.35, hi, np.where(op < 0.6, lo, np.where(sh, cur, step)))
                 if sh.any():
                     i, j = idx[sh], jj[sh]
@@ -589,6 +606,7 @@ class DefaultMPC(_MPC):
             allp, alls, allok = np.concatenate([pop, kids]), np.concatenate([s, ks]), np.concatenate([ok, kok])
             order = np.argsort(-alls)[:b]
             pop, s, ok = allp[order], alls[order], allok[order]
+            self.evolve_run = gen
         return pop[int(np.flatnonzero(ok)[0])].copy() if ok.any() else None
 
     def _blocks(self, hz: int, groups, starts, durations) -> np.ndarray:
@@ -650,7 +668,7 @@ class DefaultMPC(_MPC):
             self.searches += 1
             best, best_score = self._search(k, v, u, start, rounds, settle)
             if settle is not None:
-                went_on, self.restarts_run, self.evolve_run = self.rounds_run - settle, 0, 0
+                went_on, self.restarts_run = self.rounds_run - settle, 0
                 best, best_score, headed = self._rescue(k, v, u, best, best_score, settle, hz)
             if c.refine_iterations > 0:
                 cand = self._refine(k, v, u, best)
@@ -660,16 +678,21 @@ class DefaultMPC(_MPC):
                     self.refined += 1
             if settle is not None and self.cancelled():
                 self.rescue_note = "the first solve was cut short by a stop signal"
-            elif settle is not None and (went_on > 0 or self.restarts_run or headed or self.evolve_run):
+            elif settle is not None and (went_on > 0 or self.restarts_run or headed or self.evolve_run or self.evolve_won):
                 outcome = "succeed" if self._succeeds(k, v, u, best) else "fail"
                 n = self.restarts_run
                 restarts = f"{n} restart{'s' if n > 1 else ''} (controller.rescue_restarts)" if n else "no restart"
-                head = ", then searched I1 alone (controller.head_rounds)" if headed else ""
-                if self.evolve_run:
-                    head += f", then evolved sparse plans for {self.evolve_run} generations (controller.evolve_rounds)"
-                self.rescue_note = (f"the first plan was predicted to fail after {settle} search rounds; the search went on "
-                                    f"for {went_on} more (controller.rescue_rounds), {restarts}{head}: "
-                                    f"the plan taken is predicted to {outcome}")
+                g = self.evolve_run
+                parts = [f"evolved sparse plans for {g} generation{'s' if g != 1 else ''} (controller.evolve_rounds)"
+                         + ("" if self.evolve_won else " in vain")] if (g or self.evolve_won) else []
+                if went_on:
+                    parts.append(f"the search went on for {went_on} more (controller.rescue_rounds), {restarts}")
+                elif n:
+                    parts.append(restarts)
+                if headed:
+                    parts.append("searched I1 alone (controller.head_rounds)")
+                self.rescue_note = (f"the first plan was predicted to fail after {settle} search rounds; "
+                                    f"{', then '.join(parts)}: the plan taken is predicted to {outcome}")
         if pred is None or best is not start:
             pred = m.trajectory(v, u, best)
         self.plan = best

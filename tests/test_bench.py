@@ -37,7 +37,7 @@ def test_quick_controller_part_measures_both_controllers_against_the_paper(contr
             assert row["paper_solve_ms"] == paper_s * 1e3
             assert row["speedup_vs_paper"] == pytest.approx(row["paper_solve_ms"] / row["median_solve_ms"])
             assert row["success_rate"] in (0.0, 1.0)
-    # README: seed 0 of paper-n15 is won only by the first solve's last rescue stage (the evolution).
+    # README: seed 0 of paper-n15 is won by the first solve's evolutionary search (and by no other stage).
     assert c["paper-n15/default"]["success_rate"] == 1.0
 
 

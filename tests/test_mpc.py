@@ -508,23 +508,49 @@ def evolved(seed, rounds, extra=EVOLVE_ONLY):
 def test_the_evolution_wins_where_the_first_search_fails():
     # paper-n15 seed 0: the 80-round first search ends predicted to fail (as do the long search,
     # the restarts and the head search, above)
-    cfg, ctl, v, u = evolved(0, 0)
-    assert not ctl._succeeds(0, v, u, ctl.plan) and ctl.rescue_note is None
+    cfg, ctl, v, u = evolved(0, 0, EVOLVE_ONLY + ["controller.rescue_rounds=1"])  # the rescue on, the evolution off
+    assert not ctl._succeeds(0, v, u, ctl.plan) and "evolved" not in ctl.rescue_note
+    assert ctl.rescue_note.endswith("the search went on for 1 more (controller.rescue_rounds), no restart: "
+                                    "the plan taken is predicted to fail")
     cfg, ctl, v, u = evolved(0, 400)
     assert ctl._succeeds(0, v, u, ctl.plan), ctl.rescue_note
-    assert "evolved sparse plans" in ctl.rescue_note and ctl.rescue_note.endswith("predicted to succeed")
-    assert 0 < ctl.evolve_run < 400  # it stopped at the first plan predicted to succeed
+    g = ctl.evolve_run
+    assert ctl.rescue_note == ("the first plan was predicted to fail after 80 search rounds; evolved sparse plans for "
+                               f"{g} generations (controller.evolve_rounds): the plan taken is predicted to succeed")
+    assert 1 < g < 400  # it stopped at the first plan predicted to succeed, and counts the generations it ran:
+    cfg, short, v, u = evolved(0, g - 1)
+    assert not short._succeeds(0, v, u, short.plan) and short.evolve_run == g - 1
+    assert short.rescue_note.endswith(f"{g - 1} generations (controller.evolve_rounds) in vain: the plan taken is predicted to fail")
     a1, b1, a2, b2 = predicted_fires(ctl, v, u, ctl.plan)
     assert a1 > 0 and a1 >= 2 * b1 and b2 > 0 and b2 >= 2 * a2, (a1, b1, a2, b2)
     assert ctl.plan.min() >= ctl.lo and ctl.plan.max() <= ctl.hi
 
 
-def test_no_evolution_where_an_earlier_stage_succeeds_or_the_rescue_does_not_apply():
-    cfg, ctl, v, u = evolved(17, 400, HEADS + ["controller.head_rounds=40"])  # the head search wins here (above)
-    assert ctl._succeeds(0, v, u, ctl.plan) and ctl.evolve_run == 0 and "evolved" not in ctl.rescue_note
+def test_the_evolution_runs_before_the_long_search_and_spares_it():
+    # paper-n15 seed 0 at the default budgets: the 80-round plan fails, the evolution wins, and
+    # neither the long search, the restarts nor the head search run (they took ~20 s here)
+    cfg, ctl, v, u = first_solve_parts(0)
+    calls = count_rates(ctl)
+    ctl.act(0, v, u)
+    assert ctl._succeeds(0, v, u, ctl.plan)
+    assert ctl.rescue_note.startswith("the first plan was predicted to fail after 80 search rounds; evolved sparse plans")
+    assert "went on" not in ctl.rescue_note and calls[0] < 100  # 80 rounds, the start, the pulse plans' rates
+
+
+def test_no_evolution_where_the_first_search_succeeds_or_the_rescue_does_not_apply():
+    cfg, ctl, v, u = evolved(9, 400, RESTARTS)  # succeeds inside the first rounds (above)
+    assert ctl._succeeds(0, v, u, ctl.plan) and ctl.evolve_run == 0 and ctl.rescue_note is None
     for extra in (["clock.mode=realtime"], ["controller.noise_std=1.0", "controller.candidates=32"]):
         cfg, ctl, v, u = evolved(0, 400, EVOLVE_ONLY + extra)
         assert ctl.evolve_run == 0 and ctl.rescue_note is None
+    cfg, ctl, v, u = evolved(7, 400)  # unreachable
+    assert ctl.evolve_run == 0 and ctl.rescue_note is None
+
+
+@pytest.mark.parametrize("candidates", [1, 2])
+def test_the_evolution_runs_with_the_smallest_batches(candidates):
+    cfg, ctl, v, u = evolved(0, 3, EVOLVE_ONLY + [f"controller.candidates={candidates}"])
+    assert ctl.evolve_run == 3 and ctl.plan.min() >= ctl.lo and ctl.plan.max() <= ctl.hi
 
 
 def test_a_rescue_that_finds_nothing_leaves_the_whole_episode_as_it_was():
@@ -538,8 +564,8 @@ def test_a_rescue_that_finds_nothing_leaves_the_whole_episode_as_it_was():
         for k in range(1, 6):
             seq.append(ctl.act(k, ctl.pred_v[0] + (0.5 if k == 3 else 0.0), ctl.pred_u[0]))  # k = 3 off the path
         inputs.append(np.array(seq))
-    assert "I1 alone" in ctl.rescue_note and "evolved sparse plans for 2 generations" in ctl.rescue_note
-    assert ctl.rescue_note.endswith("predicted to fail")
+    assert "evolved sparse plans for 2 generations (controller.evolve_rounds) in vain, then the search went on" in ctl.rescue_note
+    assert "I1 alone" in ctl.rescue_note and ctl.rescue_note.endswith("predicted to fail")
     np.testing.assert_array_equal(inputs[0], inputs[1])
 
 

@@ -272,7 +272,7 @@ def test_info_counts_equal_the_messages_written(rec, capsys):
     assert "spikeloop/plant/potentials" in text and "finished" in text
     c = made["cfg"].controller
     assert out["run"]["inputs"] == [c.u_min, c.u_max]
-    assert f"inputs [{c.u_min:g}, {c.u_max:g}]" in text
+    assert f"input bounds [{c.u_min:g}, {c.u_max:g}] (controller.u_min, u_max)" in text
 
 
 def _png_size(path: Path) -> tuple[int, int]:
@@ -303,7 +303,7 @@ def test_report_table_and_plots(rec, tmp_path, capsys):
     assert cli.main(["report", str(path)]) == 0
     text = capsys.readouterr().out
     assert "5-9" in text and "10-14" in text and f"objective {ep.objective}" in text
-    assert f"inputs: bounds [{c.u_min:g}, {c.u_max:g}] (controller.u_min, u_max), requested [" in text
+    assert f"inputs: the plant's bounds [{c.u_min:g}, {c.u_max:g}] (controller.u_min, u_max), requested [" in text
 
 
 def test_report_of_a_different_controller_differs(tmp_path, capsys):

@@ -120,7 +120,7 @@ def render(s: dict[str, Any]) -> str:
             )
         lines.append(
             f"     T_s {run['t_s_ms']:g} ms, T_e {run['t_e_ms']:g} ms, dt {run['dt_ms']:g} ms, "
-            f"inputs [{run['inputs'][0]:g}, {run['inputs'][1]:g}], "
+            f"input bounds [{run['inputs'][0]:g}, {run['inputs'][1]:g}] (controller.u_min, u_max), "
             f"prefix {run['prefix']}, fingerprint {run['fingerprint']}, version {run['version']}"
         )
         st = s["steps"]

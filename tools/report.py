@@ -143,7 +143,7 @@ def _stats(x: np.ndarray) -> dict[str, Any]:
 
 def inputs_text(inputs: dict[str, Any]) -> str:
     """The input bounds of a run (controller.u_min, u_max) and the range of the currents requested in it."""
-    text = f"inputs: bounds [{inputs['u_min']:g}, {inputs['u_max']:g}] (controller.u_min, u_max)"
+    text = f"inputs: the plant's bounds [{inputs['u_min']:g}, {inputs['u_max']:g}] (controller.u_min, u_max)"
     req = inputs.get("requested")
     return text + (f", requested [{req[0]:g}, {req[1]:g}]" if req else ", no currents requested on record")
 
@@ -397,7 +397,7 @@ def plot_inputs(meta: RunMeta, data: FigureData, out: Path, formats=("png",)) ->
     for r, ax in enumerate(axes):
         _mark_phases(ax, meta, label=r == 0)
         ax.set_ylim(min(cc.u_min, 0.0), cc.u_max * 1.08)
-        # 0 marked where the bounds straddle it: a held neuron (below 0) reads apart from an undriven one
+        # 0 ticked, and lined where the bounds straddle it: a held neuron (below 0) reads apart from an undriven one
         ax.set_yticks(sorted({cc.u_min, 0.0, cc.u_max}) if rows > 1 else ax.get_yticks())
         if cc.u_min < 0:
             ax.axhline(0.0, color="0.6", lw=0.5, zorder=0)
