@@ -281,17 +281,17 @@ PULSE_CHUNK = 2048  # plans per rollout of the structured first plans: bounded m
 # HEAD_IGNITION per V1 fire in I2 (it is kept whatever it scores); one that does not, at most 0.
 HEAD_MET = 1000.0
 HEAD_IGNITION = 10.0
+# The evolutionary search's ranking (DefaultMPC._evolve): success first, then I1's criterion, then
+# V2 - 2 V1 in I2; short of I1, EVOLVE_STEP per V1 fire (up to 3) less EVOLVE_STEP * 2/3 per V2 fire.
+EVOLVE_STEP = 30.0
+# An entry's move, as a fraction of u_max - u_min (8 in [-10, 40]).
+EVOLVE_MOVE = 0.16
 # A plan's score under controller.noise_std, over the sampled noise paths: ROBUST_SUCCESS times
 # its chance of success, ROBUST_I1 times its chance of meeting I1's criterion, and its mean
 # score scaled by ROBUST_MEAN.  A weighted sum: on most plans the chances decide, but a mean
 # score over 600 better outweighs one path of success in 16.  Where no plan found has any chance
 # of success, the mean score alone would keep V1 quiet in I1, a certain failure (measured, with
 # the weights 0.3 and 0.03 of the mean, in README.md, "The unknown plant").
-# The evolutionary search's ranking (DefaultMPC._evolve): success first, then I1's criterion, then
-# V2 - 2 V1 in I2; short of I1, EVOLVE_STEP per V1 fire (up to 3) less EVOLVE_STEP * 2/3 per V2 fire.
-EVOLVE_STEP = 30.0
-# An entry's move, as a fraction of u_max - u_min (8 in [-10, 40]).
-EVOLVE_MOVE = 0.16
 ROBUST_SUCCESS = 1000.0
 ROBUST_I1 = 100.0
 ROBUST_MEAN = 0.1
@@ -320,7 +320,6 @@ class DefaultMPC(_MPC):
         self.searches = 0  # solves that ran the search (the rest followed the plan)
         self.rescue_note: str | None = None  # what the first solve did where its plan was predicted to fail
         self.evolve_run = 0  # generations of the first solve's evolutionary search (controller.evolve_rounds)
-        self.first_evolve = True  # it runs once, in the first solve's first search (not in its restarts)
         self.evolve_won = False  # its plan was taken
         # Whether the first search may go on, and restart, where its plan is
         # predicted to fail: the exact model tells, and searching on is worth
@@ -404,9 +403,11 @@ class DefaultMPC(_MPC):
             return False
         return bool(np.abs(v - self.pred_v[0]).max() <= tol and np.abs(u - self.pred_u[0]).max() <= tol)
 
-    def _search(self, k: int, v, u, best: np.ndarray, rounds: int, settle: int | None = None) -> tuple[np.ndarray, float]:
+    def _search(self, k: int, v, u, best: np.ndarray, rounds: int, settle: int | None = None,
+                evolve: bool = False) -> tuple[np.ndarray, float]:
         """Cross-entropy search from `best`; with `settle`, it stops after that many rounds
-        once its best plan is predicted to succeed."""
+        once its best plan is predicted to succeed, and with `evolve` (the first solve) it runs
+        the evolutionary search where its plan is predicted to fail after them."""
         c = self.cfg.controller
         hz, nc = best.shape
         lo, hi = self.lo, self.hi
@@ -432,11 +433,10 @@ class DefaultMPC(_MPC):
             elite = plans[order[:n_elite]]
             on = np.clip(0.7 * (elite > (lo + hi) / 2).mean(0) + 0.3 * on, 0.05, 0.95)
             mean, sd = elite.mean(0), np.maximum(elite.std(0), (hi - lo) / 20)
-            if settle is not None and r == settle - 1 and not ok and self.first_evolve:
+            if evolve and r == settle - 1 and not ok:
                 # the first solve's plan is predicted to fail after its rounds: the evolution
                 # first, which wins such networks in a fraction of the long search's time; where
                 # it finds nothing the search goes on as if it had not run
-                self.first_evolve = False
                 state = self.rng.bit_generator.state
                 plan = self._evolve(k, v, u, best)
                 if plan is not None:
@@ -666,7 +666,7 @@ class DefaultMPC(_MPC):
                 rounds, settle = rounds + c.rescue_rounds, rounds
         if rounds > 0:
             self.searches += 1
-            best, best_score = self._search(k, v, u, start, rounds, settle)
+            best, best_score = self._search(k, v, u, start, rounds, settle, evolve=settle is not None)
             if settle is not None:
                 went_on, self.restarts_run = self.rounds_run - settle, 0
                 best, best_score, headed = self._rescue(k, v, u, best, best_score, settle, hz)
