@@ -1,6 +1,6 @@
 """Identification and control with an identified model, measured (seeds 0:10, paper-n15 / paper-n30).
 
-    OMP_NUM_THREADS=1 python -m spikeloop.benchmarks.identification [--part ident|control|robust|all] [--seeds 0:10]
+    OMP_NUM_THREADS=1 python -m spikeloop.benchmarks.identification [--part ident|control|robust|stimulated|all] [--seeds 0:10]
 """
 
 from __future__ import annotations
@@ -16,24 +16,34 @@ from spikeloop import config, episode, identify, plant
 NOISY = ["noise.current_std=1.0", "noise.v_std=0.5", "neuron.jitter=0.1"]
 
 
-def explore(preset, seed, ms, extra):
-    over = [f"task.t_e={ms}", f"task.t_s={ms / 2:g}"]
+def explore(preset, seed, ms, extra, start=()):
+    """A random-controller run of ms control steps after its initialisation (with `start`'s overrides)."""
+    over = [f"task.t_e={ms}", f"task.t_s={ms / 2:g}", *start]
     cfg = config.load(preset, over)
     pc = config.load(preset, over + extra)
     return episode.run(cfg, seed, "random", plant_cfg=pc), pc
 
 
-def ident_rows(presets, seeds):
-    cases = [("noiseless, known neurons", [], True, (50, 2000)),
-             ("noiseless, estimated", [], False, (50, 2000)),
-             ("noise + jitter, estimated", NOISY, False, (250, 500, 1000, 2000))]
+def ident_rows(presets, seeds, stimulated=False):
+    """Identification against recording length.  The stimulated rows count the whole recording,
+    its 200 ms stimulated start included (identify.STIMULATED_START); the others its control
+    time, after the default 10 ms initialisation."""
+    if stimulated:
+        start = identify.STIMULATED_START
+        k0 = config.load(presets[0], list(start)).init.steps
+        cases = [("noise + jitter, estimated, stimulated start", NOISY, False, (500, 1000, 2000))]
+    else:
+        start, k0 = (), 0
+        cases = [("noiseless, known neurons", [], True, (50, 2000)),
+                 ("noiseless, estimated", [], False, (50, 2000)),
+                 ("noise + jitter, estimated", NOISY, False, (250, 500, 1000, 2000))]
     rows = []
     for preset in presets:
         for name, extra, known, lengths in cases:
             for ms in lengths:
                 rs, secs = [], []
                 for seed in seeds:
-                    ep, pc = explore(preset, seed, ms, extra)
+                    ep, pc = explore(preset, seed, ms - k0, extra, start)
                     truth = plant.jittered_params(pc, ep.net.n, seed)
                     t0 = time.perf_counter()
                     fit = identify.from_episode(ep, params=truth if known else None)
@@ -99,6 +109,26 @@ def robust_rows(presets, seeds):
     return rows
 
 
+def stimulated_control_rows(presets, seeds):
+    """The noise + jitter plant, planning against the noise, with the model identified from 2 s
+    of a recording with a stimulated start, beside the true network, in one run."""
+    rows = []
+    k0 = config.load(presets[0], list(identify.STIMULATED_START)).init.steps
+    for preset in presets:
+        cfg = config.load(preset, ["controller.noise_std=1.0"])
+        noisy = config.load(preset, NOISY)
+        res = {"noise + jitter (true network, nominal neurons), against the noise": [],
+               "noise + jitter (identified model, 2 s with a stimulated start), against the noise": []}
+        for seed in seeds:
+            res["noise + jitter (true network, nominal neurons), against the noise"].append(
+                episode.run(cfg, seed, "default", plant_cfg=noisy))
+            ep, _ = explore(preset, seed, 2000 - k0, NOISY, identify.STIMULATED_START)
+            res["noise + jitter (identified model, 2 s with a stimulated start), against the noise"].append(
+                episode.run(cfg, seed, "default", plant_cfg=noisy, model=identify.from_episode(ep).model))
+        rows += summary_rows(preset, res)
+    return rows
+
+
 def summary_rows(preset, res):
     rows = []
     for k, eps in res.items():
@@ -114,7 +144,7 @@ def main():
     from spikeloop.benchmarks.realtime import parse_seeds
 
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", default="all", choices=["ident", "control", "robust", "all"])
+    ap.add_argument("--part", default="all", choices=["ident", "control", "robust", "stimulated", "all"])
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 10), metavar="A:B")
     ap.add_argument("--presets", default="paper-n15,paper-n30")
     a = ap.parse_args()
@@ -125,6 +155,9 @@ def main():
         control_rows(presets, seeds)
     if a.part in ("robust", "all"):
         robust_rows(presets, seeds)
+    if a.part in ("stimulated", "all"):
+        ident_rows(presets, seeds, stimulated=True)
+        stimulated_control_rows(presets, seeds)
 
 
 if __name__ == "__main__":

@@ -115,6 +115,21 @@ def test_plant_set_and_identify(capsys):
     assert "--identify 5" in capsys.readouterr().err
 
 
+def test_identify_after_a_stimulated_start_finds_the_edges_no_input_reaches(capsys):
+    # seed 1: neurons 5, 7 and 8 never fire under control, so 300 ms of it misses their out-edges
+    argv = ["evaluate", "paper-n15", "--seeds", "1:2", "--controller", "none", "--no-progress", "--json", "--identify", "300"]
+    assert cli.main(argv) == 0
+    plain = json.loads(capsys.readouterr().out)["identification"]
+    assert not plain["stimulated_start"] and plain["recall_mean"] < 0.8 and plain["recall_identifiable_mean"] == 1.0
+    assert cli.main([*argv, "--stimulated-start"]) == 0
+    ident = json.loads(capsys.readouterr().out)["identification"]
+    assert ident["stimulated_start"] and ident["precision_mean"] == 1.0 and ident["recall_mean"] == 1.0, ident
+    assert cli.main(["evaluate", "paper-n15", "--seeds", "1:2", "--identify", "210", "--stimulated-start"]) == 2
+    assert "give at least 220 ms (its start takes 200)" in capsys.readouterr().err
+    assert cli.main(["evaluate", "paper-n15", "--seeds", "1:2", "--stimulated-start"]) == 2
+    assert "give --identify" in capsys.readouterr().err
+
+
 def test_the_report_says_whether_the_controller_plans_against_the_plants_process_noise(capsys):
     small = ["--no-progress", "--seeds", "1:2", "--plant-set", "noise.current_std=0.5"] + sum(
         (["--set", s] for s in SETS + ["controller.pulse_keep=0", "controller.first_search_rounds=2",

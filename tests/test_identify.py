@@ -91,7 +91,25 @@ def test_silent_neurons_are_reported_and_their_out_edges_are_not_guessed():
     r = identify.compare(fit.model, ep.net, fires=fit.fires, min_fires=3)
     assert r["precision"] == 1.0 and r["recall_identifiable"] == 1.0 and r["recall"] < 1.0, r
     assert not np.isin(fit.model.src, [5, 7, 8]).any()
+    from spikeloop.tools.identify import render
 
+    text = render({"n": 15, "steps": 410, "model": "m.json", "fit": fit.quality})
+    assert "a recording whose start drives every neuron finds them: --set init.steps=200 --set init.amplitude=20" in text, text
+
+
+
+def test_a_stimulated_start_finds_the_edges_out_of_neurons_no_input_reaches():
+    # seed 1 again, with the start that drives every neuron: 5, 7 and 8 fire there, and the
+    # edges out of them, missed above, are found from those fires alone
+    start = list(identify.STIMULATED_START)
+    ep = exploration(config.load("paper-n15", EXPLORE + start), 1)
+    k0 = config.load("paper-n15", start).init.steps
+    assert not identify.detect_fires(ep.v_measured[k0 + 50:])[:, [5, 7, 8]].any()  # silent once the start's activity dies
+    fit = identify.from_episode(ep)
+    assert fit.quality["silent_neurons"] == []
+    r = identify.compare(fit.model, ep.net, fires=fit.fires, min_fires=3)
+    assert r["precision"] == 1.0 and r["recall"] == 1.0 and r["weight_max_error"] < 1e-3, r
+    assert np.isin(fit.model.src, [5, 7, 8]).any()
 
 def test_the_model_round_trips_through_model_json(noiseless, tmp_path):
     _, ep = noiseless

@@ -80,16 +80,30 @@ def summarize(rows: list[dict[str, Any]], solve_ms: Iterable[np.ndarray]) -> dic
     }
 
 
-def identified(plant_cfg: config.Config, seed: int, explore_ms: float):
-    """A model identified from `explore_ms` of the random controller on the plant, and how it compares."""
+def stimulated(cfg: config.Config) -> config.Config:
+    """cfg with identify.STIMULATED_START: an initialisation that drives every neuron."""
+    import dataclasses
+
+    from spikeloop import identify
+
+    for text in identify.STIMULATED_START:
+        (sec, key), value = config.parse_override(text)
+        cfg = cfg.replace(**{sec: dataclasses.replace(getattr(cfg, sec), **{key: value})})
+    return cfg
+
+
+def identified(plant_cfg: config.Config, seed: int, explore_ms: float, stimulate: bool = False):
+    """A model identified from `explore_ms` of the random controller on the plant (with
+    `stimulate`, `explore_ms` in all, the stimulated start first), and how it compares."""
     import dataclasses
 
     from spikeloop import identify
     from spikeloop.plant import jittered_params
 
     dt = plant_cfg.neuron.dt
-    steps = max(2, int(explore_ms / dt))  # whole steps, and a schedule the config accepts
-    explore = plant_cfg.replace(task=dataclasses.replace(plant_cfg.task, t_e=steps * dt, t_s=(steps // 2) * dt))
+    explore = stimulated(plant_cfg) if stimulate else plant_cfg
+    steps = max(2, int(explore_ms / dt) - (explore.init.steps if stimulate else 0))  # whole steps, a schedule the config accepts
+    explore = explore.replace(task=dataclasses.replace(explore.task, t_e=steps * dt, t_s=(steps // 2) * dt))
     ep = episode.run(explore, seed, "random", plant_cfg=explore)
     fit = identify.from_episode(ep)
     quality = identify.compare(fit.model, ep.net, jittered_params(plant_cfg, ep.net.n, seed), min_fires=3, fires=fit.fires)
@@ -101,16 +115,18 @@ NOISE_AWARE = ("default", "search", "tdu")
 
 
 def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool = True,
-             plant_cfg: config.Config | None = None, identify_ms: float | None = None) -> dict[str, Any]:
+             plant_cfg: config.Config | None = None, identify_ms: float | None = None,
+             stimulate: bool = False) -> dict[str, Any]:
     """Table I over `seeds`: the controller (planning with cfg, or with a model identified from
-    `identify_ms` of exploration) on the plant (plant_cfg, default cfg), beside no control."""
+    `identify_ms` of exploration, with `stimulate` a stimulated start first) on the plant
+    (plant_cfg, default cfg), beside no control."""
     rows, times, base_rows, base_times, fits = [], [], [], [], []
     pcfg = cfg if plant_cfg is None else plant_cfg
     bar = console.progress(total=len(seeds), desc=f"{cfg.name} {controller}", unit="seed") if progress else None
     for seed in seeds:
         model = None
         if identify_ms is not None:
-            model, quality = identified(pcfg, seed, identify_ms)
+            model, quality = identified(pcfg, seed, identify_ms, stimulate)
             fits.append(quality)
         ep = episode.run(cfg, seed, controller, plant_cfg=plant_cfg, model=model)
         rows.append(seed_row(ep))
@@ -128,7 +144,7 @@ def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool =
     if pcfg.noise.current_std > 0 and controller in NOISE_AWARE:
         out["process_noise"] = {"plant_std": pcfg.noise.current_std, "planned_std": cfg.controller.noise_std}
     if identify_ms is not None:
-        out["identification"] = {"explore_ms": identify_ms, "per_seed": fits, **{
+        out["identification"] = {"explore_ms": identify_ms, "stimulated_start": stimulate, "per_seed": fits, **{
             f"{k}_mean": float(np.mean([f[k] for f in fits])) for k in ("precision", "recall", "recall_identifiable")}}
     out.update(summarize(rows, times))
     out["per_seed"] = rows
@@ -164,7 +180,8 @@ def render(res: dict[str, Any]) -> str:
         *(["  the plant differs from the controller's model in: " + ", ".join(
             f"{k} {a!r} -> {b!r}" for k, (a, b) in res["plant_differs"].items())] if res.get("plant_differs") else []),
         *([_noise_line(res["process_noise"])] if res.get("process_noise") else []),
-        *([f"  planning with models identified from {res['identification']['explore_ms']:g} ms of random input: "
+        *([f"  planning with models identified from {res['identification']['explore_ms']:g} ms of random input"
+           + (" (its start stimulated every neuron)" if res["identification"].get("stimulated_start") else "") + ": "
            f"edge precision {res['identification']['precision_mean']:.3f}, recall {res['identification']['recall_mean']:.3f} "
            f"(of identifiable edges {res['identification']['recall_identifiable_mean']:.3f}), means over seeds"]
           if res.get("identification") else []),
@@ -220,6 +237,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="override a field of the plant only (a model mismatch, noise, jitter; repeatable)")
     ap.add_argument("--identify", type=float, default=None, metavar="MS",
                     help="plan with a model identified from MS ms of the random controller on the plant, not the true network")
+    ap.add_argument("--stimulated-start", action="store_true",
+                    help="--identify: begin the exploration with a start that drives every neuron (200 of its ms), "
+                         "so that neurons no input reaches fire and their out-edges are found")
     ap.add_argument("--device", default=None, help="controller device: cpu or cuda (falls back to cpu)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar (there is none anyway unless stderr is a terminal)")
@@ -232,6 +252,14 @@ def main(args: argparse.Namespace) -> int:
         plant_cfg = config.load(args.config, sets + args.plant_sets) if args.plant_sets else None
         if args.identify is not None and not (math.isfinite(args.identify) and args.identify >= 20):
             raise ConfigError(f"--identify {args.identify:g}: give a finite number of ms, at least 20 (the exploration's length)")
+        if args.stimulated_start:
+            if args.identify is None:
+                raise ConfigError("--stimulated-start: it starts the exploration of --identify MS; give --identify")
+            start = stimulated(plant_cfg or cfg)
+            start_ms = start.init.steps * start.neuron.dt
+            if args.identify < start_ms + 20:
+                raise ConfigError(f"--identify {args.identify:g} with --stimulated-start: give at least {start_ms + 20:g} ms "
+                                  f"(its start takes {start_ms:g})")
         seeds = parse_seeds(args.seeds)
         from spikeloop import controllers
 
@@ -241,7 +269,8 @@ def main(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"spikeloop evaluate: {exc}", file=sys.stderr)
         return 2
-    res = evaluate(cfg, seeds, name, progress=not args.no_progress, plant_cfg=plant_cfg, identify_ms=args.identify)
+    res = evaluate(cfg, seeds, name, progress=not args.no_progress, plant_cfg=plant_cfg, identify_ms=args.identify,
+                   stimulate=args.stimulated_start)
     print(json.dumps(res) if args.json else render(res))
     return 0
 
