@@ -28,22 +28,21 @@ def ident_rows(presets, seeds, stimulated=False):
     """Identification against recording length.  The stimulated rows count the whole recording,
     its 200 ms stimulated start included (identify.STIMULATED_START); the others its control
     time, after the default 10 ms initialisation."""
+    start = identify.STIMULATED_START if stimulated else ()
     if stimulated:
-        start = identify.STIMULATED_START
-        k0 = config.load(presets[0], list(start)).init.steps
         cases = [("noise + jitter, estimated, stimulated start", NOISY, False, (500, 1000, 2000))]
     else:
-        start, k0 = (), 0
         cases = [("noiseless, known neurons", [], True, (50, 2000)),
                  ("noiseless, estimated", [], False, (50, 2000)),
                  ("noise + jitter, estimated", NOISY, False, (250, 500, 1000, 2000))]
     rows = []
     for preset in presets:
+        start_ms = start_length(preset) if stimulated else 0.0
         for name, extra, known, lengths in cases:
             for ms in lengths:
                 rs, secs = [], []
                 for seed in seeds:
-                    ep, pc = explore(preset, seed, ms - k0, extra, start)
+                    ep, pc = explore(preset, seed, ms - start_ms, extra, start)
                     truth = plant.jittered_params(pc, ep.net.n, seed)
                     t0 = time.perf_counter()
                     fit = identify.from_episode(ep, params=truth if known else None)
@@ -109,12 +108,19 @@ def robust_rows(presets, seeds):
     return rows
 
 
+def start_length(preset):
+    """The stimulated start's length in ms."""
+    c = config.load(preset, list(identify.STIMULATED_START))
+    return c.init.steps * c.neuron.dt
+
+
 def stimulated_control_rows(presets, seeds):
     """The noise + jitter plant, planning against the noise, with the model identified from 2 s
-    of a recording with a stimulated start, beside the true network, in one run."""
+    of a recording with a stimulated start, beside the true network (robust_rows' row, run
+    again here so that both come from the same code)."""
     rows = []
-    k0 = config.load(presets[0], list(identify.STIMULATED_START)).init.steps
     for preset in presets:
+        k0 = start_length(preset)
         cfg = config.load(preset, ["controller.noise_std=1.0"])
         noisy = config.load(preset, NOISY)
         res = {"noise + jitter (true network, nominal neurons), against the noise": [],

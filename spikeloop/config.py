@@ -687,10 +687,19 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 def load(spec: str, overrides: list[str] | tuple[str, ...] = ()) -> Config:
     """Load a preset name or TOML path, apply ``--set`` overrides, validate."""
     data, name = _load_raw(spec)
+    return from_dict(_overridden(data, overrides), name=name)
+
+
+def with_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Config:
+    """cfg with ``--set`` overrides applied, coerced and validated as by load."""
+    return from_dict(_overridden(cfg.to_dict(), overrides), name=cfg.name)
+
+
+def _overridden(data: dict[str, Any], overrides) -> dict[str, Any]:
     for text in overrides:
         (sec, key), value = parse_override(text)
         data.setdefault(sec, {})[key] = value
-    return from_dict(data, name=name)
+    return data
 
 
 # What a private plant withholds from its RunInfo, and so from the bus and its

@@ -66,12 +66,18 @@ NOISE_MIN_STEPS = 200
 # multiple of the v estimate may be measurement noise only.
 V_NOISE_LEAK = 0.7
 # An exploration recording whose start drives every neuron: the initialisation (random currents
-# into every neuron, as the paper's) lengthened to 200 ms at twice the default amplitude.  A
+# into every neuron, as the paper's) lengthened to 200 steps at twice the default amplitude.  A
 # neuron that no excitatory path from V_ctrl reaches never fires under any control input, so
 # edges out of it are found only from such a start.  Chosen on paper-n15 seeds 100:110 (noise +
 # jitter, 2 s in all): 50 or 100 steps at amplitude 15-30 left a recall of 0.89-0.94 on some
 # seeds, 200 steps at 20 0.98 at least, 400 steps 1.0.
-STIMULATED_START = ("init.steps=200", "init.amplitude=20")
+START_STEPS, START_AMPLITUDE = 200, 20.0
+STIMULATED_START = (f"init.steps={START_STEPS}", f"init.amplitude={START_AMPLITUDE:g}", "init.distribution='uniform'")
+
+
+def stimulated_start(init) -> bool:
+    """Whether an initialisation (a config's `init`) drives every neuron at least as STIMULATED_START does."""
+    return init.distribution == "uniform" and init.steps >= START_STEPS and init.amplitude >= START_AMPLITUDE
 
 
 @dataclass

@@ -118,3 +118,12 @@ class TestConfig:
         cfg = cfg_sizes((4, 4, 4))
         assert cfg.network.inhibitory is None
         assert config.from_json(cfg.to_json()) == cfg
+
+
+def test_overrides_on_a_loaded_config_are_coerced_and_validated_as_by_load():
+    cfg = config.load("paper-n30", ["noise.current_std=1.0"])
+    out = config.with_overrides(cfg, ["init.amplitude=20", "init.steps=200"])
+    assert out.to_json() == config.load("paper-n30", ["noise.current_std=1.0", "init.amplitude=20", "init.steps=200"]).to_json()
+    assert isinstance(out.init.amplitude, float) and out.name == "paper-n30" and cfg.init.steps == 10
+    with pytest.raises(config.ConfigError):
+        config.with_overrides(cfg, ["init.steps=-1"])

@@ -115,7 +115,15 @@ def test_plant_set_and_identify(capsys):
     assert "--identify 5" in capsys.readouterr().err
 
 
-def test_identify_after_a_stimulated_start_finds_the_edges_no_input_reaches(capsys):
+def test_identify_after_a_stimulated_start_finds_the_edges_no_input_reaches(capsys, monkeypatch):
+    runs = []
+    real_run = evaluate.episode.run
+
+    def run(cfg, seed, controller=None, **kw):
+        runs.append((controller, cfg))
+        return real_run(cfg, seed, controller, **kw)
+
+    monkeypatch.setattr(evaluate.episode, "run", run)
     # seed 1: neurons 5, 7 and 8 never fire under control, so 300 ms of it misses their out-edges
     argv = ["evaluate", "paper-n15", "--seeds", "1:2", "--controller", "none", "--no-progress", "--json", "--identify", "300"]
     assert cli.main(argv) == 0
@@ -124,6 +132,11 @@ def test_identify_after_a_stimulated_start_finds_the_edges_no_input_reaches(caps
     assert cli.main([*argv, "--stimulated-start"]) == 0
     ident = json.loads(capsys.readouterr().out)["identification"]
     assert ident["stimulated_start"] and ident["precision_mean"] == 1.0 and ident["recall_mean"] == 1.0, ident
+    explorations = [c for name, c in runs if name == "random"]
+    assert [(c.init.steps, c.n_steps) for c in explorations] == [(10, 300), (200, 100)]  # 300 ms in all with the start
+    assert all(c.init.steps == 10 for name, c in runs if name != "random")  # the episodes scored keep the plant's start
+    with pytest.raises(ValueError, match="leave 0 control steps"):
+        evaluate.identified(config.load("paper-n15"), 1, 200, stimulate=True)
     assert cli.main(["evaluate", "paper-n15", "--seeds", "1:2", "--identify", "210", "--stimulated-start"]) == 2
     assert "give at least 220 ms (its start takes 200)" in capsys.readouterr().err
     assert cli.main(["evaluate", "paper-n15", "--seeds", "1:2", "--stimulated-start"]) == 2

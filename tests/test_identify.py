@@ -93,9 +93,11 @@ def test_silent_neurons_are_reported_and_their_out_edges_are_not_guessed():
     assert not np.isin(fit.model.src, [5, 7, 8]).any()
     from spikeloop.tools.identify import render
 
-    text = render({"n": 15, "steps": 410, "model": "m.json", "fit": fit.quality})
+    text = render({"n": 15, "steps": 410, "model": "m.json", "fit": fit.quality, "stimulated_start": False})
     assert "a recording whose start drives every neuron finds them: --set init.steps=200 --set init.amplitude=20" in text, text
-
+    # a recording that had that start is not told to have it
+    text = render({"n": 15, "steps": 410, "model": "m.json", "fit": fit.quality, "stimulated_start": True})
+    assert "silent neurons" in text and "--set init.steps" not in text, text
 
 
 def test_a_stimulated_start_finds_the_edges_out_of_neurons_no_input_reaches():
@@ -110,6 +112,9 @@ def test_a_stimulated_start_finds_the_edges_out_of_neurons_no_input_reaches():
     r = identify.compare(fit.model, ep.net, fires=fit.fires, min_fires=3)
     assert r["precision"] == 1.0 and r["recall"] == 1.0 and r["weight_max_error"] < 1e-3, r
     assert np.isin(fit.model.src, [5, 7, 8]).any()
+    assert identify.stimulated_start(config.load("paper-n15", start).init)
+    assert not identify.stimulated_start(config.load("paper-n15").init)
+
 
 def test_the_model_round_trips_through_model_json(noiseless, tmp_path):
     _, ep = noiseless

@@ -17,7 +17,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from spikeloop import config, episode, objective
+from spikeloop import config, episode, identify, objective
 from spikeloop.config import ConfigError
 from spikeloop.network import reachability
 
@@ -80,29 +80,19 @@ def summarize(rows: list[dict[str, Any]], solve_ms: Iterable[np.ndarray]) -> dic
     }
 
 
-def stimulated(cfg: config.Config) -> config.Config:
-    """cfg with identify.STIMULATED_START: an initialisation that drives every neuron."""
-    import dataclasses
-
-    from spikeloop import identify
-
-    for text in identify.STIMULATED_START:
-        (sec, key), value = config.parse_override(text)
-        cfg = cfg.replace(**{sec: dataclasses.replace(getattr(cfg, sec), **{key: value})})
-    return cfg
-
-
 def identified(plant_cfg: config.Config, seed: int, explore_ms: float, stimulate: bool = False):
-    """A model identified from `explore_ms` of the random controller on the plant (with
-    `stimulate`, `explore_ms` in all, the stimulated start first), and how it compares."""
+    """A model identified from `explore_ms` of the random controller on the plant after its
+    initialisation, or, with `stimulate`, from `explore_ms` in all, the first of them the
+    stimulated start (identify.STIMULATED_START, in place of the plant's initialisation)."""
     import dataclasses
 
-    from spikeloop import identify
     from spikeloop.plant import jittered_params
 
     dt = plant_cfg.neuron.dt
-    explore = stimulated(plant_cfg) if stimulate else plant_cfg
-    steps = max(2, int(explore_ms / dt) - (explore.init.steps if stimulate else 0))  # whole steps, a schedule the config accepts
+    explore = config.with_overrides(plant_cfg, identify.STIMULATED_START) if stimulate else plant_cfg
+    steps = int(explore_ms / dt) - (explore.init.steps if stimulate else 0)
+    if steps < 2:
+        raise ValueError(f"{explore_ms:g} ms of exploration leave {steps} control steps after the stimulated start")
     explore = explore.replace(task=dataclasses.replace(explore.task, t_e=steps * dt, t_s=(steps // 2) * dt))
     ep = episode.run(explore, seed, "random", plant_cfg=explore)
     fit = identify.from_episode(ep)
@@ -180,8 +170,9 @@ def render(res: dict[str, Any]) -> str:
         *(["  the plant differs from the controller's model in: " + ", ".join(
             f"{k} {a!r} -> {b!r}" for k, (a, b) in res["plant_differs"].items())] if res.get("plant_differs") else []),
         *([_noise_line(res["process_noise"])] if res.get("process_noise") else []),
-        *([f"  planning with models identified from {res['identification']['explore_ms']:g} ms of random input"
-           + (" (its start stimulated every neuron)" if res["identification"].get("stimulated_start") else "") + ": "
+        *([f"  planning with models identified from {res['identification']['explore_ms']:g} ms of exploration"
+           + (f" (its first {identify.START_STEPS} steps a start that drives every neuron, then random input)"
+              if res["identification"].get("stimulated_start") else " (random input after the initialisation)") + ": "
            f"edge precision {res['identification']['precision_mean']:.3f}, recall {res['identification']['recall_mean']:.3f} "
            f"(of identifiable edges {res['identification']['recall_identifiable_mean']:.3f}), means over seeds"]
           if res.get("identification") else []),
@@ -238,8 +229,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--identify", type=float, default=None, metavar="MS",
                     help="plan with a model identified from MS ms of the random controller on the plant, not the true network")
     ap.add_argument("--stimulated-start", action="store_true",
-                    help="--identify: begin the exploration with a start that drives every neuron (200 of its ms), "
-                         "so that neurons no input reaches fire and their out-edges are found")
+                    help="--identify: begin the exploration with a start that drives every neuron, so that neurons "
+                         f"no input reaches fire and their out-edges are found ({identify.START_STEPS} steps at amplitude "
+                         f"{identify.START_AMPLITUDE:g} in place of the plant's init.*; MS then counts them)")
     ap.add_argument("--device", default=None, help="controller device: cpu or cuda (falls back to cpu)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar (there is none anyway unless stderr is a terminal)")
@@ -255,7 +247,7 @@ def main(args: argparse.Namespace) -> int:
         if args.stimulated_start:
             if args.identify is None:
                 raise ConfigError("--stimulated-start: it starts the exploration of --identify MS; give --identify")
-            start = stimulated(plant_cfg or cfg)
+            start = config.with_overrides(plant_cfg or cfg, identify.STIMULATED_START)
             start_ms = start.init.steps * start.neuron.dt
             if args.identify < start_ms + 20:
                 raise ConfigError(f"--identify {args.identify:g} with --stimulated-start: give at least {start_ms + 20:g} ms "

@@ -104,9 +104,9 @@ def render(out: dict) -> str:
         lines.append(f"held-out one-step prediction of v over {q['holdout_steps']} steps: RMSE {q['holdout_rmse_mv']:.3g}, "
                      f"median |error| {q['holdout_median_abs_mv']:.3g} (holding v instead: RMSE {q['holdout_rmse_hold_mv']:.3g})")
     if q["silent_neurons"]:
-        lines.append(f"silent neurons (too few fires: their out-edges cannot be identified): {q['silent_neurons']}; "
-                     "a recording whose start drives every neuron finds them: "
-                     + " ".join(f"--set {o}" for o in identify.STIMULATED_START))
+        lines.append(f"silent neurons (too few fires: their out-edges cannot be identified): {q['silent_neurons']}"
+                     + ("" if out.get("stimulated_start") else "; a recording whose start drives every neuron finds them: "
+                        + " ".join(f"--set {o}" for o in identify.STIMULATED_START)))
     if "current_noise_std" in q:
         cur, vs = q["current_noise_std"], q["v_noise_std"]
         if cur > identify.V_NOISE_LEAK * vs + 0.05:
@@ -136,7 +136,8 @@ def main(args: argparse.Namespace) -> int:
         cfg, net = meta.config, meta.network
         fit = identify.identify(v, i_ext, net.ctrl, net.v1, net.v2, v_peak=cfg.neuron.v_peak, dt=cfg.neuron.dt,
                                 synapse=izhikevich.synapse_from(cfg), holdout=args.holdout)
-        out = {"model": str(args.out), "n": int(net.n), "steps": int(i_ext.shape[0]), "fit": fit.quality}
+        out = {"model": str(args.out), "n": int(net.n), "steps": int(i_ext.shape[0]), "fit": fit.quality,
+               "stimulated_start": identify.stimulated_start(cfg.init)}
         if args.truth:
             truth, params = truth_of(args, net.n)
             out["truth_of"] = args.truth

@@ -1,0 +1,140 @@
+"""Is a network winnable at all?  An offline search of whole plans, told everything in advance.
+
+For every seed it searches the input to V_ctrl over the whole run at once,
+open loop from the plant's true state at t = 0 and on the plant's own map
+(spikeloop.mpc.Model.fires_exact), for a plan that meets Table I's criterion.
+No controller has this: it sees the whole run before the run and has
+no time limit.  Its 512 plans start sparse (every input at u_min but a few
+entries), bang-bang and uniform; every generation copies the best 64 and
+mutates each copy in one to three entries (to u_max, to u_min, moved by
+N(0, 8), or a V_ctrl row rotated a step), and the best 512 of old and new go
+on.  They are ranked by success, then I1's criterion, then the margins
+(V1 - 2 V2 in I1 while it is not met, V2 - 2 V1 in I2 once it is).
+
+A win shows a successful input exists; a loss shows only that this search
+did not find one.  Run it on networks a controller wins too: where it
+misses those, its losses bound nothing.
+
+    python -m spikeloop.benchmarks.plan_oracle PRESET --seeds A:B [--generations 1000] [--restart 0] [--set FIELD=VALUE ...] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from spikeloop import config, episode, network
+from spikeloop.mpc import Model
+from spikeloop.objective import meets_criterion, targets_v1
+
+PLANS = 512
+ELITE = 64
+BATCH = 256  # plans a rollout
+
+
+def counts_and_scores(m: Model, v0, u0, seen, in_i1, plans, rng):
+    """(V1, V2 in I1, V1, V2 in I2) of every plan, with the fires already seen at t = 0, and its rank score."""
+    c = np.concatenate([_counts(m.fires_exact(v0, u0, plans[i:i + BATCH]), seen, in_i1)
+                        for i in range(0, len(plans), BATCH)])
+    i1 = (c[:, 0] > 0) & (c[:, 0] >= 2 * c[:, 1])
+    margin = np.where(i1, c[:, 3] - 2 * c[:, 2], 5 * (c[:, 0] - 2 * c[:, 1]) + 0.1 * (c[:, 3] - 2 * c[:, 2]))
+    score = 1e4 * meets_criterion(c) + 1e3 * i1 + margin
+    return c, score + 1e-3 * rng.random(len(c))  # ties broken at random
+
+
+def _counts(fires, seen, in_i1):
+    c = np.empty((fires.shape[0], 4))
+    c[:, :2] = seen + fires[:, in_i1].sum(1)
+    c[:, 2:] = fires[:, ~in_i1].sum(1)
+    return c
+
+
+def first_plans(rng, shape, lo, hi):
+    h, nc = shape
+    plans = np.full((PLANS, h, nc), lo)
+    for b in range(PLANS):
+        kind = b % 3
+        if kind == 0:
+            for _ in range(rng.integers(1, 12)):
+                plans[b, rng.integers(h), rng.integers(nc)] = rng.uniform(lo, hi) if rng.random() < 0.5 else hi
+        elif kind == 1:
+            plans[b] = np.where(rng.random((h, nc)) < rng.uniform(0.1, 0.9), hi, lo)
+        else:
+            plans[b] = rng.uniform(lo, hi, (h, nc))
+    return plans
+
+
+def mutate(rng, kids, lo, hi):
+    b, h, nc = kids.shape
+    for i in range(b):
+        for _ in range(rng.integers(1, 4)):
+            r, k, j = rng.random(), rng.integers(h), rng.integers(nc)
+            if r < 0.3:
+                kids[i, k, j] = hi
+            elif r < 0.6:
+                kids[i, k, j] = lo
+            elif r < 0.85:
+                kids[i, k, j] = np.clip(kids[i, k, j] + rng.normal(0, 8), lo, hi)
+            else:
+                kids[i, :, j] = np.roll(kids[i, :, j], rng.choice([-1, 1]))
+    return kids
+
+
+def search(cfg: config.Config, seed: int, generations: int, restart: int = 0) -> dict:
+    """The best plan found for `seed` in `generations` (fewer where one succeeds), its fires and its input."""
+    net = network.generate(cfg, seed)
+    plant, _ = episode.initialise(cfg, net, seed)
+    v0, u0 = plant.state.v.copy(), plant.state.u.copy()
+    m = Model(cfg, net)
+    h, lo, hi = cfg.n_steps, cfg.controller.u_min, cfg.controller.u_max
+    in_i1 = targets_v1(1 + np.arange(h), m.k_switch, m.k_end)
+    f0 = v0 >= cfg.neuron.v_peak
+    seen = np.array([f0[net.v1].sum(), f0[net.v2].sum()], float)
+    rng = np.random.default_rng([seed, restart, 7])
+    t0 = time.perf_counter()
+    pop = first_plans(rng, (h, net.ctrl.size), lo, hi)
+    c, s = counts_and_scores(m, v0, u0, seen, in_i1, pop, rng)
+    g = 0
+    while g < generations and not meets_criterion(c[np.argmax(s)][None])[0]:
+        kids = mutate(rng, pop[np.argsort(-s)[:ELITE]][rng.integers(ELITE, size=PLANS)].copy(), lo, hi)
+        kc, ks = counts_and_scores(m, v0, u0, seen, in_i1, kids, rng)
+        order = np.argsort(-np.concatenate([s, ks]))[:PLANS]
+        pop, s, c = np.concatenate([pop, kids])[order], np.concatenate([s, ks])[order], np.concatenate([c, kc])[order]
+        g += 1
+    i = int(np.argmax(s))
+    return {"preset": cfg.name, "seed": seed, "restart": restart, "success": bool(meets_criterion(c[i][None])[0]),
+            "generations": g, "fires": dict(zip(("v1_i1", "v2_i1", "v1_i2", "v2_i2"), c[i].astype(int).tolist())),
+            "reachable": network.reachable(net), "seconds": round(time.perf_counter() - t0, 1), "plan": pop[i]}
+
+
+def main():
+    from spikeloop.benchmarks.realtime import parse_seeds
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("preset")
+    ap.add_argument("--seeds", type=parse_seeds, default=range(0, 20), metavar="A:B")
+    ap.add_argument("--generations", type=int, default=1000)
+    ap.add_argument("--restart", type=int, default=0, help="another random start (the rng's second seed)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
+    ap.add_argument("--json", action="store_true", help="one JSON object per seed")
+    a = ap.parse_args()
+    cfg = config.load(a.preset, a.overrides)
+    wins = 0
+    for seed in a.seeds:
+        r = search(cfg, seed, a.generations, a.restart)
+        r.pop("plan")  # (steps, V_ctrl): the input found, for replaying it
+        wins += r["success"]
+        f = r["fires"]
+        print(json.dumps(r) if a.json else
+              f"seed {seed}: {'won' if r['success'] else 'not won'} after {r['generations']} generations "
+              f"({r['seconds']:g} s), fires I1 V1/V2 {f['v1_i1']}/{f['v2_i1']}, I2 {f['v1_i2']}/{f['v2_i2']}"
+              + ("" if r["reachable"] else " (unreachable)"), flush=True)
+    if not a.json:
+        print(f"won {wins} of {len(a.seeds)}")
+
+
+if __name__ == "__main__":
+    main()
