@@ -1,6 +1,11 @@
 """Identification and control with an identified model, measured (seeds 0:10, paper-n15 / paper-n30).
 
     OMP_NUM_THREADS=1 python -m spikeloop.benchmarks.identification [--part ident|control|robust|stimulated|all] [--seeds 0:10]
+        [--presets paper-n15,paper-n30] [--start STEPS:AMPLITUDE]
+
+`--part stimulated` is `stimulated-ident` (identification from recordings whose start drives every
+neuron) and `stimulated-control` (control with their models); `--start` sets that start (default
+identify.STIMULATED_START, 200:20).
 """
 
 from __future__ import annotations
@@ -24,11 +29,11 @@ def explore(preset, seed, ms, extra, start=()):
     return episode.run(cfg, seed, "random", plant_cfg=pc), pc
 
 
-def ident_rows(presets, seeds, stimulated=False):
-    """Identification against recording length.  The stimulated rows count the whole recording,
-    its 200 ms stimulated start included (identify.STIMULATED_START); the others its control
-    time, after the default 10 ms initialisation."""
-    start = identify.STIMULATED_START if stimulated else ()
+def ident_rows(presets, seeds, start=()):
+    """Identification against recording length.  With a stimulated `start` (init overrides) the
+    rows count the whole recording, the start included; without, its control time, after the
+    default 10 ms initialisation."""
+    stimulated = bool(start)
     if stimulated:
         cases = [("noise + jitter, estimated, stimulated start", NOISY, False, (500, 1000, 2000))]
     else:
@@ -37,7 +42,7 @@ def ident_rows(presets, seeds, stimulated=False):
                  ("noise + jitter, estimated", NOISY, False, (250, 500, 1000, 2000))]
     rows = []
     for preset in presets:
-        start_ms = start_length(preset) if stimulated else 0.0
+        start_ms = start_length(preset, start) if stimulated else 0.0
         for name, extra, known, lengths in cases:
             for ms in lengths:
                 rs, secs = [], []
@@ -108,19 +113,25 @@ def robust_rows(presets, seeds):
     return rows
 
 
-def start_length(preset):
-    """The stimulated start's length in ms."""
-    c = config.load(preset, list(identify.STIMULATED_START))
+def start_length(preset, start):
+    """A start's length in ms."""
+    c = config.load(preset, list(start))
     return c.init.steps * c.neuron.dt
 
 
-def stimulated_control_rows(presets, seeds):
+def parse_start(text):
+    """'STEPS:AMPLITUDE' -> init overrides of a stimulated start."""
+    steps, amplitude = text.split(":")
+    return (f"init.steps={int(steps)}", f"init.amplitude={float(amplitude):g}", "init.distribution='uniform'")
+
+
+def stimulated_control_rows(presets, seeds, start=identify.STIMULATED_START):
     """The noise + jitter plant, planning against the noise, with the model identified from 2 s
     of a recording with a stimulated start, beside the true network (robust_rows' row, run
     again here so that both come from the same code)."""
     rows = []
     for preset in presets:
-        k0 = start_length(preset)
+        k0 = start_length(preset, start)
         cfg = config.load(preset, ["controller.noise_std=1.0"])
         noisy = config.load(preset, NOISY)
         res = {"noise + jitter (true network, nominal neurons), against the noise": [],
@@ -128,7 +139,7 @@ def stimulated_control_rows(presets, seeds):
         for seed in seeds:
             res["noise + jitter (true network, nominal neurons), against the noise"].append(
                 episode.run(cfg, seed, "default", plant_cfg=noisy))
-            ep, _ = explore(preset, seed, 2000 - k0, NOISY, identify.STIMULATED_START)
+            ep, _ = explore(preset, seed, 2000 - k0, NOISY, start)
             res["noise + jitter (identified model, 2 s with a stimulated start), against the noise"].append(
                 episode.run(cfg, seed, "default", plant_cfg=noisy, model=identify.from_episode(ep).model))
         rows += summary_rows(preset, res)
@@ -150,7 +161,10 @@ def main():
     from spikeloop.benchmarks.realtime import parse_seeds
 
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", default="all", choices=["ident", "control", "robust", "stimulated", "all"])
+    ap.add_argument("--part", default="all",
+                    choices=["ident", "control", "robust", "stimulated", "stimulated-ident", "stimulated-control", "all"])
+    ap.add_argument("--start", type=parse_start, default=identify.STIMULATED_START, metavar="STEPS:AMPLITUDE",
+                    help="the stimulated start of the stimulated parts (default 200:20)")
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 10), metavar="A:B")
     ap.add_argument("--presets", default="paper-n15,paper-n30")
     a = ap.parse_args()
@@ -161,9 +175,10 @@ def main():
         control_rows(presets, seeds)
     if a.part in ("robust", "all"):
         robust_rows(presets, seeds)
-    if a.part in ("stimulated", "all"):
-        ident_rows(presets, seeds, stimulated=True)
-        stimulated_control_rows(presets, seeds)
+    if a.part in ("stimulated", "stimulated-ident", "all"):
+        ident_rows(presets, seeds, start=a.start)
+    if a.part in ("stimulated", "stimulated-control", "all"):
+        stimulated_control_rows(presets, seeds, start=a.start)
 
 
 if __name__ == "__main__":

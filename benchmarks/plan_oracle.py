@@ -1,19 +1,24 @@
-"""Is a network winnable at all?  An offline search of whole plans, told everything in advance.
+"""Is a network winnable?  An offline search of whole plans, on the noiseless nominal plant.
 
 For every seed it searches the input to V_ctrl over the whole run at once,
 open loop from the plant's true state at t = 0 and on the plant's own map
-(spikeloop.mpc.Model.fires_exact), for a plan that meets Table I's criterion.
-No controller has this: it sees the whole run before the run and has
-no time limit.  Its 512 plans start sparse (every input at u_min but a few
-entries), bang-bang and uniform; every generation copies the best 64 and
-mutates each copy in one to three entries (to u_max, to u_min, moved by
-N(0, 8), or a V_ctrl row rotated a step), and the best 512 of old and new go
-on.  They are ranked by success, then I1's criterion, then the margins
+(spikeloop.mpc.Model.fires_exact), for a plan that meets Table I's criterion,
+for as many generations as it is told.  It is of the same kind as the
+default controller's evolutionary search (which also plans the whole run on
+the exact model from the true state, on the lock-step clock), run alone,
+from other starts and ranked on I1's margin first: a second opinion, not an
+independent one.  Its 512 plans start sparse (every input at u_min but a few
+entries), bang-bang and uniform; every generation draws 512 copies of the
+best 64 and mutates each in one to three entries (to u_max, to u_min, moved
+by N(0, 8), or a V_ctrl row rotated a step), and the best 512 of old and new
+go on.  They are ranked by success, then I1's criterion, then the margins
 (V1 - 2 V2 in I1 while it is not met, V2 - 2 V1 in I2 once it is).
 
 A win shows a successful input exists; a loss shows only that this search
 did not find one.  Run it on networks a controller wins too: where it
-misses those, its losses bound nothing.
+misses those, its losses bound nothing.  A plant that differs from the
+nominal model (neuron.jitter, noise) is refused: the search would rank plans
+on a model that is not the plant.
 
     python -m spikeloop.benchmarks.plan_oracle PRESET --seeds A:B [--generations 1000] [--restart 0] [--set FIELD=VALUE ...] [--json]
 """
@@ -22,13 +27,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import numpy as np
 
 from spikeloop import config, episode, network
 from spikeloop.mpc import Model
-from spikeloop.objective import meets_criterion, targets_v1
+from spikeloop.objective import meets_criterion, phase_met, targets_v1
 
 PLANS = 512
 ELITE = 64
@@ -39,9 +45,11 @@ def counts_and_scores(m: Model, v0, u0, seen, in_i1, plans, rng):
     """(V1, V2 in I1, V1, V2 in I2) of every plan, with the fires already seen at t = 0, and its rank score."""
     c = np.concatenate([_counts(m.fires_exact(v0, u0, plans[i:i + BATCH]), seen, in_i1)
                         for i in range(0, len(plans), BATCH)])
-    i1 = (c[:, 0] > 0) & (c[:, 0] >= 2 * c[:, 1])
+    i1 = phase_met(c[:, 0], c[:, 1])
     margin = np.where(i1, c[:, 3] - 2 * c[:, 2], 5 * (c[:, 0] - 2 * c[:, 1]) + 0.1 * (c[:, 3] - 2 * c[:, 2]))
-    score = 1e4 * meets_criterion(c) + 1e3 * i1 + margin
+    # lexicographic at any size: a margin is at most 10.2 times the fires possible, so two differ by less than span
+    span = 21 * ((m.net.v1.size + m.net.v2.size) * len(in_i1) + seen.sum()) + 1
+    score = span * (2 * meets_criterion(c) + i1) + margin
     return c, score + 1e-3 * rng.random(len(c))  # ties broken at random
 
 
@@ -83,8 +91,20 @@ def mutate(rng, kids, lo, hi):
     return kids
 
 
+def refusal(cfg: config.Config) -> str | None:
+    """Why the search cannot rank plans on this plant, or None."""
+    differs = [f"{k}={v:g}" for k, v in (("neuron.jitter", cfg.neuron.jitter), ("noise.current_std", cfg.noise.current_std),
+                                          ("noise.v_std", cfg.noise.v_std)) if v]
+    if differs:
+        return f"{', '.join(differs)}: the search ranks plans on the noiseless nominal model, which is not this plant"
+    return None
+
+
 def search(cfg: config.Config, seed: int, generations: int, restart: int = 0) -> dict:
-    """The best plan found for `seed` in `generations` (fewer where one succeeds), its fires and its input."""
+    """The best plan found for `seed` in `generations` (fewer where one succeeds), its fires and
+    its input ("plan", (steps, V_ctrl), to replay it)."""
+    if (why := refusal(cfg)) is not None:
+        raise ValueError(why)
     net = network.generate(cfg, seed)
     plant, _ = episode.initialise(cfg, net, seed)
     v0, u0 = plant.state.v.copy(), plant.state.u.copy()
@@ -99,7 +119,7 @@ def search(cfg: config.Config, seed: int, generations: int, restart: int = 0) ->
     c, s = counts_and_scores(m, v0, u0, seen, in_i1, pop, rng)
     g = 0
     while g < generations and not meets_criterion(c[np.argmax(s)][None])[0]:
-        kids = mutate(rng, pop[np.argsort(-s)[:ELITE]][rng.integers(ELITE, size=PLANS)].copy(), lo, hi)
+        kids = mutate(rng, pop[np.argsort(-s)[:ELITE]][rng.integers(ELITE, size=PLANS)], lo, hi)
         kc, ks = counts_and_scores(m, v0, u0, seen, in_i1, kids, rng)
         order = np.argsort(-np.concatenate([s, ks]))[:PLANS]
         pop, s, c = np.concatenate([pop, kids])[order], np.concatenate([s, ks])[order], np.concatenate([c, kc])[order]
@@ -110,22 +130,34 @@ def search(cfg: config.Config, seed: int, generations: int, restart: int = 0) ->
             "reachable": network.reachable(net), "seconds": round(time.perf_counter() - t0, 1), "plan": pop[i]}
 
 
-def main():
+def _count(text: str) -> int:
+    n = int(text)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{text}: must be 0 or more")
+    return n
+
+
+def main(argv=None) -> int:
     from spikeloop.benchmarks.realtime import parse_seeds
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("preset")
-    ap.add_argument("--seeds", type=parse_seeds, default=range(0, 20), metavar="A:B")
-    ap.add_argument("--generations", type=int, default=1000)
-    ap.add_argument("--restart", type=int, default=0, help="another random start (the rng's second seed)")
+    ap.add_argument("--seeds", type=parse_seeds, default=range(0, 20), metavar="A:B", help="seed range (default 0:20)")
+    ap.add_argument("--generations", type=_count, default=1000, help="at most this many (default 1000)")
+    ap.add_argument("--restart", type=_count, default=0, help="another random start: the rng's second seed (default 0)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--json", action="store_true", help="one JSON object per seed")
-    a = ap.parse_args()
-    cfg = config.load(a.preset, a.overrides)
+    a = ap.parse_args(argv)
+    try:
+        cfg = config.load(a.preset, a.overrides)
+    except config.ConfigError as exc:
+        ap.error(str(exc))
+    if (why := refusal(cfg)) is not None:
+        ap.error(why)
     wins = 0
     for seed in a.seeds:
         r = search(cfg, seed, a.generations, a.restart)
-        r.pop("plan")  # (steps, V_ctrl): the input found, for replaying it
+        del r["plan"]
         wins += r["success"]
         f = r["fires"]
         print(json.dumps(r) if a.json else
@@ -134,7 +166,8 @@ def main():
               + ("" if r["reachable"] else " (unreachable)"), flush=True)
     if not a.json:
         print(f"won {wins} of {len(a.seeds)}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
