@@ -154,16 +154,20 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     if (why := refusal(cfg)) is not None:
         ap.error(why)
-    wins = 0
-    for seed in a.seeds:
-        r = search(cfg, seed, a.generations, a.restart)
-        del r["plan"]
-        wins += r["success"]
-        f = r["fires"]
-        print(json.dumps(r) if a.json else
-              f"seed {seed}: {'won' if r['success'] else 'not won'} after {r['generations']} generations "
-              f"({r['seconds']:g} s), fires I1 V1/V2 {f['v1_i1']}/{f['v2_i1']}, I2 {f['v1_i2']}/{f['v2_i2']}"
-              + ("" if r["reachable"] else " (unreachable)"), flush=True)
+    wins = done = 0
+    try:
+        for seed in a.seeds:
+            r = search(cfg, seed, a.generations, a.restart)
+            del r["plan"]
+            wins, done = wins + r["success"], done + 1
+            f = r["fires"]
+            print(json.dumps(r) if a.json else
+                  f"seed {seed}: {'won' if r['success'] else 'not won'} after {r['generations']} generations "
+                  f"({r['seconds']:g} s), fires I1 V1/V2 {f['v1_i1']}/{f['v2_i1']}, I2 {f['v1_i2']}/{f['v2_i2']}"
+                  + ("" if r["reachable"] else " (unreachable)"), flush=True)
+    except KeyboardInterrupt:  # the seeds printed stand; the one in progress is dropped
+        print(f"plan_oracle: interrupted after {done} of {len(a.seeds)} seeds", file=sys.stderr)
+        return 130
     if not a.json:
         print(f"won {wins} of {len(a.seeds)}")
     return 0
