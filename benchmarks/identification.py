@@ -122,7 +122,7 @@ def start_length(preset, start):
 def parse_start(text):
     """'STEPS:AMPLITUDE' -> init overrides of a stimulated start."""
     steps, amplitude = text.split(":")
-    return (f"init.steps={int(steps)}", f"init.amplitude={float(amplitude):g}", "init.distribution='uniform'")
+    return identify.start_overrides(int(steps), float(amplitude))
 
 
 def stimulated_control_rows(presets, seeds, start=identify.STIMULATED_START):

@@ -33,7 +33,7 @@ import time
 import numpy as np
 
 from spikeloop import config, episode, network
-from spikeloop.mpc import Model
+from spikeloop.mpc import Model, whole_run_counts
 from spikeloop.objective import meets_criterion, phase_met, targets_v1
 
 PLANS = 512
@@ -43,7 +43,7 @@ BATCH = 256  # plans a rollout
 
 def counts_and_scores(m: Model, v0, u0, seen, in_i1, plans, rng):
     """(V1, V2 in I1, V1, V2 in I2) of every plan, with the fires already seen at t = 0, and its rank score."""
-    c = np.concatenate([_counts(m.fires_exact(v0, u0, plans[i:i + BATCH]), seen, in_i1)
+    c = np.concatenate([whole_run_counts(seen, m.fires_exact(v0, u0, plans[i:i + BATCH]), in_i1)
                         for i in range(0, len(plans), BATCH)])
     i1 = phase_met(c[:, 0], c[:, 1])
     margin = np.where(i1, c[:, 3] - 2 * c[:, 2], 5 * (c[:, 0] - 2 * c[:, 1]) + 0.1 * (c[:, 3] - 2 * c[:, 2]))
@@ -51,13 +51,6 @@ def counts_and_scores(m: Model, v0, u0, seen, in_i1, plans, rng):
     span = 21 * ((m.net.v1.size + m.net.v2.size) * len(in_i1) + seen.sum()) + 1
     score = span * (2 * meets_criterion(c) + i1) + margin
     return c, score + 1e-3 * rng.random(len(c))  # ties broken at random
-
-
-def _counts(fires, seen, in_i1):
-    c = np.empty((fires.shape[0], 4))
-    c[:, :2] = seen + fires[:, in_i1].sum(1)
-    c[:, 2:] = fires[:, ~in_i1].sum(1)
-    return c
 
 
 def first_plans(rng, shape, lo, hi):
@@ -112,7 +105,7 @@ def search(cfg: config.Config, seed: int, generations: int, restart: int = 0) ->
     h, lo, hi = cfg.n_steps, cfg.controller.u_min, cfg.controller.u_max
     in_i1 = targets_v1(1 + np.arange(h), m.k_switch, m.k_end)
     f0 = v0 >= cfg.neuron.v_peak
-    seen = np.array([f0[net.v1].sum(), f0[net.v2].sum()], float)
+    seen = np.array([f0[net.v1].sum(), f0[net.v2].sum(), 0, 0], float)  # the fires at t = 0 fall in I1
     rng = np.random.default_rng([seed, restart, 7])
     t0 = time.perf_counter()
     pop = first_plans(rng, (h, net.ctrl.size), lo, hi)

@@ -72,7 +72,14 @@ V_NOISE_LEAK = 0.7
 # jitter, 2 s in all): 50 or 100 steps at amplitude 15-30 left a recall of 0.89-0.94 on some
 # seeds, 200 steps at 20 0.98 at least, 400 steps 1.0.
 START_STEPS, START_AMPLITUDE = 200, 20.0
-STIMULATED_START = (f"init.steps={START_STEPS}", f"init.amplitude={START_AMPLITUDE:g}", "init.distribution='uniform'")
+
+
+def start_overrides(steps: int, amplitude: float) -> tuple[str, ...]:
+    """The --set overrides of a start that drives every neuron: `steps` of uniform current up to `amplitude`."""
+    return (f"init.steps={int(steps)}", f"init.amplitude={float(amplitude):g}", "init.distribution='uniform'")
+
+
+STIMULATED_START = start_overrides(START_STEPS, START_AMPLITUDE)
 
 
 def stimulated_start(init) -> bool:

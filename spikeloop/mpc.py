@@ -303,6 +303,15 @@ def _chunked(f, plans: np.ndarray) -> np.ndarray:
     return np.concatenate([f(plans[i:i + PULSE_CHUNK]) for i in range(0, len(plans), PULSE_CHUNK)])
 
 
+def whole_run_counts(seen: np.ndarray, fires: np.ndarray, in_i1: np.ndarray) -> np.ndarray:
+    """Whole-run fire counts (B, 4), as Fires: `seen` (4,) so far plus predicted fires (B, H, 2),
+    those of the steps where `in_i1` counted in I1 and the others in I2."""
+    f = np.empty((fires.shape[0], 4))
+    f[:, 0:2] = seen[0:2] + fires[:, in_i1].sum(1)
+    f[:, 2:4] = seen[2:4] + fires[:, ~in_i1].sum(1)
+    return f
+
+
 class DefaultMPC(_MPC):
     """Exact-model search + surrogate-gradient TDU refinement (see module docstring)."""
 
@@ -335,11 +344,7 @@ class DefaultMPC(_MPC):
     def counts(self, k: int, fires: np.ndarray) -> np.ndarray:
         """Whole-run fire counts (B, 4), as Fires: observed so far plus predicted fires (B, H, 2) at k+1..k+H."""
         m = self.model
-        in_i1 = targets_v1(k + 1 + np.arange(fires.shape[1]), m.k_switch, m.k_end)
-        f = np.empty((fires.shape[0], 4))
-        f[:, 0:2] = self.seen[0:2] + fires[:, in_i1].sum(1)
-        f[:, 2:4] = self.seen[2:4] + fires[:, ~in_i1].sum(1)
-        return f
+        return whole_run_counts(self.seen, fires, targets_v1(k + 1 + np.arange(fires.shape[1]), m.k_switch, m.k_end))
 
     def score(self, k: int, fires: np.ndarray) -> np.ndarray:
         """Exact-model score of plans from their predicted fires (B, H, 2) at steps k+1..k+H."""
