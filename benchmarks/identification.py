@@ -1,7 +1,7 @@
 """Identification and control with an identified model, measured (seeds 0:10, paper-n15 / paper-n30).
 
     OMP_NUM_THREADS=1 python -m spikeloop.benchmarks.identification [--part ident|control|robust|stimulated|all] [--seeds 0:10]
-        [--presets paper-n15,paper-n30] [--start STEPS:AMPLITUDE]
+        [--presets paper-n15,paper-n30] [--start STEPS:AMPLITUDE] [--draws D]
 
 `--part stimulated` is `stimulated-ident` (identification from recordings whose start drives every
 neuron) and `stimulated-control` (control with their models); `--start` sets that start (default
@@ -125,23 +125,38 @@ def parse_start(text):
     return identify.start_overrides(int(steps), float(amplitude))
 
 
-def stimulated_control_rows(presets, seeds, start=identify.STIMULATED_START):
+def noise_draws(draws):
+    """Plant overrides for `draws` realisations of the noise on the same networks and neurons:
+    noise.seed_offset the default, then one more for each further draw (the jitter is drawn from
+    the network seed alone and stays)."""
+    first = config.NoiseConfig().seed_offset
+    return [[f"noise.seed_offset={first + d}"] for d in range(draws)]
+
+
+def stimulated_control_rows(presets, seeds, start=identify.STIMULATED_START, draws=1):
     """The noise + jitter plant, planning against the noise, with the model identified from 2 s
     of a recording with a stimulated start, beside the true network (robust_rows' row, run
-    again here so that both come from the same code)."""
+    again here so that both come from the same code).  With `draws` > 1 every network runs
+    under that many realisations of the noise, its exploration recording included, so that a
+    success rate is not decided by one lucky or unlucky draw per network."""
     rows = []
+    true_key = "noise + jitter (true network, nominal neurons), against the noise"
+    model_key = "noise + jitter (identified model, 2 s with a stimulated start), against the noise"
     for preset in presets:
         k0 = start_length(preset, start)
         cfg = config.load(preset, ["controller.noise_std=1.0"])
-        noisy = config.load(preset, NOISY)
-        res = {"noise + jitter (true network, nominal neurons), against the noise": [],
-               "noise + jitter (identified model, 2 s with a stimulated start), against the noise": []}
-        for seed in seeds:
-            res["noise + jitter (true network, nominal neurons), against the noise"].append(
-                episode.run(cfg, seed, "default", plant_cfg=noisy))
-            ep, _ = explore(preset, seed, 2000 - k0, NOISY, start)
-            res["noise + jitter (identified model, 2 s with a stimulated start), against the noise"].append(
-                episode.run(cfg, seed, "default", plant_cfg=noisy, model=identify.from_episode(ep).model))
+        res = {true_key: [], model_key: []}
+        for draw in noise_draws(draws):
+            noisy = config.load(preset, NOISY + draw)
+            for seed in seeds:
+                res[true_key].append(episode.run(cfg, seed, "default", plant_cfg=noisy))
+                ep, _ = explore(preset, seed, 2000 - k0, NOISY + draw, start)
+                res[model_key].append(
+                    episode.run(cfg, seed, "default", plant_cfg=noisy, model=identify.from_episode(ep).model))
+                if draws > 1:
+                    print(json.dumps({"preset": preset, "seed": seed, "draw": draw[0],
+                                      "true_network": res[true_key][-1].success,
+                                      "identified_model": res[model_key][-1].success}), flush=True)
         rows += summary_rows(preset, res)
     return rows
 
@@ -167,7 +182,11 @@ def main():
                     help="the stimulated start of the stimulated parts (default 200:20)")
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 10), metavar="A:B")
     ap.add_argument("--presets", default="paper-n15,paper-n30")
+    ap.add_argument("--draws", type=int, default=1, metavar="D",
+                    help="stimulated-control: realisations of the plant's noise per network (default 1)")
     a = ap.parse_args()
+    if a.draws < 1:
+        ap.error(f"--draws must be at least 1, not {a.draws}")
     seeds, presets = a.seeds, a.presets.split(",")
     if a.part in ("ident", "all"):
         ident_rows(presets, seeds)
@@ -178,7 +197,7 @@ def main():
     if a.part in ("stimulated", "stimulated-ident", "all"):
         ident_rows(presets, seeds, start=a.start)
     if a.part in ("stimulated", "stimulated-control", "all"):
-        stimulated_control_rows(presets, seeds, start=a.start)
+        stimulated_control_rows(presets, seeds, start=a.start, draws=a.draws)
 
 
 if __name__ == "__main__":

@@ -12,6 +12,14 @@ realisation, and what the real controller lacks is the future noise, not a
 model or a search; where it fails too, the noisy network itself leaves the
 task out of reach, whatever the controller.
 
+The robust run also rates, at every step, the plan it commits to on 256 noise
+paths of its own that it never planned on: that plan's chance of success
+were it followed open loop from there ("chance" below, at t = 0 and at the
+switch to I2).  It reads nothing back into the controller, whose plans stay
+bit-identical.  A re-planning controller can do better than the open-loop
+chance of its plans, but where that chance is near 0 from t = 0 the
+robust controller knew of no plan likely to succeed.
+
     python -m spikeloop.benchmarks.noise_bound [--presets paper-n15 paper-n30] [--seeds 0:10] [--std 1.0] [--set FIELD=VALUE ...]
 """
 
@@ -25,7 +33,11 @@ import numpy as np
 from spikeloop import config, controllers, episode, mpc
 from spikeloop.config import Config
 from spikeloop.network import Network
+from spikeloop.objective import meets_criterion
 from spikeloop.plant import process_noise_rng
+
+HELD_OUT_PATHS = 256
+PROBE_STREAM = 0x70726F62  # the held-out paths' own stream, apart from the controller's
 
 
 def future_noise(plant_cfg: Config, n: int, seed: int) -> np.ndarray:
@@ -50,6 +62,33 @@ class Clairvoyant(mpc.DefaultMPC):
         return self.model.rollout_exact(v, u, plans, keep=False, noise=noise)[0]
 
 
+class Probed(mpc.DefaultMPC):
+    """The default controller, unchanged, that also rates the plan it commits to at every step on
+    HELD_OUT_PATHS noise paths of its own (std `std`): `chances`, one per step."""
+
+    name = "probed"
+
+    def __init__(self, cfg: Config, net: Network, seed: int, std: float, runs: list):
+        super().__init__(cfg, net, seed)
+        self.std = std
+        runs.append(self)  # where the benchmark reads `chances` back after the episode
+
+    def reset(self) -> None:
+        super().reset()
+        self.chances: list[float] = []
+        self.probe_rng = np.random.default_rng([*self.seed, PROBE_STREAM])
+
+    def act(self, k: int, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        out = super().act(k, v, u)
+        hz = self.plan.shape[0]
+        noise = self.probe_rng.normal(0.0, self.std, (hz, HELD_OUT_PATHS, v.size))
+        plans = np.broadcast_to(self.plan, (HELD_OUT_PATHS, *self.plan.shape))
+        fires = self.model.rollout_exact(np.asarray(v, np.float64), np.asarray(u, np.float64), plans,
+                                         keep=False, noise=noise)[0]
+        self.chances.append(float(meets_criterion(self.counts(k, fires)).mean()))
+        return out
+
+
 def bench(presets, seeds: range, std: float = 1.0, log=None, sets=()) -> dict:
     """sets: config overrides (FIELD=VALUE) of every run, the plant's and the controller's."""
     rows = []
@@ -57,26 +96,33 @@ def bench(presets, seeds: range, std: float = 1.0, log=None, sets=()) -> dict:
         cfg = config.load(preset, list(sets))
         noisy = config.load(preset, list(sets) + [f"noise.current_std={std!r}"])
         robust = config.load(preset, list(sets) + [f"controller.noise_std={std!r}"])
+        probes: list[Probed] = []
         controllers.register("clairvoyant", lambda c, net, seed, noisy=noisy: Clairvoyant(c, net, seed, noisy))
+        controllers.register("probed", lambda c, net, seed: Probed(c, net, seed, std, probes))
         try:
-            rows += [run_seed(preset, seed, cfg, noisy, robust, log) for seed in seeds]
+            rows += [run_seed(preset, seed, cfg, noisy, robust, log, probes) for seed in seeds]
         finally:
             controllers.REGISTRY.pop("clairvoyant", None)
+            controllers.REGISTRY.pop("probed", None)
     return {"std": std, "rows": rows}
 
 
 CASES = ("nominal", "noisy", "robust", "clairvoyant")
 
 
-def run_seed(preset: str, seed: int, cfg: Config, noisy: Config, robust: Config, log=None) -> dict:
+def run_seed(preset: str, seed: int, cfg: Config, noisy: Config, robust: Config, log=None,
+             probes: list | None = None) -> dict:
     """One seed's runs: nominal plant; noisy plant, with the controller planning as on the nominal one,
-    with it planning against the noise (robust: its config) and with the clairvoyant controller."""
+    with it planning against the noise (robust: its config, its plans rated on held-out paths where
+    `probes` is given, "probed" registered) and with the clairvoyant controller."""
     row = {"preset": preset, "seed": seed}
-    runs = (("nominal", cfg, None, None), ("noisy", cfg, noisy, None), ("robust", robust, noisy, None),
-            ("clairvoyant", cfg, noisy, "clairvoyant"))
+    runs = (("nominal", cfg, None, None), ("noisy", cfg, noisy, None),
+            ("robust", robust, noisy, None if probes is None else "probed"), ("clairvoyant", cfg, noisy, "clairvoyant"))
     for case, ctl_cfg, plant_cfg, name in runs:
         ep = episode.run(ctl_cfg, seed, name, plant_cfg=plant_cfg)
         row[case] = {"success": ep.success, "objective": ep.objective, "fires": ep.fires.as_dict()}
+        if name == "probed":
+            row[case]["chance"] = probes.pop().chances
     if log:
         log(f"noise_bound: {preset} seed {seed}: " + ", ".join(
             f"{c} {'yes' if row[c]['success'] else 'no'} ({row[c]['objective']})" for c in CASES))
@@ -84,10 +130,15 @@ def run_seed(preset: str, seed: int, cfg: Config, noisy: Config, robust: Config,
 
 
 def format_rows(r: dict) -> list[str]:
-    lines = [f"process noise current_std = {r['std']:g}: success (objective) per seed",
-             f"{'preset':<10} {'seed':>4}" + "".join(f"  {c:>11}" for c in CASES)]
+    lines = [f"process noise current_std = {r['std']:g}: success (objective) per seed; chance: the open-loop "
+             f"chance of success of the robust controller's plan on {HELD_OUT_PATHS} held-out paths, at t = 0 "
+             "and at the switch to I2",
+             f"{'preset':<10} {'seed':>4}" + "".join(f"  {c:>11}" for c in CASES) + f"  {'chance':>11}"]
     for x in r["rows"]:
         cells = [f"{'yes' if x[c]['success'] else 'no'} ({x[c]['objective']})" for c in CASES]
+        ch = x["robust"].get("chance")
+        half = len(ch) // 2 if ch else 0  # the paper's run switches at its middle step
+        cells.append(f"{ch[0]:.2f} / {ch[half]:.2f}" if ch else "-")
         lines.append(f"{x['preset']:<10} {x['seed']:>4}" + "".join(f"  {c:>11}" for c in cells))
     for preset in dict.fromkeys(x["preset"] for x in r["rows"]):
         rs = [x for x in r["rows"] if x["preset"] == preset]

@@ -250,8 +250,16 @@ def test_noise_bound_runs_the_four_cases_and_leaves_the_registry_as_it_was():
     ep = episode.run(config.load("paper-n15"), 1)
     assert row["nominal"]["objective"] == ep.objective and row["nominal"]["success"] == ep.success
     assert row["noisy"]["fires"] != row["nominal"]["fires"]
+    # rating its plans on held-out paths leaves the robust controller's run as it is
+    robust = config.load("paper-n15", ["controller.noise_paths=2", "controller.noise_std=1.0"])
+    plain = episode.run(robust, 1, plant_cfg=config.load("paper-n15", ["noise.current_std=1.0"]))
+    assert row["robust"]["fires"] == plain.fires.as_dict()
+    chance = row["robust"]["chance"]
+    assert len(chance) == N15.n_steps and all(0.0 <= c <= 1.0 for c in chance)
+    assert len(set(chance)) > 1  # rated afresh at every step
     text = "\n".join(noise_bound.format_rows(r))
     assert "paper-n15: nominal" in text and "robust" in text and "clairvoyant" in text
+    assert f"{chance[0]:.2f} / {chance[N15.n_steps // 2]:.2f}" in text
 
 
 def test_noise_bound_refuses_bad_input_in_one_line(capsys):
@@ -263,3 +271,18 @@ def test_noise_bound_refuses_bad_input_in_one_line(capsys):
         with pytest.raises(SystemExit) as e:
             noise_bound.main(argv)
         assert e.value.code == 2 and what in capsys.readouterr().err
+
+
+def test_noise_draws_keep_the_network_and_neurons_and_redraw_only_the_noise():
+    from spikeloop.benchmarks.identification import NOISY as BENCH_NOISY, noise_draws
+
+    draws = noise_draws(3)
+    assert noise_draws(1) == draws[:1]  # one draw is the plant's default noise: earlier figures stand
+    assert config.load("paper-n15", draws[0]) == N15
+    cfgs = [config.load("paper-n15", BENCH_NOISY + d) for d in draws]
+    net = network.generate(cfgs[0], 3)
+    assert all(np.array_equal(network.generate(c, 3).weights, net.weights) for c in cfgs)
+    p0 = pl.jittered_params(cfgs[0], net.n, 3)
+    assert all(np.array_equal(a, b) for c in cfgs for a, b in zip(pl.jittered_params(c, net.n, 3), p0))
+    runs = [drive(pl.Plant(c, net, seed=3), 30)[0] for c in cfgs]
+    assert not np.array_equal(runs[0], runs[1]) and not np.array_equal(runs[1], runs[2])
