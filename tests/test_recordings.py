@@ -384,6 +384,23 @@ def test_truncated_recording_reads_as_far_as_it_goes(rec, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["complete"] is False
 
 
+def test_a_damaged_chunk_behind_a_valid_index_is_an_error_not_a_wrong_report(rec, tmp_path, capsys):
+    path, _ = rec
+    data = bytearray(path.read_bytes())
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    ci = chunks[len(chunks) // 2]  # one of the potentials' chunks, which every command reads
+    middle = ci.chunk_start_offset + ci.chunk_length // 2  # inside the chunk's records, its index intact
+    data[middle:middle + 8] = b"\xff" * 8
+    broken = tmp_path / "flipped.mcap"
+    broken.write_bytes(bytes(data))
+    for argv in (["info", str(broken)], ["report", str(broken)]):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert "unreadable chunk" in err and "CRC" in err and len(err.strip().splitlines()) == 1
+    assert cli.main(["recover", str(broken), str(tmp_path / "fixed.mcap")]) == 0  # and the readable rest is kept
+
+
 def test_not_an_mcap_file_is_an_error(tmp_path, capsys):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"hello world" * 10)

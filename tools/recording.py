@@ -456,7 +456,7 @@ class RecordingReader:
             return
         topics = None if channel_ids is None else sorted({self.channels[c].topic for c in channel_ids})
         with open(self.path, "rb") as f:
-            reader = SeekingReader(f, decoder_factories=[DECODERS])
+            reader = SeekingReader(f, validate_crcs=True, decoder_factories=[DECODERS])
             try:
                 if decode:
                     for _, ch, m, msg in reader.iter_decoded_messages(topics=topics, log_time_order=True):
@@ -735,7 +735,7 @@ def _open_indexed(path: Path) -> RecordingReader | None:
     with open(path, "rb") as f:
         try:
             size = os.fstat(f.fileno()).st_size
-            reader = SeekingReader(f)
+            reader = SeekingReader(f, validate_crcs=True)
             summary = reader.get_summary()
             if summary is None or not summary.chunk_indexes:
                 return None
