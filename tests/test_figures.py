@@ -127,9 +127,12 @@ def test_every_figure_in_png_and_svg_and_what_they_draw(run, tmp_path, monkeypat
 
     # Raster: T_s marked, one tick per fire of the control phase, coloured by module.
     ax = figs["raster"].axes[0]
-    assert any(np.allclose(l.get_xdata(), meta.config.task.t_s) for l in ax.get_lines())
+    from matplotlib.collections import LineCollection, PathCollection
+
+    marked = [seg[:, 0] for c in ax.collections if isinstance(c, LineCollection) for seg in c.get_segments()]
+    assert any(np.allclose(x, meta.config.task.t_s) for x in marked)
     fired = traj.v >= v_peak
-    counts = [len(c.get_offsets()) for c in ax.collections if len(c.get_offsets())]
+    counts = [len(c.get_offsets()) for c in ax.collections if isinstance(c, PathCollection) and len(c.get_offsets())]
     assert counts == [int(fired[:, idx].sum()) for idx in (net.ctrl, net.v1, net.v2) if fired[:, idx].any()]
 
     # Network: one arrow per edge, inhibitory ones dashed.

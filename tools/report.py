@@ -366,12 +366,22 @@ def plot_network(meta: RunMeta, out: Path, formats=("png",)) -> list[str]:
 
 
 def _mark_phases(ax, meta: RunMeta, shade: bool = True, label: bool = False) -> None:
-    """T_s (and its repeats) as dotted lines; the targeted module's colour behind each phase."""
-    for a, b, m in _phases(meta):
-        if shade:
-            ax.axvspan(a, b, color=MODULE_COLOURS[m], alpha=0.06, lw=0)
-        if a > 0:
-            ax.axvline(a, color="k", ls=":", lw=1)
+    """T_s (and its repeats) as dotted lines; the targeted module's colour behind each phase.
+
+    One collection per colour and one for the lines, not an artist per phase: a long run has
+    thousands of phases (6,000 at --t-end 60000), and an axvspan each took minutes to draw."""
+    from matplotlib.collections import LineCollection, PolyCollection
+
+    phases = _phases(meta)
+    full = ax.get_xaxis_transform()  # x in ms, y over the whole axes
+    if shade:
+        for m in sorted({m for _, _, m in phases}):
+            boxes = [[(a, 0), (a, 1), (b, 1), (b, 0)] for a, b, mm in phases if mm == m]
+            ax.add_collection(PolyCollection(boxes, facecolors=MODULE_COLOURS[m], alpha=0.06, lw=0,
+                                             transform=full, zorder=0.5), autolim=False)
+    lines = [[(a, 0), (a, 1)] for a, _, _ in phases if a > 0]
+    if lines:
+        ax.add_collection(LineCollection(lines, colors="k", linestyles=":", lw=1, transform=full), autolim=False)
     if label:
         ax.text(meta.config.task.t_s, 0.015, " T_s", transform=ax.get_xaxis_transform(), va="bottom", fontsize=8)
 
