@@ -31,7 +31,8 @@ import numpy as np
 import zenoh
 
 from spikeloop import messages
-from spikeloop.messages import BY_SCHEMA_NAME, RUN_METADATA, Currents, DecodeError, Event, Keys, NodeName, Potentials, RunInfo
+from spikeloop.messages import (BY_SCHEMA_NAME, RUN_METADATA, RUN_OVER, Currents, DecodeError, Event, EventKind, Keys,
+                                NodeName, Potentials, RunInfo)
 from spikeloop.messages import decode, encode
 from spikeloop import config as sl_config
 
@@ -258,16 +259,21 @@ def served_runinfo(rec: RecordingReader, args: argparse.Namespace) -> RunInfo:
     return RunInfo(cfg.to_json(), info.network_json, info.fingerprint, info.seed, info.version)
 
 
+STOPPED_BY_SIGNAL = "stopped by signal"
+
+
 def compare(recorded: dict[int, Currents], live: dict[int, Currents], k0: int, steps: list[int]) -> dict[str, Any]:
-    identical, max_abs, first, differing, missing = 0, 0.0, None, [], []
+    """The live currents against the recorded ones over `steps` (plant steps); a step the live
+    controller did not answer is missing, one whose recorded currents were lost (a truncated
+    recording) unrecorded: neither counts as differing."""
+    identical, max_abs, first, differing, missing, unrecorded = 0, 0.0, None, [], [], []
     for s in steps:
         a, b = recorded.get(s), live.get(s)
         if b is None:
             missing.append(s - k0)
             continue
         if a is None:
-            differing.append(s - k0)
-            first = s - k0 if first is None else first
+            unrecorded.append(s - k0)
             continue
         same_neurons = np.array_equal(a.neurons, b.neurons)
         if same_neurons and np.array_equal(a.amplitude, b.amplitude):
@@ -282,11 +288,13 @@ def compare(recorded: dict[int, Currents], live: dict[int, Currents], k0: int, s
     rec_ms = [recorded[s].solve_ms for s in steps if s in recorded]
     live_ms = [live[s].solve_ms for s in steps if s in live]
     return {
-        "steps_compared": len(steps) - len(missing),
+        "steps_recorded": len(steps),
+        "steps_compared": len(steps) - len(missing) - len(unrecorded),
         "identical": identical,
         "differing": len(differing),
         "differing_steps": differing,
         "missing_steps": missing,
+        "unrecorded_steps": unrecorded,
         "max_abs_diff": max_abs,
         "first_differing_step": first,
         "recorded_solve_ms_mean": float(np.mean(rec_ms)) if rec_ms else None,
@@ -332,13 +340,45 @@ def controller_ready(node: runtime.Node, pot_pub) -> bool:
     return not missing and pot_pub.matching_status.matching
 
 
+def fed_steps(feed, recorded_keys: Keys, k0: int, n_steps: int) -> list[int]:
+    """The control steps (plant steps) whose potentials the recording holds, in order."""
+    steps = []
+    for r, _ev in feed:
+        if r.topic == recorded_keys.potentials and r.schema_name == Potentials.SCHEMA_NAME:
+            try:
+                step = int(decode(r.data, Potentials).step)
+            except DecodeError:
+                continue
+            if k0 <= step < k0 + n_steps:
+                steps.append(step)
+    return steps
+
+
+def end_without_plant(node: runtime.Node, pubs: Publishers, feed, recorded_keys: Keys, k0: int, dt: float) -> None:
+    """A recording cut before the plant's end event (killed, then recovered): the replayed plant
+    ends the run with a stopped event of its own, after the last recorded step, so that the
+    controller exits as it would at the end of a run."""
+    last = -1
+    for r, _ev in feed:
+        if r.topic == recorded_keys.potentials and r.schema_name == Potentials.SCHEMA_NAME:
+            try:
+                last = max(last, int(decode(r.data, Potentials).step))
+            except DecodeError:
+                continue
+    step = last + 1
+    node.log(f"the recording ends at plant step {last} without the plant's end event (cut short): "
+             "the replayed plant stops the run there")
+    ev = Event(step, (step - k0) * dt, NodeName.PLANT, EventKind.STOPPED, "replay: the recording ends here")
+    pubs.get(node.keys.events).put(encode(ev), encoding=messages.zenoh_encoding(Event))
+
+
 def feed_lockstep(node: runtime.Node, feed, pubs: Publishers, recorded_keys: Keys, info_bytes: bytes, k0: int, n_steps: int,
                   live: dict[int, Currents]) -> str | None:
     """Publish the recorded plant samples, waiting at each control step for the live currents; why it stopped."""
     old, new = recorded_keys.prefix, node.keys.prefix
     for r, _ev in feed:
         if node.stop.is_set():
-            return "stopped by signal"
+            return STOPPED_BY_SIGNAL
         data = info_bytes if r.topic == recorded_keys.runinfo else r.data
         pubs.get(rewrite_prefix(r.topic, old, new)).put(data, encoding=zenoh_encoding_of(r))
         if r.topic != recorded_keys.potentials or r.schema_name != Potentials.SCHEMA_NAME:
@@ -384,12 +424,21 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
             else:
                 node.log(f"waiting for a controller on {keys.alive(NodeName.CONTROLLER)} (up to {args.wait_timeout:g} s)")
             if not controller_ready(node, pubs.get(keys.potentials)):
+                if node.stop.is_set():
+                    node.log("stopped by signal while waiting for a controller")
+                    return 130
                 node.log(f"error: no controller within {args.wait_timeout:g} s")
                 return 1
             node.log(f"feeding {len(feed)} recorded plant samples, lock-step over {n_steps} control steps")
             t0 = time.monotonic()
             failure = feed_lockstep(node, feed, pubs, recorded_keys, info_bytes, k0, n_steps, live)
             wall = time.monotonic() - t0
+            if failure is None and not any(ev is not None and ev.kind in RUN_OVER for _, ev in feed):
+                end_without_plant(node, pubs, feed, recorded_keys, k0, meta.config.neuron.dt)
+            if child is None and failure is None:
+                # the end event must reach the controller before this session (and the plant's
+                # token) goes: a controller that sees the plant vanish first fails its run
+                _await_controller_gone(node, END_GRACE_S)
             if child is not None and failure is None:
                 try:
                     child.wait(timeout=30)
@@ -403,7 +452,7 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
                 except subprocess.TimeoutExpired:  # still starting up (a loaded machine): it must not outlive us
                     child.kill()
                     child.wait()
-    result = compare(recorded, live, k0, list(range(k0, k0 + n_steps)))
+    result = compare(recorded, live, k0, fed_steps(feed, recorded_keys, k0, n_steps))
     result["compared_with"] = compared_with
     return report_comparison(args, info, result, n_steps, wall, failure, child)
 
@@ -416,9 +465,25 @@ def report_comparison(args, info: RunInfo, result: dict[str, Any], n_steps: int,
     if child is not None:
         result["controller_exit"] = child.returncode
     print(json.dumps(result, indent=2) if args.json else render_comparison(result, n_steps))
+    if failure == STOPPED_BY_SIGNAL:
+        return 130
     if failure:
         return 1
     return 1 if args.strict and (result["differing"] or result["missing_steps"]) else 0
+
+
+END_GRACE_S = 10.0
+
+
+def _await_controller_gone(node: runtime.Node, timeout: float) -> None:
+    """Wait until the controller's token goes away (it took the end of the run), at most `timeout` s."""
+    deadline = time.monotonic() + timeout
+    while (left := deadline - time.monotonic()) > 0:
+        m = node.get(left)
+        if node.stop.is_set() or (m is not None and m.tag == runtime.STOP):
+            return
+        if m is not None and m.tag == "controller" and m.kind == zenoh.SampleKind.DELETE:
+            return
 
 
 def _await_currents(node: runtime.Node, live: dict[int, Currents], step: int, timeout: float) -> str | None:
@@ -429,7 +494,7 @@ def _await_currents(node: runtime.Node, live: dict[int, Currents], step: int, ti
             return f"no currents for step {step} within {timeout:g} s"
         m = node.get(left)
         if node.stop.is_set() or (m is not None and m.tag == runtime.STOP):
-            return "stopped by signal"
+            return STOPPED_BY_SIGNAL
         if m is None:
             continue
         if m.tag == "controller":
@@ -449,6 +514,8 @@ def render_comparison(r: dict[str, Any], n_steps: int) -> str:
         f"controller {r['controller']}: {r['steps_compared']}/{n_steps} control steps compared, "
         f"{r['identical']} identical, {r['differing']} differing, max |diff| {r['max_abs_diff']:.6g}"
     ]
+    if r.get("steps_recorded", n_steps) < n_steps:
+        lines.append(f"the recording holds {r['steps_recorded']} of the {n_steps} control steps (cut short)")
     if r.get("compared_with") == "applied":
         lines.append("(the recording holds no Currents, its controller published plans: compared with the "
                      "currents its plant applied)")
@@ -456,6 +523,8 @@ def render_comparison(r: dict[str, Any], n_steps: int) -> str:
         lines.append(f"first differing step: k={r['first_differing_step']} (steps {r['differing_steps'][:20]})")
     if r["missing_steps"]:
         lines.append(f"no live currents for k={r['missing_steps'][:20]}")
+    if r.get("unrecorded_steps"):
+        lines.append(f"no recorded currents to compare with for k={r['unrecorded_steps'][:20]} (lost from the recording)")
     if r["recorded_solve_ms_mean"] is not None and r["live_solve_ms_mean"] is not None:
         lines.append(f"solve time per step: recorded {r['recorded_solve_ms_mean']:.3f} ms, live {r['live_solve_ms_mean']:.3f} ms")
     if r["failure"]:

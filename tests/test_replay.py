@@ -255,3 +255,34 @@ def test_replace_plant_reproduces_a_real_run_with_the_default_controller(tmp_pat
     n = open_recording(path).run().config.n_steps
     assert r["controller"] == "default" and r["controller_exit"] == 0
     assert r["steps_compared"] == n and r["identical"] == n and r["max_abs_diff"] == 0.0, r
+
+
+def test_replace_plant_on_a_recording_cut_short_ends_the_controller_where_it_ends(tmp_path):
+    whole = tmp_path / "whole.mcap"
+    made = write_recording(whole, controller="random", overrides=("controller.name=random",), chunk_size=2048)
+    cut, fixed = tmp_path / "cut.mcap", tmp_path / "fixed.mcap"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size * 2 // 3])  # a killed recorder's file
+    assert spikeloop("recover", str(cut), str(fixed)).returncode == 0
+    t0 = time.monotonic()
+    out, ctl_rc = _replace_plant(fixed)
+    assert out.returncode == 0, out.stderr
+    assert ctl_rc == 0 and time.monotonic() - t0 < 50  # the controller was told the run is over, not left waiting
+    r = json.loads(out.stdout)
+    n = made["cfg"].n_steps
+    assert 0 < r["steps_recorded"] < n and not r["missing_steps"] and r["differing"] == 0
+    assert r["identical"] == r["steps_compared"] == r["steps_recorded"] - len(r["unrecorded_steps"]) > 0
+    assert "cut short" in out.stderr
+
+
+def test_replace_plant_interrupted_while_waiting_for_a_controller_exits_130(tmp_path):
+    path = tmp_path / "random.mcap"
+    write_recording(path, controller="random", overrides=("controller.name=random",))
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.Popen([sys.executable, "-m", "spikeloop", "replay", str(path), "--replace", "plant",
+                          "--listen", f"tcp/127.0.0.1:{free_port()}", "--wait-timeout", "60"],
+                         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    time.sleep(3)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 130 and "stopped by signal" in err and "no controller within" not in err, err
