@@ -7,6 +7,7 @@ unless told otherwise (``--listen`` / ``--connect`` / ``--zenoh-config``).
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import sys
 from pathlib import Path
@@ -58,6 +59,26 @@ def seed_arg(text: str) -> int:
     return value
 
 
+def _number(text: str, low: float, inclusive: bool, what: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if not math.isfinite(value) or value < low or (value == low and not inclusive):
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text}")
+    return value
+
+
+def positive_arg(text: str) -> float:
+    """argparse type of a timeout or a rate: a finite number > 0."""
+    return _number(text, 0.0, False, "a number > 0")
+
+
+def nonnegative_arg(text: str) -> float:
+    """argparse type of a time that may be 0: a finite number >= 0."""
+    return _number(text, 0.0, True, "a number >= 0")
+
+
 def prefix_arg(text: str) -> str:
     """argparse type of --prefix: a key expression spikeloop can put its keys under."""
     try:
@@ -103,7 +124,7 @@ def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True, exp
 
 def add_wait_timeout(parser: argparse.ArgumentParser, default: float = 60.0) -> None:
     parser.add_argument(
-        "--wait-timeout", type=float, default=default, metavar="S",
+        "--wait-timeout", type=positive_arg, default=default, metavar="S",
         help=f"how long to wait for the other nodes at start-up (default {default:g} s)",
     )
 

@@ -45,17 +45,20 @@ NODE = NodeName.REPLAY
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", help="an MCAP file written by spikeloop recorder")
     speed = p.add_mutually_exclusive_group()
-    speed.add_argument("--rate", type=float, default=1.0, metavar="R", help="speed factor (default 1: as recorded)")
+    speed.add_argument("--rate", type=options.positive_arg, default=1.0, metavar="R", help="speed factor (default 1: as recorded)")
     speed.add_argument("--as-fast-as-possible", action="store_true", help="no pauses between samples")
     p.add_argument("--loop", action="store_true", help="start over at the end, until interrupted")
     p.add_argument("--topics", nargs="+", default=None, metavar="KEY",
                    help="only these keys (full, or relative to the recorded prefix, e.g. plant/potentials)")
-    p.add_argument("--start", type=float, default=None, metavar="MS", help="skip samples before this time")
-    p.add_argument("--end", type=float, default=None, metavar="MS", help="stop before this time")
+    p.add_argument("--start", type=options.nonnegative_arg, default=None, metavar="MS",
+                   help="skip samples before this time: ms since the first recorded sample, by the recording's "
+                        "log time (wall time), not the run's time_ms")
+    p.add_argument("--end", type=options.nonnegative_arg, default=None, metavar="MS",
+                   help="stop before this time (ms since the first recorded sample, as --start)")
     p.add_argument("--wait-for", action="append", default=[], metavar="NODE",
                    help="wait for this node's liveliness token instead of matching subscribers (repeatable)")
     p.add_argument("--no-wait", action="store_true", help="start at once, subscribers or not")
-    p.add_argument("--linger", type=float, default=0.5, metavar="S",
+    p.add_argument("--linger", type=options.nonnegative_arg, default=0.5, metavar="S",
                    help="keep the session open this long after the last sample so queued ones get out (default 0.5)")
     p.add_argument("--replace", choices=("plant",), default=None, help="stand in for a node against live ones")
     p.add_argument("--controller", default=None, metavar="NAME", help="--replace plant: serve controller.name=NAME")
@@ -63,7 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="--replace plant: override a field of the served config (repeatable)")
     p.add_argument("--spawn-controller", action="store_true",
                    help="--replace plant: start `python -m spikeloop.nodes.controller` connected to this replay")
-    p.add_argument("--step-timeout", type=float, default=300.0, metavar="S",
+    p.add_argument("--step-timeout", type=options.positive_arg, default=300.0, metavar="S",
                    help="--replace plant: how long to wait for the currents of one step (default 300)")
     p.add_argument("--strict", action="store_true", help="--replace plant: exit 1 when any currents differ")
     p.add_argument("--json", action="store_true", help="--replace plant: print the comparison as JSON")

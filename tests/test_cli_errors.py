@@ -197,3 +197,19 @@ def test_a_controller_whose_policy_resolves_the_executor_otherwise_is_refused(sp
     assert "applies published plans itself" in last and "--controller random" in last, bad.err
     assert "Traceback" not in bad.err
     plant.interrupt()
+
+
+@pytest.mark.parametrize("node, argv, option", [
+    *[(n, ["--wait-timeout", v], "--wait-timeout") for n in ("plant", "controller", "recorder") for v in ("-1", "0", "nan")],
+    ("run", ["paper-n15", "--wait-timeout", "-1"], "--wait-timeout"),
+    ("run", ["paper-n15", "--wait-timeout", "inf"], "--wait-timeout"),
+    ("replay", ["x.mcap", "--end", "nan"], "--end"),
+    ("replay", ["x.mcap", "--start", "-5"], "--start"),
+    ("replay", ["x.mcap", "--linger", "-1"], "--linger"),
+    ("replay", ["x.mcap", "--rate", "nan"], "--rate"),
+    ("replay", ["x.mcap", "--step-timeout", "0"], "--step-timeout"),
+    ("replay", ["x.mcap", "--wait-timeout", "abc"], "--wait-timeout"),
+])
+def test_times_and_rates_that_are_not_finite_or_in_range_are_refused_before_anything_starts(capsys, node, argv, option):
+    err = parse_error(capsys, node, *argv)
+    assert f"argument {option}: expected a number" in err, err

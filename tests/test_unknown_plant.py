@@ -65,6 +65,16 @@ def test_identify_refuses_what_is_not_a_recording(tmp_path, capsys):
     assert not (tmp_path / "m.json").exists()
 
 
+@pytest.mark.parametrize("extra, what", [(["--truth-set", "neuron.jitter=0.1"], "--truth-set applies"),
+                                         (["--seed", "3"], "--seed applies"),
+                                         (["--truth", "REC.mcap", "--seed", "3"], "--seed applies"),
+                                         (["--seed", "-1"], "argument --seed")])
+def test_identify_refuses_truth_options_it_would_ignore(tmp_path, capsys, extra, what):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["identify", "x.mcap", "--out", str(tmp_path / "m.json"), *extra])
+    assert e.value.code == 2 and what in capsys.readouterr().err
+
+
 def test_a_private_plant_publishes_and_records_no_network(tmp_path):
     path = tmp_path / "private.mcap"
     p = spikeloop("run", "paper-n15", "--controller", "random", "--t-end", "40", "--private", "--seed", "3",

@@ -24,7 +24,7 @@ import numpy as np
 from spikeloop import config, identify, izhikevich
 from spikeloop.messages import Currents, Keys, Potentials
 from spikeloop.network import generate
-from spikeloop.nodes import console
+from spikeloop.nodes import console, options
 from spikeloop.plant import jittered_params
 
 from .outputs import OVERWRITE_HELP, Output, OutputError
@@ -37,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     p.add_argument("--holdout", type=float, default=0.2, metavar="F", help="fraction of the steps held out (default 0.2)")
     p.add_argument("--truth", default=None, metavar="REC_OR_PRESET", help="compare with this network (evaluation only)")
-    p.add_argument("--seed", type=int, default=0, help="--truth PRESET: its network seed (default 0)")
+    p.add_argument("--seed", type=options.seed_arg, default=None, help="--truth PRESET: its network seed (default 0)")
     p.add_argument("--truth-set", dest="truth_sets", action="append", default=[], metavar="FIELD=VALUE",
                    help="--truth PRESET: the plant's --set overrides (e.g. neuron.jitter=0.1), so its neurons are the plant's")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
@@ -46,6 +46,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def check_args(args: argparse.Namespace) -> str | None:
     if not 0 <= args.holdout < 0.9:
         return f"--holdout {args.holdout:g}: must be in [0, 0.9)"
+    given = [o for o, v in (("--seed", args.seed is not None), ("--truth-set", args.truth_sets)) if v]
+    if given and (args.truth is None or args.truth.endswith(".mcap")):
+        # a recording names its own network and neurons: these would be ignored without a word
+        return f"{' and '.join(given)} appl{'y' if len(given) > 1 else 'ies'} to --truth PRESET only"
     return None
 
 
@@ -85,7 +89,7 @@ def truth_of(args: argparse.Namespace, n: int):
             raise RecordingError(f"{args.truth}: a private plant's recording holds no network; give --truth PRESET --seed S")
         cfg, net, seed = meta.config, meta.network, int(meta.seed)
     else:
-        cfg, seed = config.load(args.truth, args.truth_sets), args.seed
+        cfg, seed = config.load(args.truth, args.truth_sets), 0 if args.seed is None else args.seed
         net = generate(cfg, seed)
     if net.n != n:
         raise config.ConfigError(f"--truth {args.truth}: {net.n} neurons, the recording {n}")

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from spikeloop.messages import DEFAULT_PREFIX, Keys
+from spikeloop.nodes import options
 
 # More series than this in one panel is unreadable and slows Foxglove down: big
 # networks show their first neurons, and the panel title says so.
@@ -146,7 +147,7 @@ def run_of(spec: str, seed: int, overrides: list[str], prefix: str | None):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, metavar="PRESET_OR_REC", help="preset name, TOML file or .mcap recording")
     p.add_argument("--out", required=True, type=Path, metavar="F.json", help="layout file to write")
-    p.add_argument("--seed", type=int, default=0, help="network seed for a preset (default 0)")
+    p.add_argument("--seed", type=options.seed_arg, default=0, help="network seed for a preset (default 0)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--prefix", default=None, help=f"key prefix (default: the recording's, else {DEFAULT_PREFIX})")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
