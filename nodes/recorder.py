@@ -204,7 +204,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "default: controller; 'none' for a run without one)",
     )
     p.add_argument(
-        "--grace", type=float, default=0.5, metavar="S",
+        "--grace", type=options.nonnegative_arg, default=0.5, metavar="S",
         help="keep recording this long after the plant's end, for samples still in flight (default 0.5)",
     )
 

@@ -32,7 +32,7 @@ def test_rerunning_into_a_folder_with_credentials_is_refused_and_keeps_them(caps
     before = snapshot(out)
     assert sorted(before) == sorted(secure_config.file_names())
     rc, text = run(capsys, str(out), "--prefix", "demo")
-    assert rc != 0 and "--force" in text and "already holds credentials" in text, text
+    assert rc == 2 and "--force" in text and "already holds credentials" in text, text
     assert len(text.strip().splitlines()) == 1, text
     assert snapshot(out) == before
     rc, text = run(capsys, str(out), "--prefix", "demo", "--force")
@@ -82,7 +82,7 @@ def test_every_file_is_0600_even_where_one_was_world_readable(capsys, tmp_path):
 def test_bad_options_are_refused_before_anything_is_created(capsys, tmp_path, argv, fragment):
     out = tmp_path / "sec"
     rc, text = run(capsys, str(out), *argv)
-    assert rc != 0 and fragment in text and "Traceback" not in text, text
+    assert rc == 2 and fragment in text and "Traceback" not in text, text
     assert len(text.strip().splitlines()) == 1, text
     assert not out.exists()
 

@@ -125,8 +125,9 @@ def render(s: dict[str, Any]) -> str:
         )
         st = s["steps"]
         missing = st["missing"]
+        span = "none recorded" if st["first"] is None else f"{st['first']}..{st['last']}"
         lines.append(
-            f"steps: {st['first']}..{st['last']} ({st['init']} init, {st['control']}/{st['expected_control']} control)"
+            f"steps: {span} ({st['init']} init, {st['control']}/{st['expected_control']} control)"
             + (f", missing k={_short(missing)}" if missing else "")
         )
     else:

@@ -124,7 +124,7 @@ def realtime_lines(latency: dict | None, counters: dict[str, dict[str, int]]) ->
         lines.append(render_plan_age(plan_age_stats(ctl)))
     for node, c in counters.items():
         shown = {k: v for k, v in c.items() if not k.startswith("plan_age.")}
-        lines.append(f"counters [{node}]: " + ", ".join(f"{k}={v}" for k, v in shown.items()))
+        lines.append(f"counters [{node}]: " + (", ".join(f"{k}={v}" for k, v in shown.items()) or "none"))
     return lines
 
 

@@ -233,7 +233,7 @@ def main(args: argparse.Namespace) -> int:
         paths = generate(args.outdir, args.prefix, args.port, args.days, args.force)
     except (OSError, ValueError) as exc:
         print(f"spikeloop secure-config: {exc}", file=sys.stderr)
-        return 1
+        return 2  # bad input or a refusal, as every other command
     for node, path in paths.items():
         print(f"{node}: {path}")
     print(f"prefix {args.prefix}; plant listens on tls/127.0.0.1:{args.port}; start each node with --zenoh-config FILE")
