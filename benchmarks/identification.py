@@ -125,11 +125,11 @@ def parse_start(text):
     return identify.start_overrides(int(steps), float(amplitude))
 
 
-def noise_draws(draws):
+def noise_draws(preset, draws):
     """Plant overrides for `draws` realisations of the noise on the same networks and neurons:
-    noise.seed_offset the default, then one more for each further draw (the jitter is drawn from
-    the network seed alone and stays)."""
-    first = config.NoiseConfig().seed_offset
+    noise.seed_offset the preset's own, then one more for each further draw (the jitter is drawn
+    from the network seed alone and stays)."""
+    first = config.load(preset).noise.seed_offset
     return [[f"noise.seed_offset={first + d}"] for d in range(draws)]
 
 
@@ -146,7 +146,7 @@ def stimulated_control_rows(presets, seeds, start=identify.STIMULATED_START, dra
         k0 = start_length(preset, start)
         cfg = config.load(preset, ["controller.noise_std=1.0"])
         res = {true_key: [], model_key: []}
-        for draw in noise_draws(draws):
+        for draw in noise_draws(preset, draws):
             noisy = config.load(preset, NOISY + draw)
             for seed in seeds:
                 res[true_key].append(episode.run(cfg, seed, "default", plant_cfg=noisy))
@@ -187,6 +187,8 @@ def main():
     a = ap.parse_args()
     if a.draws < 1:
         ap.error(f"--draws must be at least 1, not {a.draws}")
+    if a.draws > 1 and a.part not in ("stimulated", "stimulated-control", "all"):
+        ap.error(f"--draws applies to the stimulated-control part, not to --part {a.part}")
     seeds, presets = a.seeds, a.presets.split(",")
     if a.part in ("ident", "all"):
         ident_rows(presets, seeds)

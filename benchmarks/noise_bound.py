@@ -123,6 +123,7 @@ def run_seed(preset: str, seed: int, cfg: Config, noisy: Config, robust: Config,
         row[case] = {"success": ep.success, "objective": ep.objective, "fires": ep.fires.as_dict()}
         if name == "probed":
             row[case]["chance"] = probes.pop().chances
+            row[case]["switch_step"] = ctl_cfg.switch_step
     if log:
         log(f"noise_bound: {preset} seed {seed}: " + ", ".join(
             f"{c} {'yes' if row[c]['success'] else 'no'} ({row[c]['objective']})" for c in CASES))
@@ -137,8 +138,8 @@ def format_rows(r: dict) -> list[str]:
     for x in r["rows"]:
         cells = [f"{'yes' if x[c]['success'] else 'no'} ({x[c]['objective']})" for c in CASES]
         ch = x["robust"].get("chance")
-        half = len(ch) // 2 if ch else 0  # the paper's run switches at its middle step
-        cells.append(f"{ch[0]:.2f} / {ch[half]:.2f}" if ch else "-")
+        at = min(x["robust"].get("switch_step", 0), len(ch) - 1) if ch else 0
+        cells.append(f"{ch[0]:.2f} / {ch[at]:.2f}" if ch else "-")
         lines.append(f"{x['preset']:<10} {x['seed']:>4}" + "".join(f"  {c:>11}" for c in cells))
     for preset in dict.fromkeys(x["preset"] for x in r["rows"]):
         rs = [x for x in r["rows"] if x["preset"] == preset]

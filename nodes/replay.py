@@ -68,7 +68,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="--replace plant: start `python -m spikeloop.nodes.controller` connected to this replay")
     p.add_argument("--step-timeout", type=options.positive_arg, default=300.0, metavar="S",
                    help="--replace plant: how long to wait for the currents of one step (default 300)")
-    p.add_argument("--strict", action="store_true", help="--replace plant: exit 1 when any currents differ")
+    p.add_argument("--strict", action="store_true",
+                   help="--replace plant: exit 1 when any currents differ or any control step goes uncompared")
     p.add_argument("--json", action="store_true", help="--replace plant: print the comparison as JSON")
     options.add_common_args(p, config=False)
     options.add_wait_timeout(p, default=10.0)
@@ -77,8 +78,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def check_args(args: argparse.Namespace) -> str | None:
-    if args.rate <= 0:
-        return "--rate must be > 0"
     if args.replace is None and (args.controller or args.overrides or args.spawn_controller or args.strict):
         return "--controller, --set, --spawn-controller and --strict need --replace plant"
     return None
@@ -265,10 +264,12 @@ def served_runinfo(rec: RecordingReader, args: argparse.Namespace) -> RunInfo:
 STOPPED_BY_SIGNAL = "stopped by signal"
 
 
-def compare(recorded: dict[int, Currents], live: dict[int, Currents], k0: int, steps: list[int]) -> dict[str, Any]:
-    """The live currents against the recorded ones over `steps` (plant steps); a step the live
-    controller did not answer is missing, one whose recorded currents were lost (a truncated
-    recording) unrecorded: neither counts as differing."""
+def compare(recorded: dict[int, Currents], live: dict[int, Currents], k0: int, steps: list[int],
+            n_steps: int | None = None) -> dict[str, Any]:
+    """The live currents against the recorded ones over `steps` (the plant steps the recording
+    has potentials of); a step the live controller did not answer is missing, one whose recorded
+    currents were lost (a truncated recording) unrecorded, and a control step of the run's
+    n_steps without recorded potentials absent: none counts as differing."""
     identical, max_abs, first, differing, missing, unrecorded = 0, 0.0, None, [], [], []
     for s in steps:
         a, b = recorded.get(s), live.get(s)
@@ -292,6 +293,7 @@ def compare(recorded: dict[int, Currents], live: dict[int, Currents], k0: int, s
     live_ms = [live[s].solve_ms for s in steps if s in live]
     return {
         "steps_recorded": len(steps),
+        "absent_steps": [] if n_steps is None else sorted(set(range(n_steps)) - {s - k0 for s in steps}),
         "steps_compared": len(steps) - len(missing) - len(unrecorded),
         "identical": identical,
         "differing": len(differing),
@@ -354,7 +356,7 @@ def fed_steps(feed, recorded_keys: Keys, k0: int, n_steps: int) -> list[int]:
                 continue
             if k0 <= step < k0 + n_steps:
                 steps.append(step)
-    return steps
+    return list(dict.fromkeys(steps))
 
 
 def end_without_plant(node: runtime.Node, pubs: Publishers, feed, recorded_keys: Keys, k0: int, dt: float) -> None:
@@ -441,7 +443,7 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
             if child is None and failure is None:
                 # the end event must reach the controller before this session (and the plant's
                 # token) goes: a controller that sees the plant vanish first fails its run
-                _await_controller_gone(node, END_GRACE_S)
+                failure = _await_controller_gone(node, END_GRACE_S)
             if child is not None and failure is None:
                 try:
                     child.wait(timeout=30)
@@ -455,7 +457,8 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
                 except subprocess.TimeoutExpired:  # still starting up (a loaded machine): it must not outlive us
                     child.kill()
                     child.wait()
-    result = compare(recorded, live, k0, fed_steps(feed, recorded_keys, k0, n_steps))
+    result = compare(recorded, live, k0, fed_steps(feed, recorded_keys, k0, n_steps), n_steps)
+    result["cut_short"] = not any(ev is not None and ev.kind in RUN_OVER for _, ev in feed)
     result["compared_with"] = compared_with
     return report_comparison(args, info, result, n_steps, wall, failure, child)
 
@@ -472,21 +475,26 @@ def report_comparison(args, info: RunInfo, result: dict[str, Any], n_steps: int,
         return 130
     if failure:
         return 1
-    return 1 if args.strict and (result["differing"] or result["missing_steps"]) else 0
+    incomplete = result["missing_steps"] or result["unrecorded_steps"] or result["absent_steps"]
+    return 1 if args.strict and (result["differing"] or incomplete or not result["steps_compared"]) else 0
 
 
 END_GRACE_S = 10.0
 
 
-def _await_controller_gone(node: runtime.Node, timeout: float) -> None:
-    """Wait until the controller's token goes away (it took the end of the run), at most `timeout` s."""
+def _await_controller_gone(node: runtime.Node, timeout: float) -> str | None:
+    """Wait until the controller's token goes away (it took the end of the run), at most `timeout`
+    s; STOPPED_BY_SIGNAL where a signal came first.  A controller still there after it is told,
+    not failed: it may be a long-lived one that outlives runs."""
     deadline = time.monotonic() + timeout
     while (left := deadline - time.monotonic()) > 0:
         m = node.get(left)
         if node.stop.is_set() or (m is not None and m.tag == runtime.STOP):
-            return
+            return STOPPED_BY_SIGNAL
         if m is not None and m.tag == "controller" and m.kind == zenoh.SampleKind.DELETE:
-            return
+            return None
+    node.log(f"the controller is still there {timeout:g} s after the end of the run; leaving it")
+    return None
 
 
 def _await_currents(node: runtime.Node, live: dict[int, Currents], step: int, timeout: float) -> str | None:
@@ -517,8 +525,10 @@ def render_comparison(r: dict[str, Any], n_steps: int) -> str:
         f"controller {r['controller']}: {r['steps_compared']}/{n_steps} control steps compared, "
         f"{r['identical']} identical, {r['differing']} differing, max |diff| {r['max_abs_diff']:.6g}"
     ]
-    if r.get("steps_recorded", n_steps) < n_steps:
-        lines.append(f"the recording holds {r['steps_recorded']} of the {n_steps} control steps (cut short)")
+    if r.get("absent_steps"):
+        why = "cut short" if r.get("cut_short") else "the others never recorded"
+        lines.append(f"the recording holds the potentials of {r['steps_recorded']} of the {n_steps} control steps "
+                     f"({why}): none for k={r['absent_steps'][:20]}")
     if r.get("compared_with") == "applied":
         lines.append("(the recording holds no Currents, its controller published plans: compared with the "
                      "currents its plant applied)")

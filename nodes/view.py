@@ -90,14 +90,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file")
     p.add_argument("--host", default="127.0.0.1", help="WebSocket address (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765; 0 picks a free one)")
-    p.add_argument("--rate", type=float, default=1.0, help="recording playback speed (default 1: as recorded)")
+    p.add_argument("--rate", type=options.positive_arg, default=1.0, help="recording playback speed (default 1: as recorded)")
 
 
 def check_args(args: argparse.Namespace) -> str | None:
     if not 0 <= args.port <= 65535:
         return f"--port {args.port}: not a TCP port"
-    if not args.rate > 0:
-        return f"--rate {args.rate:g}: must be > 0"
     try:
         Keys(args.prefix)
     except ValueError as exc:

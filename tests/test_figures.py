@@ -127,10 +127,14 @@ def test_every_figure_in_png_and_svg_and_what_they_draw(run, tmp_path, monkeypat
 
     # Raster: T_s marked, one tick per fire of the control phase, coloured by module.
     ax = figs["raster"].axes[0]
-    from matplotlib.collections import LineCollection, PathCollection
+    from matplotlib.collections import LineCollection, PathCollection, PolyCollection
 
     marked = [seg[:, 0] for c in ax.collections if isinstance(c, LineCollection) for seg in c.get_segments()]
     assert any(np.allclose(x, meta.config.task.t_s) for x in marked)
+    # each phase shaded in the colour of its targeted module: one box per phase, V1's then V2's
+    shaded = [len(c.get_paths()) for c in ax.collections if isinstance(c, PolyCollection)]
+    phases = int(np.ceil(meta.config.task.t_e / meta.config.task.t_s))
+    assert shaded == [(phases + 1) // 2, phases // 2]
     fired = traj.v >= v_peak
     counts = [len(c.get_offsets()) for c in ax.collections if isinstance(c, PathCollection) and len(c.get_offsets())]
     assert counts == [int(fired[:, idx].sum()) for idx in (net.ctrl, net.v1, net.v2) if fired[:, idx].any()]

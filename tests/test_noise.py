@@ -253,13 +253,14 @@ def test_noise_bound_runs_the_four_cases_and_leaves_the_registry_as_it_was():
     # rating its plans on held-out paths leaves the robust controller's run as it is
     robust = config.load("paper-n15", ["controller.noise_paths=2", "controller.noise_std=1.0"])
     plain = episode.run(robust, 1, plant_cfg=config.load("paper-n15", ["noise.current_std=1.0"]))
-    assert row["robust"]["fires"] == plain.fires.as_dict()
+    assert row["robust"]["fires"] == plain.fires.as_dict() and row["robust"]["objective"] == plain.objective
     chance = row["robust"]["chance"]
     assert len(chance) == N15.n_steps and all(0.0 <= c <= 1.0 for c in chance)
     assert len(set(chance)) > 1  # rated afresh at every step
     text = "\n".join(noise_bound.format_rows(r))
     assert "paper-n15: nominal" in text and "robust" in text and "clairvoyant" in text
-    assert f"{chance[0]:.2f} / {chance[N15.n_steps // 2]:.2f}" in text
+    assert row["robust"]["switch_step"] == N15.switch_step
+    assert f"{chance[0]:.2f} / {chance[N15.switch_step]:.2f}" in text
 
 
 def test_noise_bound_refuses_bad_input_in_one_line(capsys):
@@ -276,8 +277,8 @@ def test_noise_bound_refuses_bad_input_in_one_line(capsys):
 def test_noise_draws_keep_the_network_and_neurons_and_redraw_only_the_noise():
     from spikeloop.benchmarks.identification import NOISY as BENCH_NOISY, noise_draws
 
-    draws = noise_draws(3)
-    assert noise_draws(1) == draws[:1]  # one draw is the plant's default noise: earlier figures stand
+    draws = noise_draws("paper-n15", 3)
+    assert noise_draws("paper-n15", 1) == draws[:1]  # one draw is the plant's default noise: earlier figures stand
     assert config.load("paper-n15", draws[0]) == N15
     cfgs = [config.load("paper-n15", BENCH_NOISY + d) for d in draws]
     net = network.generate(cfgs[0], 3)

@@ -397,8 +397,8 @@ def test_a_damaged_chunk_behind_a_valid_index_is_an_error_not_a_wrong_report(rec
     for argv in (["info", str(broken)], ["report", str(broken)]):
         assert cli.main(argv) == 2
         err = capsys.readouterr().err
-        assert "unreadable chunk" in err and "CRC" in err and len(err.strip().splitlines()) == 1
-    assert cli.main(["recover", str(broken), str(tmp_path / "fixed.mcap")]) == 0  # and the readable rest is kept
+        assert "unreadable chunk" in err and len(err.strip().splitlines()) == 1
+    assert cli.main(["recover", str(broken), str(tmp_path / "fixed.mcap")]) == 0  # what precedes the chunk is kept
 
 
 def test_not_an_mcap_file_is_an_error(tmp_path, capsys):

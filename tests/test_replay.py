@@ -215,6 +215,7 @@ def test_replace_plant_reproduces_a_deterministic_controller(tmp_path):
     r = json.loads(out.stdout)
     n = made["cfg"].n_steps
     assert r["steps_compared"] == n and r["identical"] == n and r["differing"] == 0
+    assert not r["cut_short"] and r["absent_steps"] == [] and r["unrecorded_steps"] == []
     assert r["max_abs_diff"] == 0.0 and r["first_differing_step"] is None and r["failure"] is None
     assert ctl_rc == 0
 
@@ -263,15 +264,17 @@ def test_replace_plant_on_a_recording_cut_short_ends_the_controller_where_it_end
     cut, fixed = tmp_path / "cut.mcap", tmp_path / "fixed.mcap"
     cut.write_bytes(whole.read_bytes()[: whole.stat().st_size * 2 // 3])  # a killed recorder's file
     assert spikeloop("recover", str(cut), str(fixed)).returncode == 0
-    t0 = time.monotonic()
     out, ctl_rc = _replace_plant(fixed)
     assert out.returncode == 0, out.stderr
-    assert ctl_rc == 0 and time.monotonic() - t0 < 50  # the controller was told the run is over, not left waiting
+    assert ctl_rc == 0  # the controller was told the run is over (left waiting, it would have been killed)
     r = json.loads(out.stdout)
     n = made["cfg"].n_steps
     assert 0 < r["steps_recorded"] < n and not r["missing_steps"] and r["differing"] == 0
     assert r["identical"] == r["steps_compared"] == r["steps_recorded"] - len(r["unrecorded_steps"]) > 0
+    assert r["cut_short"] and r["absent_steps"] == list(range(r["steps_recorded"], n))
     assert "cut short" in out.stderr
+    strict, _ = _replace_plant(fixed, "--strict")  # what it could not compare fails a strict check
+    assert strict.returncode == 1 and json.loads(strict.stdout)["failure"] is None
 
 
 def test_replace_plant_interrupted_while_waiting_for_a_controller_exits_130(tmp_path):
@@ -282,7 +285,14 @@ def test_replace_plant_interrupted_while_waiting_for_a_controller_exits_130(tmp_
                           "--listen", f"tcp/127.0.0.1:{free_port()}", "--wait-timeout", "60"],
                          cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    time.sleep(3)
+    seen = []
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # its signal handler is in place once it says it waits
+        line = p.stderr.readline()
+        seen.append(line)
+        if not line or "waiting for a controller" in line:
+            break
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=30)
+    err = "".join(seen) + err
     assert p.returncode == 130 and "stopped by signal" in err and "no controller within" not in err, err

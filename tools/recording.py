@@ -471,7 +471,7 @@ class RecordingReader:
             except Exception as exc:  # noqa: BLE001 - a damaged chunk behind a valid index
                 raise RecordingError(
                     f"{self.path}: unreadable chunk ({type(exc).__name__}: {exc}); "
-                    f"spikeloop recover rewrites what is readable"
+                    f"spikeloop recover keeps what precedes the damaged chunk"
                 ) from None
 
     def _record(self, ch: Channel, m: Message) -> Record:

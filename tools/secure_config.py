@@ -231,9 +231,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     try:
         paths = generate(args.outdir, args.prefix, args.port, args.days, args.force)
-    except (OSError, ValueError) as exc:
+    except ValueError as exc:  # bad input or a refusal: exit 2, as the other commands
         print(f"spikeloop secure-config: {exc}", file=sys.stderr)
-        return 2  # bad input or a refusal, as every other command
+        return 2
+    except OSError as exc:
+        print(f"spikeloop secure-config: {exc}", file=sys.stderr)
+        return 1
     for node, path in paths.items():
         print(f"{node}: {path}")
     print(f"prefix {args.prefix}; plant listens on tls/127.0.0.1:{args.port}; start each node with --zenoh-config FILE")
