@@ -297,7 +297,7 @@ def executor_mismatch(plant_cfg, cfg, policy: str) -> str | None:
     how = {True: "applies published plans itself", False: "waits for Currents at every step"}
     return (f"the plant {how[theirs]} (clock.executor {plant_cfg.clock.executor} for its policy "
             f"{plant_cfg.controller.name!r}), but {policy!r} resolves clock.executor {cfg.clock.executor} the other "
-            f"way: start the plant with --controller {policy}, or give it an explicit --set clock.executor=...")
+            f"way: start the plant with --set controller.name={policy}, or give it an explicit --set clock.executor=...")
 
 
 def main(args: argparse.Namespace) -> int:

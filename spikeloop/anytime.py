@@ -376,10 +376,13 @@ def _worker(conn, cfg_json: str, net_dict: dict, seed: int, nice: int) -> None:
             if req is None:
                 return
             conn.send(("plan", search.solve(req)))
-    except (EOFError, KeyboardInterrupt):
+    except (EOFError, BrokenPipeError, KeyboardInterrupt):  # the executor went away (killed, say): nothing to tell
         return
     except Exception as exc:  # the executor reports it and falls back to zero current
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        try:
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        except (BrokenPipeError, EOFError, OSError):
+            return
 
 
 class ProcessPlanner:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -583,7 +584,7 @@ _RULES: dict[str, dict[str, tuple]] = {
         "elite_fraction": (lambda x: _finite(x) and 0 < x <= 1, "in (0, 1]"),
         "violation_weight": _NONNEG, "noise_std": (lambda x: _finite(x) and 0 <= x <= 100, "a number 0-100"),
         "noise_paths": (lambda x: 1 <= x <= 1024, "an integer 1-1024"), "anytime_budget": _NONNEG, "anytime_delay": _COUNT, "anytime_nice": (lambda x: 0 <= x <= 19, "an integer 0-19"), "event_tolerance": _FINITE, "steady_rounds": _COUNT,
-        "dtype": _one_of("float32", "float64"), "device": (lambda x: bool(x.strip()), "a device name such as cpu or cuda"),
+        "dtype": _one_of("float32", "float64"), "device": (lambda x: x == "cpu" or re.fullmatch(r"cuda(:\d+)?", x) is not None, "cpu, cuda or cuda:N"),
         "seed_offset": _COUNT, "constant": _FINITE,
         "tdu_plans": _AT_LEAST_1, "tdu_first_iterations": _COUNT, "tdu_iterations": _COUNT,
         "tdu_steady_iterations": _COUNT, "tdu_first_search_rounds": _COUNT, "tdu_search_rounds": _COUNT, "tdu_lr": _POSITIVE, "tdu_beta": _POSITIVE,

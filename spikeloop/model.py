@@ -61,6 +61,10 @@ class ModelNetwork(Network):
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ModelNetwork":
+        for what in ("edges", "ctrl", "v1", "v2"):  # Network.from_dict would truncate 0.5 to neuron 0
+            raw = np.asarray(d.get(what, []), dtype=object).ravel()
+            if any(isinstance(x, bool) or not isinstance(x, (int, np.integer)) for x in raw):
+                raise ValueError(f"{what} must name neurons by integer index")
         base = Network.from_dict(d)
         n = base.n
         for what, idx in (("edges", np.concatenate([base.src, base.dst])), ("ctrl", base.ctrl), ("v1", base.v1), ("v2", base.v2)):
@@ -85,10 +89,18 @@ class ModelNetwork(Network):
                 if not np.isfinite(x).all():
                     raise ValueError(f"neuron.{k} must be finite")
                 vals[k] = float(x) if x.ndim == 0 else x
-            params = izh.IzhikevichParams(v_peak=float(nd.get("v_peak", 30.0)), dt=float(nd.get("dt", 1.0)), **vals)
+            v_peak, dt = float(nd.get("v_peak", 30.0)), float(nd.get("dt", 1.0))
+            if not np.isfinite(v_peak):
+                raise ValueError("neuron.v_peak must be finite")
+            if not (np.isfinite(dt) and dt > 0):
+                raise ValueError("neuron.dt must be a finite number > 0")
+            params = izh.IzhikevichParams(v_peak=v_peak, dt=dt, **vals)
         syn = None
         if "synapse" in d:
-            syn = izh.SoftSynapse(sigma=float(d["synapse"]["sigma"]), v_half=float(d["synapse"]["v_half"]))
+            sigma, v_half = float(d["synapse"]["sigma"]), float(d["synapse"]["v_half"])
+            if not (np.isfinite(sigma) and sigma > 0) or not np.isfinite(v_half):
+                raise ValueError("synapse.sigma must be a finite number > 0 and synapse.v_half finite")
+            syn = izh.SoftSynapse(sigma=sigma, v_half=v_half)
         return cls(**fields, weight=weight, params=params, synapse=syn)
 
 

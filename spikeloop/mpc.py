@@ -60,8 +60,8 @@ def _torch_setup(cfg: Config) -> tuple[torch.dtype, torch.device]:
     if dev.startswith("cuda") and not torch.cuda.is_available():
         warnings.warn("controller.device=cuda but CUDA is not available; using cpu", RuntimeWarning, stacklevel=3)
         dev = "cpu"
-    elif not (dev == "cpu" or dev.startswith("cuda")):
-        raise ConfigError("controller.device must be 'cpu' or 'cuda'")
+    elif not (dev == "cpu" or dev.startswith("cuda")):  # a config from_dict'ed past validation
+        raise ConfigError("controller.device must be cpu, cuda or cuda:N")
     return names[cfg.controller.dtype], torch.device(dev)
 
 

@@ -57,6 +57,8 @@ MINIMUM = {
     "override, field",
     [
         ("network.i_ex=nan", "network.i_ex"),
+        ("controller.device=tpu", "controller.device"),
+        ("controller.device=cuda:x", "controller.device"),
         ("network.i_ex=inf", "network.i_ex"),
         ("network.i_in=-inf", "network.i_in"),
         ("synapse.sigma=nan", "synapse.sigma"),
@@ -214,3 +216,8 @@ def test_noise_and_private_default_off():
     old = {k: v for k, v in cfg.to_dict().items() if k not in ("noise", "plant")}
     old["neuron"] = {k: v for k, v in old["neuron"].items() if k != "jitter"}
     assert config.from_dict(old) == cfg
+
+
+@pytest.mark.parametrize("device", ["cpu", "cuda", "cuda:1"])
+def test_torch_device_names_load(device):
+    assert config.load("paper-n15", [f"controller.device={device}"]).controller.device == device

@@ -177,3 +177,23 @@ def test_a_short_recording_tells_no_noise():
 
     text = render({"n": 9, "steps": 110, "model": "m.json", "fit": fit.quality})
     assert f"noise: not told from {fit.quality['fit_steps']} fitted steps" in text, text
+
+
+@pytest.mark.parametrize("change, what", [
+    (lambda d: d["synapse"].update(sigma=float("nan")), "synapse.sigma"),
+    (lambda d: d["synapse"].update(sigma=0.0), "synapse.sigma"),
+    (lambda d: d["neuron"].update(v_peak=float("nan")), "neuron.v_peak"),
+    (lambda d: d["neuron"].update(dt=0.0), "neuron.dt"),
+    (lambda d: d["edges"][0].__setitem__(0, 0.5), "edges must name neurons by integer index"),
+    (lambda d: d["ctrl"].__setitem__(0, 1.5), "ctrl must name neurons"),
+])
+def test_a_model_file_with_values_no_plant_could_have_is_refused(tmp_path, change, what):
+    cfg = config.load("paper-n15")
+    d = mdl.from_network(network.generate(cfg, 0), cfg).to_dict()
+    path = tmp_path / "m.json"
+    path.write_text(json.dumps(d))
+    assert mdl.load(path).n == 15  # the model as written loads
+    change(d)
+    path.write_text(json.dumps(d))
+    with pytest.raises(ValueError, match=what):
+        mdl.load(path)
