@@ -72,13 +72,42 @@ class Bridge:
 
 
 class FirstSubscriber:
-    """Server listener: sets `event` once any client subscribes to any channel."""
+    """Server listener: `event` is set once any client subscribes to any channel.
 
-    def __init__(self) -> None:
+    A client subscribes channel by channel (Foxglove one message at a time, others
+    in one burst); `settled` waits for the subscriptions after the first to come in,
+    so that playback does not start before them and lose the first samples (the
+    recording's one RunInfo, say)."""
+
+    SETTLE_S = 0.3  # quiet after the latest subscription
+    SETTLE_MAX_S = 2.0  # after the first, at most
+
+    def __init__(self, channels: int = 0) -> None:
         self.event = threading.Event()
+        self.channels = channels  # all subscribed: no need to wait
+        self.subscribed: set[int] = set()
+        self.first = self.latest = 0.0
+        self.lock = threading.Lock()
 
     def on_subscribe(self, client, channel) -> None:  # noqa: ARG002
+        with self.lock:
+            self.latest = time.monotonic()
+            self.first = self.first or self.latest
+            self.subscribed.add(int(channel.id))
         self.event.set()
+
+    def on_unsubscribe(self, client, channel) -> None:  # noqa: ARG002
+        """The server calls it on every unsubscribe and disconnect: nothing to do, but it must exist."""
+
+    def settled(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            with self.lock:
+                now = time.monotonic()
+                done = ((self.channels and len(self.subscribed) >= self.channels)
+                        or now - self.latest >= self.SETTLE_S or now - self.first >= self.SETTLE_MAX_S)
+            if done:
+                return
+            stop.wait(0.02)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -176,11 +205,13 @@ def serve_recording(foxglove, args, stop: threading.Event, log) -> int:
     try:
         for r in rec.records:
             bridge.channel(r.topic, r.schema_name)
+        listener.channels = len(bridge.channels)
         log(f"serving {args.recording} ({len(rec.records)} messages) on ws://{args.host}:{server.port}; "
             "playback starts when a client subscribes")
         while not listener.event.wait(0.2):
             if stop.is_set():
                 return 0
+        listener.settled(stop)
         if not rec.records:
             log("the recording holds no messages")
         t0_rec, t0 = (rec.records[0].log_time if rec.records else 0), time.monotonic()

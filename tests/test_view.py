@@ -17,7 +17,7 @@ from mcap.records import Schema  # noqa: E402
 from mcap_ros2.decoder import DecoderFactory  # noqa: E402
 
 from spikeloop import config  # noqa: E402
-from spikeloop.messages import Keys  # noqa: E402
+from spikeloop.messages import BY_SCHEMA_NAME, Keys  # noqa: E402
 from spikeloop.nodes.runtime import free_port  # noqa: E402
 
 from .test_recordings import write_recording  # noqa: E402
@@ -166,6 +166,46 @@ def test_view_serves_a_recording_with_its_bytes_and_times(spawn, tmp_path):
     view.wait_for_text("played", timeout=60)
     view.interrupt()
     assert view.wait(30) == 0
+
+
+def test_a_recording_served_to_a_client_that_subscribes_every_channel_loses_none(spawn, tmp_path):
+    rec = tmp_path / "run.mcap"
+    made = write_recording(rec)
+    k = Keys("spikeloop")
+    ws_port = free_port()
+    view = spawn.node("view", str(rec), "--port", str(ws_port))
+    view.wait_for_text("serving", timeout=60)
+
+    async def session():
+        got: dict[int, int] = {}
+        async with connect(f"ws://127.0.0.1:{ws_port}") as ws:
+            topics: dict[int, str] = {}
+            while True:  # every channel is advertised before any subscription (one advertise message)
+                msg = json.loads(await ws.recv())
+                if msg["op"] == "advertise":
+                    topics.update({ch["id"]: ch["topic"] for ch in msg["channels"]})
+                    break
+            subs = [{"id": i, "channelId": c} for i, c in enumerate(topics)]
+            for sub in subs:  # one channel a message, as Foxglove does: the first must not start playback alone
+                await ws.send(json.dumps({"op": "subscribe", "subscriptions": [sub]}))
+                await asyncio.sleep(0.05)
+            while sum(got.values()) < want:  # until every sample came, or none for 10 s
+                try:
+                    raw = await asyncio.wait_for(ws.recv(), 10)
+                except TimeoutError:
+                    break
+                if isinstance(raw, bytes) and raw[0] == MESSAGE_DATA:
+                    sub = struct.unpack_from("<I", raw, 1)[0]
+                    got[sub] = got.get(sub, 0) + 1
+            return {topics[subs[i]["channelId"]]: n for i, n in got.items()}
+
+    shown = {t for t, schema, _, _ in made["written"] if schema in BY_SCHEMA_NAME}
+    want = sum(1 for t, schema, _, _ in made["written"] if schema in BY_SCHEMA_NAME)
+    got = asyncio.run(session())
+    assert got.get(k.runinfo) == 1 and sum(got.values()) == want and set(got) == shown, got
+    view.interrupt()
+    assert view.wait(30) == 0
+    assert "on_unsubscribe" not in view.err and "Callback failed" not in view.err, view.err[-2000:]
 
 
 def test_view_without_the_sdk_names_the_extra(tmp_path):
