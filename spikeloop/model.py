@@ -70,6 +70,8 @@ class ModelNetwork(Network):
         for what, idx in (("edges", np.concatenate([base.src, base.dst])), ("ctrl", base.ctrl), ("v1", base.v1), ("v2", base.v2)):
             if idx.size and (idx.min() < 0 or idx.max() >= n):
                 raise ValueError(f"{what} name neurons outside 0..{n - 1}")
+        if not (np.isfinite(base.i_ex) and np.isfinite(base.i_in)):
+            raise ValueError("i_ex and i_in must be finite numbers")
         fields = {f: getattr(base, f) for f in ("n", "ctrl", "v1", "v2", "inhibitory", "src", "dst", "i_ex", "i_in")}
         weight = None
         if "weights" in d:

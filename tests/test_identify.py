@@ -186,6 +186,7 @@ def test_a_short_recording_tells_no_noise():
     (lambda d: d["neuron"].update(dt=0.0), "neuron.dt"),
     (lambda d: d["edges"][0].__setitem__(0, 0.5), "edges must name neurons by integer index"),
     (lambda d: d["ctrl"].__setitem__(0, 1.5), "ctrl must name neurons"),
+    (lambda d: d.update(i_ex=float("nan")), "i_ex and i_in must be finite"),
 ])
 def test_a_model_file_with_values_no_plant_could_have_is_refused(tmp_path, change, what):
     cfg = config.load("paper-n15")
