@@ -194,7 +194,7 @@ def test_a_controller_whose_policy_resolves_the_executor_otherwise_is_refused(sp
     bad = spawn.node("controller", *here, "--controller", "random", label="random-controller")
     assert bad.wait(CLI_S) == 1, bad.err
     last = [ln for ln in bad.err.splitlines() if "error:" in ln][-1]
-    assert "applies published plans itself" in last and "--controller random" in last, bad.err
+    assert "applies published plans itself" in last and "--set controller.name=random" in last, bad.err
     assert "Traceback" not in bad.err
     plant.interrupt()
 

@@ -222,7 +222,7 @@ def test_run_names_the_node_that_failed(tmp_path):
     # The controller refuses a device that is neither cpu nor cuda once it builds its policy, after start-up.
     rc, _, err = launch(["paper-n15", "--device", "no-such-device", "--out", str(tmp_path / "f.mcap")], 90, tmp_path)
     assert rc == 1
-    assert "controller.device must be 'cpu' or 'cuda'" in err
+    assert "controller.device must be cpu, cuda or cuda:N" in err
     assert "first to fail: controller" in err
     # the run failed before the plant's first step: no recording, not an empty one
     assert not (tmp_path / "f.mcap").exists() and not (tmp_path / "f.mcap.part").exists()
