@@ -265,7 +265,7 @@ STOPPED_BY_SIGNAL = "stopped by signal"
 
 
 def compare(recorded: dict[int, Currents], live: dict[int, Currents], k0: int, steps: list[int],
-            n_steps: int | None = None) -> dict[str, Any]:
+            n_steps: int) -> dict[str, Any]:
     """The live currents against the recorded ones over `steps` (the plant steps the recording
     has potentials of); a step the live controller did not answer is missing, one whose recorded
     currents were lost (a truncated recording) unrecorded, and a control step of the run's
@@ -293,7 +293,7 @@ def compare(recorded: dict[int, Currents], live: dict[int, Currents], k0: int, s
     live_ms = [live[s].solve_ms for s in steps if s in live]
     return {
         "steps_recorded": len(steps),
-        "absent_steps": [] if n_steps is None else sorted(set(range(n_steps)) - {s - k0 for s in steps}),
+        "absent_steps": sorted(set(range(n_steps)) - {s - k0 for s in steps}),
         "steps_compared": len(steps) - len(missing) - len(unrecorded),
         "identical": identical,
         "differing": len(differing),
@@ -345,31 +345,23 @@ def controller_ready(node: runtime.Node, pot_pub) -> bool:
     return not missing and pot_pub.matching_status.matching
 
 
-def fed_steps(feed, recorded_keys: Keys, k0: int, n_steps: int) -> list[int]:
-    """The control steps (plant steps) whose potentials the recording holds, in order."""
+def recorded_steps(feed, recorded_keys: Keys) -> list[int]:
+    """The plant steps whose potentials the recording holds (initialisation included), in order, once each."""
     steps = []
     for r, _ev in feed:
         if r.topic == recorded_keys.potentials and r.schema_name == Potentials.SCHEMA_NAME:
             try:
-                step = int(decode(r.data, Potentials).step)
+                steps.append(int(decode(r.data, Potentials).step))
             except DecodeError:
                 continue
-            if k0 <= step < k0 + n_steps:
-                steps.append(step)
     return list(dict.fromkeys(steps))
 
 
-def end_without_plant(node: runtime.Node, pubs: Publishers, feed, recorded_keys: Keys, k0: int, dt: float) -> None:
+def end_without_plant(node: runtime.Node, pubs: Publishers, steps: list[int], k0: int, dt: float) -> None:
     """A recording cut before the plant's end event (killed, then recovered): the replayed plant
-    ends the run with a stopped event of its own, after the last recorded step, so that the
-    controller exits as it would at the end of a run."""
-    last = -1
-    for r, _ev in feed:
-        if r.topic == recorded_keys.potentials and r.schema_name == Potentials.SCHEMA_NAME:
-            try:
-                last = max(last, int(decode(r.data, Potentials).step))
-            except DecodeError:
-                continue
+    ends the run with a stopped event of its own, after the last recorded step (`steps`, as
+    recorded_steps), so that the controller exits as it would at the end of a run."""
+    last = max(steps, default=-1)
     step = last + 1
     node.log(f"the recording ends at plant step {last} without the plant's end event (cut short): "
              "the replayed plant stops the run there")
@@ -409,6 +401,8 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
         recorded = {int(m.step): m for _, m in rec.decoded(recorded_keys.applied, Currents) if int(m.step) >= k0}
         compared_with = "applied"
     feed = plant_feed(rec, recorded_keys)
+    steps = recorded_steps(feed, recorded_keys)
+    cut_short = not any(ev is not None and ev.kind in RUN_OVER for _, ev in feed)  # no end event: killed, recovered
     listen = list(args.listen)
     if args.spawn_controller and not listen and not args.zenoh_config:
         listen = args.listen = [f"tcp/127.0.0.1:{runtime.free_port()}"]
@@ -438,8 +432,8 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
             t0 = time.monotonic()
             failure = feed_lockstep(node, feed, pubs, recorded_keys, info_bytes, k0, n_steps, live)
             wall = time.monotonic() - t0
-            if failure is None and not any(ev is not None and ev.kind in RUN_OVER for _, ev in feed):
-                end_without_plant(node, pubs, feed, recorded_keys, k0, meta.config.neuron.dt)
+            if failure is None and cut_short:
+                end_without_plant(node, pubs, steps, k0, meta.config.neuron.dt)
             if child is None and failure is None:
                 # the end event must reach the controller before this session (and the plant's
                 # token) goes: a controller that sees the plant vanish first fails its run
@@ -457,8 +451,8 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
                 except subprocess.TimeoutExpired:  # still starting up (a loaded machine): it must not outlive us
                     child.kill()
                     child.wait()
-    result = compare(recorded, live, k0, fed_steps(feed, recorded_keys, k0, n_steps), n_steps)
-    result["cut_short"] = not any(ev is not None and ev.kind in RUN_OVER for _, ev in feed)
+    result = compare(recorded, live, k0, [s for s in steps if k0 <= s < k0 + n_steps], n_steps)
+    result["cut_short"] = cut_short
     result["compared_with"] = compared_with
     return report_comparison(args, info, result, n_steps, wall, failure, child)
 

@@ -82,9 +82,9 @@ class FirstSubscriber:
     SETTLE_S = 0.3  # quiet after the latest subscription
     SETTLE_MAX_S = 2.0  # after the first, at most
 
-    def __init__(self, channels: int = 0) -> None:
+    def __init__(self) -> None:
         self.event = threading.Event()
-        self.channels = channels  # all subscribed: no need to wait
+        self.channels = 0  # set once they are advertised; all subscribed: no need to wait
         self.subscribed: set[int] = set()
         self.first = self.latest = 0.0
         self.lock = threading.Lock()

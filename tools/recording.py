@@ -735,7 +735,7 @@ def _open_indexed(path: Path) -> RecordingReader | None:
     with open(path, "rb") as f:
         try:
             size = os.fstat(f.fileno()).st_size
-            reader = SeekingReader(f, validate_crcs=True)
+            reader = SeekingReader(f)  # it reads no chunk here: their CRCs are checked where they are read
             summary = reader.get_summary()
             if summary is None or not summary.chunk_indexes:
                 return None

@@ -360,10 +360,10 @@ def conclude(nodes: dict[str, Child], failed: list[str], summary: dict, name: st
     # exit 2: the recorder refused its output before writing (another run's .part, say): what is
     # there is not this run's
     refused = rec is not None and rec.proc.returncode == 2
-    if outputs.identity(out) not in (None, before) and not refused:
-        print(f"recording: {out}")
-    elif refused:
+    if refused:
         print("recording: none (the recorder refused its output, above)" + (f"; {out} is unchanged" if before else ""))
+    elif outputs.identity(out) not in (None, before):
+        print(f"recording: {out}")
     elif outputs.part_path(out).exists():
         print(f"recording: unfinished in {outputs.part_path(out)} (spikeloop recover {out} FIXED.mcap reads it)")
     else:
