@@ -670,19 +670,39 @@ def _load_raw(spec: str) -> tuple[dict[str, Any], str]:
     return tomllib.loads(res.read_text()), spec
 
 
-def parse_override(text: str) -> tuple[list[str], Any]:
-    """'section.field=value' -> (['section', 'field'], value parsed as TOML)."""
+def parse_override(text: str, flag: str = "--set") -> tuple[list[str], Any]:
+    """'section.field=value' -> (['section', 'field'], value parsed as TOML); `flag` names the option in errors."""
     if "=" not in text:
-        raise ConfigError(f"--set expects FIELD=VALUE, got {text!r}")
+        raise ConfigError(f"{flag} expects FIELD=VALUE, got {text!r}")
     key, raw = text.split("=", 1)
     path = [p for p in key.strip().split(".") if p]
     if len(path) != 2:
-        raise ConfigError(f"--set field must be section.field, got {key!r}")
+        raise ConfigError(f"{flag} field must be section.field, got {key!r}")
     try:
         value = tomllib.loads(f"x = {raw}")["x"]
     except tomllib.TOMLDecodeError:
         value = raw  # a bare word such as `hard` or `realtime`
     return path, value
+
+
+# Sections that --plant-set refuses: they are not the plant's alone.  The
+# task is the experiment's (the plant's schedule and the controller's
+# objective), and [controller] the controller's (its u_min/u_max bound the
+# plant's inputs too).  In `run` the controller takes its config from the
+# plant, in `evaluate` it does not, so either would differ between them.
+NOT_PLANT_ONLY = {
+    "task": "the experiment's, for the plant's schedule and the controller's objective alike",
+    "controller": "the controller's (u_min and u_max bound the plant's inputs and the controller's plans alike)",
+}
+
+
+def plant_overrides(overrides: list[str] | tuple[str, ...]) -> list[str]:
+    """--plant-set's FIELD=VALUE list, refused where a field is not the plant's alone (NOT_PLANT_ONLY)."""
+    for text in overrides:
+        (sec, key), _ = parse_override(text, "--plant-set")
+        if sec in NOT_PLANT_ONLY:
+            raise ConfigError(f"--plant-set {sec}.{key}: [{sec}] is {NOT_PLANT_ONLY[sec]}; give it with --set")
+    return list(overrides)
 
 
 def load(spec: str, overrides: list[str] | tuple[str, ...] = ()) -> Config:

@@ -103,6 +103,19 @@ def test_bad_arguments_exit_2(argv, capsys):
     assert "spikeloop evaluate" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("command", ["evaluate", "run"])
+@pytest.mark.parametrize("field, section", [("controller.u_max=20", "controller"), ("controller.horizon=5", "controller"),
+                                            ("task.t_e=40", "task")])
+def test_plant_set_refuses_what_is_not_the_plants_alone(command, field, section, capsys, tmp_path):
+    """`run` gives the controller the plant's config and `evaluate` does not: such a field would differ between them."""
+    out = tmp_path / "never.mcap"
+    argv = [command, "paper-n15", "--plant-set", field] + (["--seeds", "0:1"] if command == "evaluate" else ["--out", str(out)])
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"--plant-set {field.split('=')[0]}: [{section}]" in err and "give it with --set" in err and len(err.splitlines()) == 1, err
+    assert not out.exists()
+
+
 def test_plant_set_and_identify(capsys):
     argv = ["evaluate", "paper-n15", "--seeds", "0:1", "--controller", "none", "--no-progress", "--json",
             "--plant-set", "neuron.jitter=0.1", "--identify", "300"]

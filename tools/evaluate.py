@@ -241,7 +241,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         sets = args.overrides + ([f"controller.device={args.device}"] if args.device else [])
         cfg = config.load(args.config, sets)
-        plant_cfg = config.load(args.config, sets + args.plant_sets) if args.plant_sets else None
+        plant_cfg = config.load(args.config, sets + config.plant_overrides(args.plant_sets)) if args.plant_sets else None
         if args.identify is not None and not (math.isfinite(args.identify) and args.identify >= 20):
             raise ConfigError(f"--identify {args.identify:g}: give a finite number of ms, at least 20 (the exploration's length)")
         if args.stimulated_start:

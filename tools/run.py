@@ -250,7 +250,7 @@ def resolve(args: argparse.Namespace) -> tuple[cfgmod.Config, list[str], Path]:
     sets += [f"controller.name={args.controller}"] if args.controller else []
     cfg = cfgmod.load(args.spec, sets)
     if args.plant_sets:
-        cfgmod.load(args.spec, sets + args.plant_sets)  # the plant's own config must load too
+        cfgmod.load(args.spec, sets + cfgmod.plant_overrides(args.plant_sets))  # the plant's own config must load too
     if args.private and args.model is None and cfg.controller.name not in ("none", "constant", "random"):
         raise cfgmod.ConfigError("--private: the controller cannot learn the network from a private plant; give --model MODEL.json")
     if args.model is not None:
