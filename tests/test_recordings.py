@@ -398,7 +398,17 @@ def test_a_damaged_chunk_behind_a_valid_index_is_an_error_not_a_wrong_report(rec
         assert cli.main(argv) == 2
         err = capsys.readouterr().err
         assert "unreadable chunk" in err and len(err.strip().splitlines()) == 1
-    assert cli.main(["recover", str(broken), str(tmp_path / "fixed.mcap")]) == 0  # what precedes the chunk is kept
+    fixed = tmp_path / "fixed.mcap"
+    assert cli.main(["recover", str(broken), str(fixed)]) == 0
+    assert f"skipped a damaged chunk at byte {ci.chunk_start_offset}" in capsys.readouterr().out
+    # the chunks after the damaged one are kept, and only its messages are lost
+    key = lambda r: (r.topic, r.data, r.log_time, r.sequence)  # noqa: E731
+    before, after = [key(r) for r in open_recording(path).records], [key(r) for r in open_recording(fixed).records]
+    assert set(after) <= set(before) and len(after) < len(before)
+    later = [k for k in before if k[2] > ci.message_end_time]
+    assert later and set(later) <= set(after)
+    assert cli.main(["report", str(fixed), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["complete"] is False  # the lost steps are said, not scored as silence
 
 
 def test_not_an_mcap_file_is_an_error(tmp_path, capsys):

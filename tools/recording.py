@@ -153,10 +153,12 @@ class Scan:
     # message before its channel record cannot be interpreted and is dropped
     channel_pos: dict[int, int] = field(default_factory=dict)
     last_log_time: int | None = None  # of the last message kept, in file order
+    # chunks skipped as damaged (scan(..., skip_damaged=True)): (byte offset, length, why)
+    damaged: list[tuple[int, int, str]] = field(default_factory=list)
 
     @property
     def lost_bytes(self) -> int:
-        return self.size - self.complete_bytes
+        return self.size - self.complete_bytes + sum(n for _, n, _ in self.damaged)
 
     @property
     def message_count(self) -> int:
@@ -212,13 +214,17 @@ def _records_in(data: bytes) -> list:
     return [rec]
 
 
-def scan(path: str | Path) -> Scan:
+def scan(path: str | Path, skip_damaged: bool = False) -> Scan:
     """Frame every complete record of a possibly truncated file, in file order.
 
     Stops cleanly at the first incomplete record, or at a record that does
     not parse (a chunk that does not decompress or fails its CRC), so the
-    messages it finds are always a prefix of those the writer wrote.  Reads
-    one record at a time: memory follows the largest record, not the file.
+    messages it finds are always a prefix of those the writer wrote.  With
+    `skip_damaged` (recover) a chunk that fails to parse is passed over by its
+    own length and listed in `damaged`, when the record after it frames as a
+    known one: the messages are then those the writer wrote but the damaged
+    chunks'.  Reads one record at a time: memory follows the largest record,
+    not the file.
 
     A record is framed by its own length before it is parsed, because mcap's
     ReadDataStream returns short reads without complaint: a record cut by the
@@ -230,11 +236,19 @@ def scan(path: str | Path) -> Scan:
         if f.read(len(MAGIC)) != MAGIC:
             raise RecordingError(f"{path}: not an MCAP file (bad magic)")
         out = Scan(path=path, size=size)
+        if skip_damaged:
+            _known_from_summary(out, f)
         pos, record_pos = len(MAGIC), 0
         while pos + _RECORD_PREFIX.size <= size:
             prefix = f.read(_RECORD_PREFIX.size)
             opcode, length = _RECORD_PREFIX.unpack(prefix)
             end = pos + _RECORD_PREFIX.size + length
+            if out.damaged and out.damaged[-1][0] + out.damaged[-1][1] == pos and opcode not in KNOWN_OPCODES:
+                # the damaged chunk's own length was wrong: nothing after it can be framed
+                bad = out.damaged.pop()
+                pos = bad[0]
+                out.stopped = f"unreadable record at byte {pos} ({bad[2]}; no record frames after it)"
+                break
             if end > size:
                 break
             body = f.read(length)
@@ -243,7 +257,12 @@ def scan(path: str | Path) -> Scan:
             try:
                 recs = _records_in(prefix + body)
             except Exception as exc:  # noqa: BLE001 - whatever the damage, the prefix ends here
-                out.stopped = f"unreadable record at byte {pos} ({type(exc).__name__}: {exc})"
+                why = f"{type(exc).__name__}: {exc}"
+                if skip_damaged and opcode == Opcode.CHUNK:
+                    out.damaged.append((pos, end - pos, why))
+                    pos = end
+                    continue
+                out.stopped = f"unreadable record at byte {pos} ({why})"
                 break
             _take(out, recs, pos, end, record_pos)
             record_pos += len(recs)
@@ -257,6 +276,27 @@ def scan(path: str | Path) -> Scan:
     if out.stopped is None and not out.footer:
         out.stopped = f"end of file inside a record at byte {pos}" if pos < size else "no footer"
     return out
+
+
+KNOWN_OPCODES = frozenset(int(o) for o in Opcode)
+
+
+def _known_from_summary(out: Scan, f) -> None:
+    """The schemas and channels of the file's summary, where it has a readable one, as defined from
+    its start: a damaged chunk may hold the only other record of a channel the chunks after it use."""
+    try:
+        f.seek(0)
+        summary = SeekingReader(f).get_summary()
+    except Exception:  # noqa: BLE001 - a truncated or damaged file has none to offer
+        summary = None
+    finally:
+        f.seek(len(MAGIC))
+    if summary is None:
+        return
+    out.schemas.update(summary.schemas)
+    for cid, ch in summary.channels.items():
+        out.channels[cid] = ch
+        out.channel_pos[cid] = -1
 
 
 def _take(out: Scan, recs: list, start: int, end: int, first_pos: int) -> None:

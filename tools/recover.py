@@ -4,7 +4,10 @@ A recorder that was killed leaves no summary and no footer, and the file may
 end inside a chunk. Every complete record is read front to back (see
 ``tools.recording.scan``) and written again, with its schemas, channels,
 metadata and attachments, into an indexed file that any MCAP reader opens.
-What was after the last complete record is lost and reported.
+What was after the last complete record is lost and reported.  A chunk that
+fails its CRC or does not decompress (a damaged file) is passed over by its
+own length, its messages lost and reported, and the chunks after it kept; the
+rewritten file then lacks those steps, which `report` and `info` say.
 
 A killed recorder's data is in BROKEN.mcap.part (the recorder renames it to
 BROKEN.mcap only when it finishes); given BROKEN.mcap that does not exist,
@@ -81,7 +84,7 @@ def main(args: argparse.Namespace) -> int:
             raise RecordingError(f"{src}: is a directory")
         if not src.is_file():
             raise RecordingError(f"{src}: no such file")
-        s = scan(src)
+        s = scan(src, skip_damaged=True)
     except (OutputError, RecordingError) as exc:
         print(f"spikeloop recover: {exc}", file=sys.stderr)
         return 2
@@ -107,8 +110,12 @@ def main(args: argparse.Namespace) -> int:
     print(
         f"kept {n} messages on {len(per_topic)} topics, {len(s.schemas)} schemas, {len(s.channels)} channels, "
         f"{len(s.metadata)} metadata, {len(s.attachments)} attachments; "
-        f"lost {s.lost_bytes} bytes after byte {s.complete_bytes}"
+        + (f"lost {s.lost_bytes - s.size + s.complete_bytes} bytes in {len(s.damaged)} damaged chunk(s) and "
+           f"{s.size - s.complete_bytes} bytes after byte {s.complete_bytes}" if s.damaged
+           else f"lost {s.size - s.complete_bytes} bytes after byte {s.complete_bytes}")
     )
+    for at, length, why in s.damaged:
+        print(f"skipped a damaged chunk at byte {at} ({length} bytes, its messages lost): {why}")
     for topic, count in sorted(per_topic.items()):
         print(f"  {topic}: {count}")
     if s.last_log_time is not None:
