@@ -167,6 +167,10 @@ def summary_rows(preset, res):
         row = {"preset": preset, "plant / model": k, "success": sum(e.success for e in eps), "of": len(eps),
                "median_objective": float(np.median([e.objective for e in eps])),
                "failed_seeds": [e.seed for e in eps if not e.success]}
+        offsets = {e.plant_cfg.noise.seed_offset for e in eps if e.plant_cfg is not None}
+        if len(offsets) > 1:  # several noise draws per network: a seed alone does not say which run failed
+            row["failed_seeds"] = [[e.seed, e.plant_cfg.noise.seed_offset] for e in eps if not e.success]
+            row["failed_seeds_are"] = "[seed, noise.seed_offset]"
         print(json.dumps(row), flush=True)
         rows.append(row)
     return rows

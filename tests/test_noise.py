@@ -287,3 +287,17 @@ def test_noise_draws_keep_the_network_and_neurons_and_redraw_only_the_noise():
     assert all(np.array_equal(a, b) for c in cfgs for a, b in zip(pl.jittered_params(c, net.n, 3), p0))
     runs = [drive(pl.Plant(c, net, seed=3), 30)[0] for c in cfgs]
     assert not np.array_equal(runs[0], runs[1]) and not np.array_equal(runs[1], runs[2])
+
+
+def test_the_draws_summary_names_the_draw_of_every_failed_run(capsys):
+    from types import SimpleNamespace
+
+    from spikeloop.benchmarks.identification import noise_draws, summary_rows
+
+    cfgs = [config.load("paper-n15", d) for d in noise_draws("paper-n15", 2)]
+    run = lambda seed, c, ok: SimpleNamespace(seed=seed, plant_cfg=c, success=ok, objective=1)  # noqa: E731
+    one = summary_rows("paper-n15", {"k": [run(0, cfgs[0], False), run(1, cfgs[0], True)]})[0]
+    assert one["failed_seeds"] == [0] and "failed_seeds_are" not in one  # one draw: seeds, as before
+    two = summary_rows("paper-n15", {"k": [run(0, cfgs[0], False), run(0, cfgs[1], True), run(1, cfgs[1], False)]})[0]
+    offsets = [c.noise.seed_offset for c in cfgs]
+    assert two["failed_seeds"] == [[0, offsets[0]], [1, offsets[1]]] and two["success"] == 1 and two["of"] == 3
