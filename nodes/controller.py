@@ -300,7 +300,29 @@ def executor_mismatch(plant_cfg, cfg, policy: str) -> str | None:
             f"way: start the plant with --set controller.name={policy}, or give it an explicit --set clock.executor=...")
 
 
+def precheck(args: argparse.Namespace) -> None:
+    """The node's own options, before it waits for a plant: ConfigError naming the first that is wrong."""
+    runinfo.precheck(args)
+    if args.controller is not None and args.controller not in controllers.names():
+        raise cfgmod.ConfigError(f"--controller {args.controller}: unknown; known: {', '.join(controllers.names())}")
+    if args.device is not None:
+        try:
+            cfgmod.check_override(f"controller.device={json.dumps(args.device)}")
+        except cfgmod.ConfigError:
+            raise cfgmod.ConfigError(f"--device {args.device}: give cpu, cuda or cuda:N") from None
+    if args.model is not None:
+        try:
+            model.load(args.model)
+        except ValueError as exc:
+            raise cfgmod.ConfigError(f"--model {args.model}: {exc}") from None
+
+
 def main(args: argparse.Namespace) -> int:
+    try:
+        precheck(args)
+    except cfgmod.ConfigError as exc:
+        runtime.Log(NODE)(f"error: {exc}")
+        return 2
     closers: list = []
     with runtime.Node(NODE, args) as node:
         try:

@@ -27,6 +27,13 @@ _PORTED = ("tcp", "udp", "tls", "quic", "ws")
 _ENDPOINT = re.compile(r"^(?P<proto>[A-Za-z0-9_-]+)/(?P<addr>[^?#]+)(?:[?#].*)?$")
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, with its errors on one line (argparse prints its usage block above them)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def endpoint(text: str) -> str:
     """argparse type of --listen / --connect: `<protocol>/<address>`, a port 0..65535 where there is one."""
     m = _ENDPOINT.match(text)
@@ -170,6 +177,6 @@ def run_verb(module, parser: argparse.ArgumentParser, argv: list[str]) -> int:
 def script(module_name: str, command: str) -> int:
     """`python -m spikeloop.nodes.<name>`: the command, without the rest of the tree (how `run` starts nodes)."""
     module = sys.modules[module_name]
-    parser = argparse.ArgumentParser(prog=f"spikeloop {command}", description=first_paragraph(module.__doc__))
+    parser = Parser(prog=f"spikeloop {command}", description=first_paragraph(module.__doc__))
     add_command(module, parser)
     return run_verb(module, parser, sys.argv[1:])

@@ -599,7 +599,7 @@ def main(args: argparse.Namespace) -> int:
         cfg = cfgmod.load(args.config, sets)
     except cfgmod.ConfigError as exc:
         runtime.Log(NODE)(f"error: {exc}")
-        return 1
+        return 2
     start = REALTIME_COUNTERS if cfg.clock.mode == "realtime" else ()
     with runtime.Node(NODE, args, counters_every_s=0.0, counters_start=start) as node:
         other = runinfo.other_plant(node.session, node.keys)

@@ -38,6 +38,7 @@ import zenoh
 from mcap.writer import CompressionType, Writer
 
 from spikeloop import __version__
+from spikeloop import config as cfgmod
 from spikeloop.messages import BY_SCHEMA_NAME, DecodeError, Diagnostics, Event, EventKind, NodeName, Potentials, decode, encode
 from spikeloop.messages import MCAP_CHANNEL_METADATA, MCAP_PROFILE, MESSAGE_ENCODING, RUN_METADATA, RUN_OVER
 from spikeloop.messages import schema_from_encoding, schema_record, zenoh_encoding
@@ -210,6 +211,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    try:
+        runinfo.precheck(args)  # before it waits for a plant
+    except cfgmod.ConfigError as exc:
+        runtime.Log(NODE)(f"error: {exc}")
+        return 2
     with runtime.Node(NODE, args) as node:
         try:
             rec = RecordingWriter(args.out, args.overwrite)

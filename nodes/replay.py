@@ -80,6 +80,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def check_args(args: argparse.Namespace) -> str | None:
     if args.replace is None and (args.controller or args.overrides or args.spawn_controller or args.strict):
         return "--controller, --set, --spawn-controller and --strict need --replace plant"
+    if args.start is not None and args.end is not None and args.start >= args.end:
+        return f"--start {args.start:g} must be before --end {args.end:g} (ms of recording time)"
+    if args.controller is not None:
+        from spikeloop import controllers
+
+        if args.controller not in controllers.names():
+            return f"--controller {args.controller}: unknown; known: {', '.join(controllers.names())}"
     return None
 
 
@@ -207,10 +214,22 @@ def send(plan: list[Record], pub_of: list, encodings: list, args: argparse.Names
 
 def replay(rec: RecordingReader, args: argparse.Namespace) -> int:
     log = runtime.Log(NODE)
+    if args.topics:
+        prefix = recorded_prefix(rec)
+        recorded = {ch.topic for ch in rec.channels.values()}
+        absent = [t for t in args.topics if t not in recorded and not (prefix and Keys(prefix).under(t) in recorded)]
+        if absent:
+            log(f"error: --topics {' '.join(absent)}: not in {rec.path} (its topics: {', '.join(sorted(recorded))})")
+            return 2
     plan = select(rec, args)
     if not plan:
-        log("nothing to replay (no samples selected)")
-        return 1
+        if not rec.records:
+            log(f"error: nothing to replay: {rec.path} holds no samples")
+            return 1
+        span = (rec.records[-1].log_time - rec.records[0].log_time) / 1e6
+        log(f"error: nothing to replay: no samples selected between --start {args.start or 0:g} and --end "
+            f"{'(none)' if args.end is None else f'{args.end:g}'} ms; the recording spans 0-{span:g} ms")
+        return 2
     old = recorded_prefix(rec)
     new = args.prefix or old or messages.DEFAULT_PREFIX
     out_keys = [rewrite_prefix(r.topic, old, new) if old else r.topic for r in plan]

@@ -153,6 +153,18 @@ def check_runinfo(args: argparse.Namespace, info: RunInfo, own: tuple[str, ...] 
     return None
 
 
+def precheck(args: argparse.Namespace) -> None:
+    """What a node that takes its run from the plant can check of its own options before it waits
+    for one: --config loads (with the --set list), or each --set names a known field; ConfigError if not."""
+    from spikeloop import config as cfgmod
+
+    if getattr(args, "config", None) is not None:
+        cfgmod.load(args.config, overrides(args))
+        return
+    for text in overrides(args):
+        cfgmod.check_override(text)
+
+
 def local_config(args: argparse.Namespace, info: RunInfo, own: tuple[str, ...]):
     """The plant's config with this node's own --set overrides (sections in `own`) applied."""
     from spikeloop import config as cfgmod

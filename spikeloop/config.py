@@ -705,6 +705,21 @@ def plant_overrides(overrides: list[str] | tuple[str, ...]) -> list[str]:
     return list(overrides)
 
 
+def check_override(text: str, flag: str = "--set") -> None:
+    """That a FIELD=VALUE names a known field with a value of its type, whatever config it will meet
+    (a node that takes its config from the plant checks this before it waits for one)."""
+    (sec, key), value = parse_override(text, flag)
+    cls = _SECTIONS.get(sec)
+    if cls is None:
+        raise ConfigError(f"{flag} {text}: unknown config section {sec!r}; sections: {', '.join(_SECTIONS)}")
+    if key not in {f.name for f in dataclasses.fields(cls)}:
+        raise ConfigError(f"{flag} {text}: unknown field {key!r} in [{sec}]")
+    value = _coerce(cls, key, value, sec)
+    ok, what = _RULES.get(sec, {}).get(key, (None, None))
+    if ok is not None and value is not None and not ok(value):
+        raise ConfigError(f"{flag} {text}: {sec}.{key} must be {what}")
+
+
 def load(spec: str, overrides: list[str] | tuple[str, ...] = ()) -> Config:
     """Load a preset name or TOML path, apply ``--set`` overrides, validate."""
     data, name = _load_raw(spec)

@@ -55,7 +55,7 @@ def parse_error(capsys, node: str, *argv: str) -> str:
         parser.parse_args([*argv, *out_arg(node)])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert err.strip().splitlines()[-1].startswith(f"spikeloop {node}: error: "), err
+    assert len(err.strip().splitlines()) == 1 and err.startswith(f"spikeloop {node}: error: "), err
     return err
 
 
@@ -213,3 +213,21 @@ def test_a_controller_whose_policy_resolves_the_executor_otherwise_is_refused(sp
 def test_times_and_rates_that_are_not_finite_or_in_range_are_refused_before_anything_starts(capsys, node, argv, option):
     err = parse_error(capsys, node, *argv)
     assert f"argument {option}: expected a number" in err, err
+
+
+@pytest.mark.parametrize("node, argv, named", [
+    ("controller", ["--controller", "nosuch"], "--controller nosuch: unknown"),
+    ("controller", ["--set", "clock.mode=realtim"], "clock.mode must be one of"),
+    ("controller", ["--set", "controller.nope=1"], "unknown field 'nope' in [controller]"),
+    ("controller", ["--config", "no-such-preset"], "unknown preset 'no-such-preset'"),
+    ("controller", ["--device", "tpu"], "--device tpu"),
+    ("recorder", ["--config", "no-such-preset"], "unknown preset 'no-such-preset'"),
+    ("recorder", ["--set", "nosection.x=1"], "unknown config section 'nosection'"),
+    ("plant", ["--config", "no-such-preset"], "unknown preset 'no-such-preset'"),
+    ("plant", ["--set", "clock.mode=realtim"], "clock.mode must be one of"),
+])
+def test_nodes_name_a_bad_config_or_policy_before_they_wait_for_a_plant(capsys, node, argv, named, tmp_path):
+    """Exit 2 at once: a node that waited for a plant first would fail after --wait-timeout with exit 1."""
+    rc = spikeloop_cli.main([node, *argv, "--wait-timeout", "60", "--prefix", "never/started", *out_arg(node)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and named in err and len(err.splitlines()) == 1, err

@@ -56,6 +56,21 @@ def test_layout_follows_a_recording_prefix_and_refuses_to_replace(tmp_path, caps
     assert out.read_text() == "mine"
     assert "exists" in capsys.readouterr().err
     assert cli.main(["layout", "--config", "no-such-preset", "--out", str(tmp_path / "x.json")]) == 2
+    capsys.readouterr()
+    for extra in (["--seed", "3"], ["--set", "neuron.dt=0.5"]):  # a recording's network is its own: not silently ignored
+        with pytest.raises(SystemExit) as e:
+            cli.main(["layout", "--config", str(rec), "--out", str(tmp_path / "y.json"), *extra])
+        assert e.value.code == 2 and "a recording carries its own run" in capsys.readouterr().err
+    assert not (tmp_path / "y.json").exists()
+
+
+def test_report_refuses_figure_options_without_plots(tmp_path, capsys):
+    rec = tmp_path / "r.mcap"
+    write_recording(rec)
+    for extra, named in ((["--overwrite"], "--overwrite"), (["--format", "svg"], "--format")):
+        with pytest.raises(SystemExit) as e:
+            cli.main(["report", str(rec), *extra])
+        assert e.value.code == 2 and f"{named} is about the figures: it needs --plots DIR" in capsys.readouterr().err
 
 
 def test_shipped_layout_is_the_generated_one(tmp_path):

@@ -166,6 +166,18 @@ def test_start_end_window(tmp_path, listener):
     assert [d for _, d, _, _ in listener.got] == [r.data for r in want]
 
 
+def test_a_selection_that_cannot_select_is_named_before_anything_is_sent(tmp_path):
+    path = tmp_path / "sel.mcap"
+    write_recording(path, step_ns=4_000_000)
+    for argv, named in ((["--start", "60", "--end", "20"], "--start 60 must be before --end 20"),
+                        (["--topics", "plant/nothing"], "--topics plant/nothing: not in"),
+                        (["--start", "100000"], "no samples selected between --start 100000"),
+                        (["--replace", "plant", "--controller", "nosuch"], "--controller nosuch: unknown")):
+        out = spikeloop("replay", str(path), "--no-wait", "--prefix", "never/used", *argv)
+        err = out.stderr.strip()
+        assert out.returncode == 2 and named in err and len(err.splitlines()) == 1, (argv, err)
+
+
 def test_loop_starts_over_until_interrupted(tmp_path, listener):
     path = tmp_path / "loop.mcap"
     write_recording(path, overrides=("task.t_e=10", "task.t_s=5"))

@@ -14,7 +14,7 @@ import sys
 
 from spikeloop import __version__
 from spikeloop.nodes import console
-from spikeloop.nodes.options import add_command, first_paragraph, run_verb
+from spikeloop.nodes.options import Parser, add_command, first_paragraph, run_verb
 
 COMMANDS = {
     "run": ("spikeloop.tools.run", "launch plant, controller and recorder as separate processes"),
@@ -37,7 +37,7 @@ COMMANDS = {
 
 def parser(command: str | None = None) -> tuple[argparse.ArgumentParser, object | None]:
     """The whole tree; only `command`'s options are filled in (its module is imported)."""
-    top = argparse.ArgumentParser(prog="spikeloop", description="Closed-loop control of spiking neuronal networks over Zenoh.")
+    top = Parser(prog="spikeloop", description="Closed-loop control of spiking neuronal networks over Zenoh.")
     top.add_argument("--version", action="store_true", help="print the version and exit")
     sub = top.add_subparsers(dest="command", metavar="<command>", title="commands")
     module = None

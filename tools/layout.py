@@ -147,30 +147,39 @@ def run_of(spec: str, seed: int, overrides: list[str], prefix: str | None):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, metavar="PRESET_OR_REC", help="preset name, TOML file or .mcap recording")
     p.add_argument("--out", required=True, type=Path, metavar="F.json", help="layout file to write")
-    p.add_argument("--seed", type=options.seed_arg, default=0, help="network seed for a preset (default 0)")
+    p.add_argument("--seed", type=options.seed_arg, default=None, help="network seed for a preset (default 0)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--prefix", default=None, help=f"key prefix (default: the recording's, else {DEFAULT_PREFIX})")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
 
 
+def check_args(args: argparse.Namespace) -> str | None:
+    if args.config.endswith(".mcap") and (args.seed is not None or args.overrides):
+        return "--seed and --set are for a preset or TOML file: a recording carries its own run's network and config"
+    return None
+
+
 def main(args: argparse.Namespace) -> int:
     from spikeloop.config import ConfigError
 
+    from .outputs import Output, OutputError
     from .recording import RecordingError
 
     try:
-        cfg, net, prefix = run_of(args.config, args.seed, args.overrides, args.prefix)
+        out = Output(args.out, args.overwrite)
+        cfg, net, prefix = run_of(args.config, 0 if args.seed is None else args.seed, args.overrides, args.prefix)
         layout = build(cfg, net, prefix)
-    except (ConfigError, RecordingError, ValueError) as exc:
+    except (ConfigError, RecordingError, OutputError, ValueError) as exc:
         print(f"spikeloop layout: {exc}", file=sys.stderr)
         return 2
-    if args.out.exists() and not args.overwrite:
-        print(f"spikeloop layout: {args.out} exists (--overwrite to replace it)", file=sys.stderr)
-        return 2
     try:
-        args.out.write_text(json.dumps(layout, indent=2) + "\n")
+        with out as f:
+            f.write((json.dumps(layout, indent=2) + "\n").encode())
+    except OutputError as exc:
+        print(f"spikeloop layout: {exc}", file=sys.stderr)
+        return 2
     except OSError as exc:
-        print(f"spikeloop layout: cannot write {args.out}: {exc.strerror}", file=sys.stderr)
+        print(f"spikeloop layout: cannot write {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 1
     print(f"wrote {args.out}: N={net.n}, prefix {prefix}")
     return 0

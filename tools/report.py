@@ -596,10 +596,16 @@ def plots(r: RecordingReader, out: Path, formats: tuple[str, ...] = ("png",), ov
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", help="an MCAP file written by spikeloop recorder")
     p.add_argument("--plots", metavar="DIR", default=None, help="write the figures into DIR")
-    p.add_argument("--format", nargs="+", choices=FORMATS, default=["png"], metavar="FMT",
+    p.add_argument("--format", nargs="+", choices=FORMATS, default=None, metavar="FMT",
                    help="figure formats: png, svg or both (default png)")
     p.add_argument("--overwrite", action="store_true", help="replace figures already in DIR (default: refuse)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+
+
+def check_args(args: argparse.Namespace) -> str | None:
+    if args.plots is None and (args.overwrite or args.format is not None):
+        return f"{'--overwrite' if args.overwrite else '--format'} is about the figures: it needs --plots DIR"
+    return None
 
 
 def main(args: argparse.Namespace) -> int:
@@ -607,7 +613,7 @@ def main(args: argparse.Namespace) -> int:
         r = open_recording(args.recording)
         a = analyse(r)
         if args.plots:
-            a["plots"] = plots(r, Path(args.plots), tuple(dict.fromkeys(args.format)), args.overwrite)
+            a["plots"] = plots(r, Path(args.plots), tuple(dict.fromkeys(args.format or ["png"])), args.overwrite)
     except (OutputError, RecordingError) as exc:
         print(f"spikeloop report: {exc}", file=sys.stderr)
         return 2
