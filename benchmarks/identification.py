@@ -1,7 +1,7 @@
 """Identification and control with an identified model, measured (seeds 0:10, paper-n15 / paper-n30).
 
     OMP_NUM_THREADS=1 python -m spikeloop.benchmarks.identification [--part ident|control|robust|stimulated|all] [--seeds 0:10]
-        [--presets paper-n15,paper-n30] [--start STEPS:AMPLITUDE] [--draws D]
+        [--presets paper-n15 paper-n30] [--start STEPS:AMPLITUDE] [--draws D]
 
 `--part stimulated` is `stimulated-ident` (identification from recordings whose start drives every
 neuron) and `stimulated-control` (control with their models); `--start` sets that start (default
@@ -185,7 +185,8 @@ def main():
     ap.add_argument("--start", type=parse_start, default=identify.STIMULATED_START, metavar="STEPS:AMPLITUDE",
                     help="the stimulated start of the stimulated parts (default 200:20)")
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 10), metavar="A:B")
-    ap.add_argument("--presets", default="paper-n15,paper-n30")
+    ap.add_argument("--presets", nargs="+", default=["paper-n15", "paper-n30"], metavar="PRESET",
+                    help="presets, space- or comma-separated (default paper-n15 paper-n30)")
     ap.add_argument("--draws", type=int, default=1, metavar="D",
                     help="stimulated-control: realisations of the plant's noise per network (default 1)")
     a = ap.parse_args()
@@ -193,7 +194,7 @@ def main():
         ap.error(f"--draws must be at least 1, not {a.draws}")
     if a.draws > 1 and a.part not in ("stimulated", "stimulated-control", "all"):
         ap.error(f"--draws applies to the stimulated-control part, not to --part {a.part}")
-    seeds, presets = a.seeds, a.presets.split(",")
+    seeds, presets = a.seeds, [p for v in a.presets for p in v.split(",") if p]
     if a.part in ("ident", "all"):
         ident_rows(presets, seeds)
     if a.part in ("control", "all"):

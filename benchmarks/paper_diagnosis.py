@@ -1,6 +1,6 @@
 """Why the ``paper`` controller (PaperTDUMPC) fails the switching task, in numbers, at the first step.
 
-    python -m spikeloop.benchmarks.paper_diagnosis [--presets paper-n15,paper-n30] [--seeds 0:4] [--plans 512] [--json]
+    python -m spikeloop.benchmarks.paper_diagnosis [--presets paper-n15 paper-n30] [--seeds 0:4] [--plans 512] [--json]
 
 For each preset and seed, from the plant after initialisation (episode.initialise)
 and the observer's u at control step k = 0:
@@ -219,14 +219,15 @@ def _at_least_2(text: str) -> int:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--presets", default="paper-n15,paper-n30")
+    ap.add_argument("--presets", nargs="+", default=["paper-n15", "paper-n30"], metavar="PRESET",
+                    help="presets, space- or comma-separated (default paper-n15 paper-n30)")
     ap.add_argument("--seeds", default="0:4")
     ap.add_argument("--plans", type=_at_least_2, default=512, help="random whole-run plans per seed (>= 2)")
     ap.add_argument("--rng", type=int, default=0, help="seed of the plan sampler")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
+    presets = [p.strip() for v in args.presets for p in v.split(",") if p.strip()]
     try:  # every input is checked before the first diagnosis runs
         seeds = parse_seeds(args.seeds)
         for p in presets:

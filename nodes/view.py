@@ -153,7 +153,8 @@ def serve_live(foxglove, args) -> int:
         # client that subscribes at once would never receive it.
         for key, cls in ((keys.potentials, Potentials), (keys.currents, Currents), (keys.plans, Plan),
                          (keys.applied, Currents), (keys.diagnostics, Diagnostics), (keys.events, Event),
-                         (keys.runinfo, RunInfo)):
+                         (keys.runinfo, RunInfo), (keys.diagnostics_of(NodeName.CONTROLLER), Diagnostics),
+                         (keys.diagnostics_of(NodeName.RECORDER), Diagnostics)):
             bridge.channel(key, cls.SCHEMA_NAME)
         # A ring buffer, not a Python callback: Zenoh's receive path never waits
         # for this process, and when the forwarder falls behind the oldest samples
