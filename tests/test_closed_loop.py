@@ -219,10 +219,11 @@ def test_sigint_mid_run_leaves_a_finished_recording(tmp_path, prefix, group):
 
 
 def test_run_names_the_node_that_failed(tmp_path):
-    # The controller refuses a device that is neither cpu nor cuda once it builds its policy, after start-up.
+    # run passes --device on to the controller, which refuses one that is neither cpu nor cuda when it starts,
+    # after the plant and the recorder have.
     rc, _, err = launch(["paper-n15", "--device", "no-such-device", "--out", str(tmp_path / "f.mcap")], 90, tmp_path)
     assert rc == 1
-    assert "controller.device must be cpu, cuda or cuda:N" in err
+    assert "--device no-such-device: give cpu, cuda or cuda:N" in err
     assert "first to fail: controller" in err
     # the run failed before the plant's first step: no recording, not an empty one
     assert not (tmp_path / "f.mcap").exists() and not (tmp_path / "f.mcap.part").exists()

@@ -126,7 +126,7 @@ def test_run_refuses_an_existing_output_before_starting_any_node(tmp_path):
 def test_failed_run_with_overwrite_keeps_the_existing_file(tmp_path):
     # --overwrite allows replacing the file by a recording, and a run that
     # fails before its first step has none (the controller refuses the device
-    # once it builds its policy, after every node has started)
+    # when it starts, after the plant and the recorder have)
     out = precious(tmp_path / "e.mcap")
     rc, stdout, stderr = launch(["paper-n15", "--device", "no-such-device", "--out", str(out), "--overwrite"],
                                 90, tmp_path)
