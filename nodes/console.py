@@ -125,5 +125,9 @@ class _ClosedPipeSafe:
 
 
 def survive_closed_pipe() -> None:
+    # stderr too: `cmd 2>&1 | head` closes both, and a launcher that died on its
+    # next error line would leave its nodes running
     if not isinstance(sys.stdout, _ClosedPipeSafe):
         sys.stdout = _ClosedPipeSafe(sys.stdout)
+    if not isinstance(sys.stderr, _ClosedPipeSafe):
+        sys.stderr = _ClosedPipeSafe(sys.stderr)

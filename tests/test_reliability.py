@@ -422,3 +422,54 @@ def test_plant_gives_up_when_a_lost_controller_does_not_come_back(spawn, port, p
     err = plant.err
     assert "error: no controller came back within faults.wait_timeout_s=2 s" in err, err[-2000:]
     assert "Traceback" not in err
+
+
+def _nodes_of(prefix: str) -> list[str]:
+    ps = subprocess.run(["ps", "-eww", "-o", "pid,args"], capture_output=True, text=True).stdout.splitlines()
+    return [line for line in ps if f"--prefix {prefix}" in line and "spikeloop.nodes." in line]
+
+
+def _until_gone(prefix: str, seconds: float) -> list[str]:
+    deadline = time.monotonic() + seconds
+    while (left := _nodes_of(prefix)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    return left
+
+
+def test_a_launcher_whose_output_pipe_closes_on_a_failure_leaves_no_node_running(tmp_path):
+    """`spikeloop run ... 2>&1 | head -1` where a node fails: the launcher must not die writing the error."""
+    prefix = f"test/pipe-{os.getpid()}"
+    p = subprocess.Popen([sys.executable, "-m", "spikeloop", "run", "paper-n15", "--device", "no-such-device",
+                          "--prefix", prefix, "--out", str(tmp_path / "p.mcap")],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
+    try:
+        assert p.stdout.readline().startswith(b"run paper-n15")
+        p.stdout.close()  # the reader goes away, as head does
+        assert p.wait(timeout=120) == 1  # the controller failed, and the launcher said so (into the void)
+        assert _until_gone(prefix, 5.0) == []
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the nodes follow a killed launcher through prctl")
+def test_a_killed_launcher_takes_its_nodes_with_it_and_the_recording_is_kept(tmp_path):
+    prefix = f"test/orphan-{os.getpid()}"
+    out = tmp_path / "k.mcap"
+    p = subprocess.Popen([sys.executable, "-m", "spikeloop", "run", "paper-n15", "--controller", "random",
+                          "--t-end", "60000", "--prefix", prefix, "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, start_new_session=True)
+    try:
+        for line in p.stdout:  # until the plant steps
+            if "stepping" in line:
+                break
+        time.sleep(2.0)  # a recording of some steps, not one the recorder removes as empty
+        p.kill()  # SIGKILL: the launcher cannot wind its nodes down
+        p.wait(timeout=10)
+        assert _until_gone(prefix, 20.0) == []
+        assert out.exists() and cli.main(["info", str(out)]) == 0, sorted(tmp_path.iterdir())  # the recorder finished it
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+        for line in _nodes_of(prefix):
+            os.kill(int(line.split()[0]), signal.SIGKILL)

@@ -24,6 +24,7 @@ The same system started by hand, in three terminals:
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import re
@@ -119,8 +120,23 @@ def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> bool:
     return False
 
 
-def _ignore_sigint() -> None:
+try:  # prctl(2), to end the nodes with a launcher that is killed (SIGKILL leaves it no time to)
+    import ctypes
+
+    _LIBC = ctypes.CDLL(None, use_errno=True) if sys.platform.startswith("linux") else None
+except OSError:
+    _LIBC = None
+_PR_SET_PDEATHSIG = 1
+
+
+def _child_setup(launcher: int) -> None:
+    """In the node's process before it runs: SIGINT ignored (see Child) and, on Linux, SIGTERM
+    when the launcher dies."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if _LIBC is not None:
+        _LIBC.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+        if os.getppid() != launcher:  # it died before prctl took effect
+            os._exit(1)
 
 
 class Child:
@@ -139,7 +155,7 @@ class Child:
             # importing would die of it with a traceback.  It starts with SIGINT
             # ignored until its own handler is installed; the launcher stops it
             # with SIGTERM meanwhile.
-            preexec_fn=_ignore_sigint,
+            preexec_fn=functools.partial(_child_setup, os.getpid()),
         )
         self.readers = [
             threading.Thread(target=self._pump, args=(self.proc.stdout, sys.stdout, summary), daemon=True),
@@ -402,16 +418,19 @@ def main(args: argparse.Namespace) -> int:
     stop = runtime.stop_on_signals()
     summary: dict = {}
     failed: list[str] = []
-    nodes = {NodeName.PLANT: Child(NodeName.PLANT, argvs[NodeName.PLANT], summary, bar)}
-    if not wait_listening(port, nodes[NodeName.PLANT].proc, 30.0):
-        say(f"spikeloop run: the plant is not listening on port {port}")
-        failed.append(NodeName.PLANT)
-    for n in ORDER[1:]:
-        if not failed:
-            nodes[n] = Child(n, argvs[n], summary, bar)
-    supervise(nodes, failed, stop)
-    wind_down(nodes)
-    shutil.rmtree(scratch, ignore_errors=True)
+    nodes: dict[str, Child] = {}
+    try:
+        nodes[NodeName.PLANT] = Child(NodeName.PLANT, argvs[NodeName.PLANT], summary, bar)
+        if not wait_listening(port, nodes[NodeName.PLANT].proc, 30.0):
+            say(f"spikeloop run: the plant is not listening on port {port}")
+            failed.append(NodeName.PLANT)
+        for n in ORDER[1:]:
+            if not failed:
+                nodes[n] = Child(n, argvs[n], summary, bar)
+        supervise(nodes, failed, stop)
+    finally:  # whatever ends the launcher, its nodes and scratch folder go with it
+        wind_down(nodes)
+        shutil.rmtree(scratch, ignore_errors=True)
     if bar is not None:
         bar.close()
     if summary:
