@@ -241,13 +241,10 @@ def format_rows(r: dict) -> list[str]:
 
 
 def parse_seeds(text: str) -> range:
-    try:
-        a, b = (int(x) for x in text.split(":"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--seeds wants A:B (e.g. 0:5), got {text!r}") from None
-    if b <= a or a < 0:
-        raise argparse.ArgumentTypeError(f"--seeds A:B needs 0 <= A < B, got {text!r}")
-    return range(a, b)
+    """argparse type of the benchmarks' --seeds: A:B or one seed A (spikeloop.nodes.options.seed_range)."""
+    from spikeloop.nodes.options import seeds_arg
+
+    return seeds_arg(text)
 
 
 def main(argv=None) -> int:

@@ -55,15 +55,46 @@ def existing_file(text: str) -> str:
     return text
 
 
+# A seed travels as RunInfo's uint64.
+SEED_LIMIT = 2**64
+_DIGITS = re.compile(r"[0-9]+")
+
+
+def seed_value(text: str) -> int:
+    """A network seed: decimal digits (no sign, no '_', ASCII only) for an integer in [0, 2**64); ValueError if not."""
+    text = text.strip()
+    if not _DIGITS.fullmatch(text) or int(text) >= SEED_LIMIT:
+        raise ValueError(f"expected an integer in 0..{SEED_LIMIT - 1}, got {text!r}")
+    return int(text)
+
+
 def seed_arg(text: str) -> int:
-    """argparse type of --seed: numpy seeds are integers >= 0."""
+    """argparse type of --seed."""
     try:
-        value = int(text)
+        return seed_value(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def seed_range(text: str) -> range:
+    """'A:B' -> range(A, B), B exclusive and at most 2**64; a single seed A -> range(A, A + 1); ValueError if not."""
+    a, sep, b = text.partition(":")
+    try:
+        lo = seed_value(a)
+        hi = (seed_value(b) if b.strip() != str(SEED_LIMIT) else SEED_LIMIT) if sep else lo + 1
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
+        raise ValueError(f"expected A:B (0 <= A < B <= 2**64) or one seed A, got {text!r}") from None
+    if hi <= lo:
+        raise ValueError(f"expected A:B with A < B (B is exclusive), got {text!r}")
+    return range(lo, hi)
+
+
+def seeds_arg(text: str) -> range:
+    """argparse type of --seeds."""
+    try:
+        return seed_range(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _number(text: str, low: float, inclusive: bool, what: str) -> float:

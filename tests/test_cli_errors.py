@@ -60,7 +60,22 @@ def parse_error(capsys, node: str, *argv: str) -> str:
 
 
 def test_run_refuses_a_negative_seed():
-    refused(*cli("run", "paper-n15", "--seed", "-1"), "--seed", "integer >= 0")
+    refused(*cli("run", "paper-n15", "--seed", "-1"), "--seed", "expected an integer in 0..18446744073709551615")
+
+
+@pytest.mark.parametrize("text", ["-1", "18446744073709551616", "1_0", "\u0663", "+3", "3.0", ""])
+def test_a_seed_is_a_uint64_in_plain_digits(text):
+    """A seed travels as RunInfo's uint64: 2**64 made the plant fail with a traceback after start-up."""
+    from spikeloop.nodes.options import seed_range, seed_value
+
+    with pytest.raises(ValueError):
+        seed_value(text)
+    with pytest.raises(ValueError):
+        seed_range(f"{text}:20" if text else ":20")
+    assert seed_value("18446744073709551615") == 2**64 - 1
+    assert seed_range("3") == range(3, 4) and seed_range(f"5:{2**64}") == range(5, 2**64)
+    with pytest.raises(ValueError):
+        seed_range(f"5:{2**64 + 1}")
 
 
 @pytest.mark.parametrize("node", ["plant", "controller", "recorder"])

@@ -28,17 +28,12 @@ PAPER = objective.PAPER
 
 def parse_seeds(text: str) -> range:
     """'A:B' -> range(A, B); a single integer A means just that seed."""
+    from spikeloop.nodes.options import seed_range
+
     try:
-        if ":" in text:
-            a, b = (int(x) for x in text.split(":", 1))
-        else:
-            a = int(text)
-            b = a + 1
-    except ValueError:
-        raise ConfigError(f"--seeds expects A:B with integers, got {text!r}") from None
-    if a < 0 or b <= a:
-        raise ConfigError(f"--seeds A:B needs 0 <= A < B, got {text!r}")
-    return range(a, b)
+        return seed_range(text)
+    except ValueError as exc:
+        raise ConfigError(f"--seeds: {exc}") from None
 
 
 def seed_row(ep: episode.Episode) -> dict[str, Any]:
@@ -112,7 +107,7 @@ def evaluate(cfg: config.Config, seeds: range, controller: str, progress: bool =
     (plant_cfg, default cfg), beside no control."""
     rows, times, base_rows, base_times, fits = [], [], [], [], []
     pcfg = cfg if plant_cfg is None else plant_cfg
-    bar = console.progress(total=len(seeds), desc=f"{cfg.name} {controller}", unit="seed") if progress else None
+    bar = console.progress(total=seeds.stop - seeds.start, desc=f"{cfg.name} {controller}", unit="seed") if progress else None
     for seed in seeds:
         model = None
         if identify_ms is not None:
@@ -220,7 +215,7 @@ def render(res: dict[str, Any]) -> str:
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("config", help="preset name (e.g. paper-n15) or TOML file")
-    ap.add_argument("--seeds", default="0:20", help="seed range A:B (B exclusive), default 0:20")
+    ap.add_argument("--seeds", default="0:20", help="seed range A:B (B exclusive) or one seed A, default 0:20")
     ap.add_argument("--controller", default=None, help="controller name (default: controller.name)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a field for the plant and the controller's model alike (repeatable)")
