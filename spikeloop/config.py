@@ -731,10 +731,26 @@ def with_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Confi
     return from_dict(_overridden(cfg.to_dict(), overrides), name=cfg.name)
 
 
+# An override of the field on the left stands in for the explicit lists on the
+# right, which would otherwise win over it (NetworkConfig) and make it a no-op:
+# new module sizes make the preset's module and inhibitory indices meaningless.
+_REPLACES = {
+    ("network", "module_sizes"): ("ctrl", "v1", "v2", "inhibitory"),
+    ("network", "inhibitory_fraction"): ("inhibitory",),
+}
+
+
 def _overridden(data: dict[str, Any], overrides) -> dict[str, Any]:
+    given = set()
     for text in overrides:
         (sec, key), value = parse_override(text)
         data.setdefault(sec, {})[key] = value
+        given.add((sec, key))
+    for (sec, key), lists in _REPLACES.items():
+        if (sec, key) in given:
+            for other in lists:
+                if (sec, other) not in given:
+                    data[sec].pop(other, None)
     return data
 
 

@@ -127,3 +127,18 @@ def test_overrides_on_a_loaded_config_are_coerced_and_validated_as_by_load():
     assert isinstance(out.init.amplitude, float) and out.name == "paper-n30" and cfg.init.steps == 10
     with pytest.raises(config.ConfigError):
         config.with_overrides(cfg, ["init.steps=-1"])
+
+
+def test_module_sizes_and_inhibitory_fraction_overrides_are_not_silently_beaten_by_the_presets_lists():
+    from spikeloop.network import generate
+
+    big = config.load("paper-n15", ["network.module_sizes=[10,10,10]"])
+    net = generate(big, 0)
+    assert net.n == 30 and list(net.v2) == list(range(20, 30))
+    assert big.network.inhibitory is None  # the preset's indices belonged to its own layout
+    dense = config.load("paper-n15", ["network.inhibitory_fraction=0.6"])
+    assert int(generate(dense, 0).inhibitory.sum()) == 9 and dense.network.ctrl == (0, 1, 2, 3, 4)
+    # lists given beside them still win, as in a TOML file
+    both = config.load("paper-n15", ["network.module_sizes=[4,4,4]", "network.inhibitory=[1]"])
+    assert both.network.inhibitory == (1,) and generate(both, 0).n == 12
+    assert config.load("paper-n15").network.inhibitory == (6, 9, 13)
