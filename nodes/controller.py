@@ -329,6 +329,11 @@ def main(args: argparse.Namespace) -> int:
             info = runinfo.plant_runinfo(node.session, node.keys, args, node.stop, node.reject, node.log, own=OWN)
             if isinstance(info, int):
                 return info
+            other = runinfo.other_node(node.session, node.keys, NodeName.CONTROLLER)
+            if other:  # the plant would apply whichever answered a step first
+                node.log(f"error: a controller is already running on prefix {node.keys.prefix} (its liveliness "
+                         f"token {other} is there); refusing to start a second one")
+                return 1
             try:
                 cfg = runinfo.local_config(args, info, OWN)
                 policy = policy_name(args, cfg)

@@ -62,12 +62,22 @@ def runinfo_replies(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) 
     ]
 
 
-def other_plant(session: zenoh.Session, keys: Keys) -> str | None:
-    """The key of a plant's liveliness token already on this prefix, or None."""
-    for r in session.liveliness().get(keys.alive(NodeName.PLANT), timeout=1.0):
+def other_node(session: zenoh.Session, keys: Keys, node: str) -> str | None:
+    """The key of a `node`'s liveliness token already on this prefix, or None."""
+    for r in session.liveliness().get(keys.alive(node), timeout=1.0):
         if r.ok is not None:
             return str(r.ok.key_expr)
     return None
+
+
+def other_plant(session: zenoh.Session, keys: Keys) -> str | None:
+    """The key of a plant's liveliness token already on this prefix, or None."""
+    return other_node(session, keys, NodeName.PLANT)
+
+
+# After the first answer, how long a second plant has to answer too: plants
+# started together answer a few milliseconds apart.
+SECOND_ANSWER_S = 0.5
 
 
 def valid_runinfos(session: zenoh.Session, keys: Keys, reject=None) -> list[RunInfo]:
@@ -102,7 +112,9 @@ def fetch_runinfos(
     while time.monotonic() < deadline and not (stop and stop.is_set()):
         infos = valid_runinfos(session, keys, reject)
         if infos:
-            return infos
+            (stop.wait if stop is not None else time.sleep)(SECOND_ANSWER_S)
+            again = valid_runinfos(session, keys, reject)
+            return again if len(again) > len(infos) else infos
         time.sleep(0.1)
     return []
 

@@ -73,3 +73,19 @@ def test_controller_and_recorder_refuse_two_plants(spawn, tmp_path, prefix):
     assert "controlling network" not in ctl.err
     for pl in plants:
         assert "stepping:" not in pl.err, pl.err
+
+
+def test_a_second_controller_on_a_prefix_refuses_to_start(spawn, port, prefix):
+    """Two controllers would both answer every step and the plant would apply whichever came first."""
+    p = plant(spawn, prefix, 0, "--listen", f"tcp/127.0.0.1:{port}", extra=("--set", "controller.name=random",
+                                                                             "--t-end", "600000"))
+    p.wait_for_text("waiting for controller", START_S)
+    at = ("--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--wait-timeout", "60")
+    first = spawn.node("controller", *at, label="controller-a")
+    p.wait_for_text("stepping:", START_S)
+    second = spawn.node("controller", *at, label="controller-b")
+    assert second.wait(START_S) == 1, second.err
+    line = [ln for ln in second.err.splitlines() if "error" in ln]
+    assert line and "a controller is already running" in line[0] and Keys(prefix).alive("controller") in line[0], second.err
+    assert "controlling network" not in second.err
+    assert first.popen.poll() is None and p.popen.poll() is None, first.err  # the run goes on
