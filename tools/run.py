@@ -248,10 +248,10 @@ def table(summary: dict, spec_name: str) -> str:
     c = summary.get("counters", {})
     if summary.get("clock") == "realtime" and summary.get("n_steps"):
         n, missing, late = summary["n_steps"], c.get("missing", 0), c.get("late", 0)
-        # a late answer is one for a step already taken, which was then counted missing too: the
-        # sum (what the real-time goal names, README "Real-time control") can pass 100 %
+        # a late answer is one for a step already taken, and already counted missing: the benchmark's
+        # goal adds the two (README "Real-time control"), which here would read as over 100 % of steps
         lines.append(f"  steps without their own input: {missing} of {n} ({100 * missing / n:.2f} %); "
-                     f"late answers: {late}; late + missing: {100 * (late + missing) / n:.2f} % of steps")
+                     f"late answers (to steps among those): {late}")
     per = summary.get("periods", {})
     if per.get("n", 0) > 1:
         lines.append(f"  period success: {per['success']}/{per['n']} schedule periods ({100 * per['rate']:.1f} %)")
