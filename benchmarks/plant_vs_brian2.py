@@ -182,9 +182,11 @@ def first_divergence(n: int, steps: int, py: Path, target: str) -> int | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from spikeloop.nodes import options
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000])
-    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--sizes", type=options.positive_int, nargs="+", default=[1000, 10000])
+    ap.add_argument("--steps", type=options.positive_int, default=1000)
     ap.add_argument("--target", choices=["cython", "numpy"], default="cython")
     ap.add_argument("--no-brian2", action="store_true", help="time spikeloop only")
     ap.add_argument("--json", action="store_true")

@@ -248,9 +248,11 @@ def parse_seeds(text: str) -> range:
 
 
 def main(argv=None) -> int:
+    from spikeloop.nodes import options
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 5), metavar="A:B")
-    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--seconds", type=options.positive_arg, default=60.0)
     ap.add_argument("--presets", nargs="+", default=list(PRESETS))
     ap.add_argument("--executor", choices=config.EXECUTORS, default="auto",
                     help="clock.executor of the runs (auto: the plant's for the default policy)")

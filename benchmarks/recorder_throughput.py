@@ -137,10 +137,12 @@ def format_row(r: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from spikeloop.nodes import options
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, nargs="+", default=[30, 10000], choices=sorted(PRESET))
-    ap.add_argument("--rates", type=float, nargs="+", default=None, help="Hz (default: a ladder per N)")
-    ap.add_argument("--seconds", type=float, default=2.0)
+    ap.add_argument("--rates", type=options.positive_arg, nargs="+", default=None, help="Hz (default: a ladder per N)")
+    ap.add_argument("--seconds", type=options.positive_arg, default=2.0)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     ladder = {30: [1000, 5000, 10000, 20000], 1000: [1000, 5000, 10000], 10000: [250, 500, 1000, 2000]}

@@ -61,7 +61,7 @@ def soak(seconds: float, preset: str = "paper-n30", controller: str = "random", 
         cmd = [sys.executable, "-m", "spikeloop", "run", preset, "--clock", "realtime", "--t-end", f"{seconds * 1000:g}",
                "--controller", controller, "--progress", "0", "--prefix", f"soak/{secrets.token_hex(4)}",
                "--out", str(path)]
-        log("soak: " + " ".join(["spikeloop run", *cmd[3:]]))
+        log("soak: " + " ".join(["spikeloop", *cmd[3:]]))
         with open(err_path, "w") as err:
             p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, start_new_session=True)
         start: dict[str, int] = {}
@@ -94,7 +94,7 @@ def soak(seconds: float, preset: str = "paper-n30", controller: str = "random", 
         summary = rec.end_summary() or {}
     c = summary.get("counters", {})
     return {
-        "command": "spikeloop run " + " ".join(cmd[3:]).replace(str(path), "soak.mcap"),
+        "command": "spikeloop " + " ".join(cmd[3:]).replace(str(path), "soak.mcap"),
         "exit": rc, "seconds": seconds, "preset": preset, "controller": controller,
         "lost_messages": sum(t.get("lost", 0) for t in report.values()) if report else None,
         "potentials_received": sum(t.get("received", 0) for t in report.values()) if report else None,
@@ -123,12 +123,22 @@ def format_result(r: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from spikeloop.nodes import options
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--seconds", type=options.positive_arg, default=60.0)
     ap.add_argument("--preset", default="paper-n30")
     ap.add_argument("--controller", default="random", help="policy (default random: cheap, keeps up with 1 kHz)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
+    from spikeloop import config, controllers
+
+    try:  # named here, not as a missing recording after a run that never started
+        config.load(a.preset)
+    except config.ConfigError as exc:
+        ap.error(str(exc))
+    if a.controller not in controllers.names():
+        ap.error(f"--controller {a.controller}: unknown; known: {', '.join(controllers.names())}")
     r = soak(a.seconds, a.preset, a.controller, log=lambda m: print(m, file=sys.stderr, flush=True))
     print(json.dumps(r, indent=2) if a.json else format_result(r))
     return 0 if r["exit"] == 0 and r["lost_messages"] == 0 else 1

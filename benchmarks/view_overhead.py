@@ -151,15 +151,23 @@ def format_result(r: dict) -> str:
 
 
 def main(argv=None) -> int:
+    from spikeloop.nodes import options
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="paper-n30")
-    ap.add_argument("--t-end", type=float, default=2000.0)
-    ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--t-end", type=options.positive_arg, default=2000.0)
+    ap.add_argument("--reps", type=options.positive_int, default=2)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
+    from spikeloop import config
+
+    try:
+        config.load(a.config)
+    except config.ConfigError as exc:
+        ap.error(str(exc))
     r = bench(a.config, a.t_end, a.reps, log=lambda m: print(m, file=sys.stderr))
     print(json.dumps(r, indent=2) if a.json else (r.get("skipped") or format_result(r)))
-    return 0
+    return 0 if "skipped" not in r else 1
 
 
 if __name__ == "__main__":

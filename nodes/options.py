@@ -117,6 +117,17 @@ def nonnegative_arg(text: str) -> float:
     return _number(text, 0.0, True, "a number >= 0")
 
 
+def positive_int(text: str) -> int:
+    """argparse type of a count that must be at least 1 (sizes, steps, repetitions)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
 def prefix_arg(text: str) -> str:
     """argparse type of --prefix: a key expression spikeloop can put its keys under."""
     try:

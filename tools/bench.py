@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spikeloop.nodes import console
+from spikeloop.nodes import console, options
 
 PARTS = ("controller", "loop", "plant", "recorder", "recording", "soak", "cuda", "view", "realtime")
 DEFAULT_PARTS = PARTS[:-1]
@@ -163,7 +163,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--quick", action="store_true", help="fewer seeds and steps: about a minute")
     ap.add_argument("--only", nargs="+", choices=PARTS, default=None, metavar="NAME", help=f"parts: {', '.join(PARTS)}")
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 5), metavar="A:B", help="realtime part (default 0:5)")
-    ap.add_argument("--seconds", type=float, default=None, metavar="S", help="realtime part: real time per run (60; 10 with --quick)")
+    ap.add_argument("--seconds", type=options.positive_arg, default=None, metavar="S",
+                    help="realtime part: real time per run (60; 10 with --quick)")
     ap.add_argument("--executor", choices=("auto", "controller", "plant"), default="auto",
                     help="realtime part: clock.executor of the runs (plant: the controller publishes plans, the plant "
                          "applies them; auto, the config's default: plant for the default policy)")
@@ -172,8 +173,16 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 
 
 def check_args(args: argparse.Namespace) -> str | None:
-    if args.seconds is not None and not args.seconds > 0:
-        return f"--seconds must be > 0, got {args.seconds:g}"
+    from spikeloop import config as cfgmod
+    from spikeloop.benchmarks.realtime import PRESETS
+
+    if args.seconds is not None and args.seconds > 86400:
+        return f"--seconds {args.seconds:g}: at most a day (86400) per run"
+    try:  # the realtime runs' presets with every --set: a bad one is named here, not skipped as a part's failure
+        for preset in PRESETS:
+            cfgmod.load(preset, list(args.rt_sets))
+    except cfgmod.ConfigError as exc:
+        return str(exc)
     return None
 
 
