@@ -210,10 +210,15 @@ def run_verb(module, parser: argparse.ArgumentParser, argv: list[str]) -> int:
     console.setup(args.verbosity)
     console.survive_closed_pipe()
     try:
-        return int(module.main(args) or 0)
+        rc = int(module.main(args) or 0)
     except KeyboardInterrupt:  # a command without signal handling of its own (evaluate, identify, ...)
         print(f"{parser.prog}: interrupted", file=sys.stderr)
         return 130
+    # A node stopped by Ctrl-C or SIGTERM ended cleanly, but not its run: a script
+    # (`plant ... && report ...`) must be able to tell.
+    runtime = sys.modules.get("spikeloop.nodes.runtime")
+    sig = runtime.signalled() if runtime is not None else None
+    return 128 + sig if rc == 0 and sig is not None else rc
 
 
 def script(module_name: str, command: str) -> int:

@@ -588,6 +588,7 @@ def step_through(plant: PlantNode) -> int:
         f"{summary['objective']}, success {summary['success']}, counters {summary['counters']}"
     )
     print(f"{SUMMARY_TAG} {json.dumps(summary, sort_keys=True)}", flush=True)
+    runtime.mark_finished()
     plant.linger(5.0)
     return 0
 

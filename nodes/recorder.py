@@ -295,6 +295,7 @@ class Session:
         if isinstance(msg, Event) and m.key == self.keys.events and msg.node == NodeName.PLANT and msg.kind in RUN_OVER:
             self.finish_at = min(self.finish_at or float("inf"), time.monotonic() + self.node.args.grace)
             self.why = f"plant {msg.kind}" if not self.node.stop.is_set() else self.why
+            runtime.mark_finished()
 
     def run(self) -> int:
         for m in self.node.events(tick_s=0.1):

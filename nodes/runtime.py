@@ -121,11 +121,34 @@ class RejectLog:
         return True
 
 
+_SIGNALLED: list[int] = []  # the signals stop_on_signals caught, first first
+
+
+_FINISHED: list[bool] = []  # the node's run reached its end (mark_finished)
+
+
+def signalled() -> int | None:
+    """The first SIGINT / SIGTERM a stop_on_signals handler caught in this process before the node's
+    run reached its end (mark_finished), or None."""
+    return _SIGNALLED[0] if _SIGNALLED and not _FINISHED else None
+
+
+def mark_finished() -> None:
+    """The node's run is over (the plant's summary is out, the recorder saw the end): a signal after
+    this, while it lingers, stops nothing that was not done."""
+    if not _SIGNALLED:
+        _FINISHED.append(True)
+
+
 def stop_on_signals(on_stop=None) -> threading.Event:
-    """SIGINT / SIGTERM set the returned event (and call `on_stop`); the node's loop ends and exits 0."""
+    """SIGINT / SIGTERM set the returned event (and call `on_stop`); the node's loop ends, and the
+    command exits 128 + the signal's number (130, 143) where it would have exited 0 (options.run_verb)."""
     stop = threading.Event()
+    _SIGNALLED.clear()  # a new command's handlers (in-process callers, tests, run one after another)
+    _FINISHED.clear()
 
     def handler(signum, frame):  # noqa: ARG001
+        _SIGNALLED.append(signum)
         stop.set()
         if on_stop is not None:
             on_stop()

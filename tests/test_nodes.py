@@ -232,7 +232,7 @@ def test_router_serves_until_sigint(spawn, port):
     with socket.create_connection(("127.0.0.1", port), timeout=5):
         pass
     router.interrupt()
-    assert router.wait(10) == 0
+    assert router.wait(10) == 130  # stopped by Ctrl-C, as a shell tells it
 
 
 def test_recent_steps_forgets_old_steps_but_never_lets_them_through():
@@ -359,3 +359,12 @@ def test_realtime_hold_stops_at_staleness_and_the_counters_add_up(spawn, port, p
     assert c["late"] == late + len(on_time - accepted), (c, late, len(on_time), len(accepted))
     # The case that matters was exercised: inputs held, then dropped once stale.
     assert len(accepted) >= 3 and held >= 3 and stale_zeroed >= 3, (len(accepted), held, stale_zeroed)
+
+
+def test_a_plant_stopped_by_ctrl_c_says_so_in_its_exit_status(spawn, port, prefix):
+    common = ("--listen", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder", "--open-loop")
+    plant = spawn.node("plant", *common, "--t-end", "600000", "--clock", "realtime")
+    plant.wait_for_text("stepping:", 60)
+    plant.interrupt()
+    assert plant.wait(30) == 130, plant.err[-2000:]  # `plant ... && report ...` must not go on as if it had finished
+    assert "stopped by signal" in plant.err

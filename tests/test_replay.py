@@ -194,7 +194,7 @@ def test_loop_starts_over_until_interrupted(tmp_path, listener):
         if p.poll() is None:
             p.kill()
             p.wait()
-    assert p.returncode == 0, err
+    assert p.returncode == 130, err  # a loop ends only by Ctrl-C
     (sent, rounds), = re.findall(r"replayed (\d+) samples .* \((\d+) round\(s\)", err)
     got = listener.wait_for(int(sent))
     assert len(got) == int(sent) and int(rounds) >= 3 and len(got) >= 3 * len(want), (len(got), err)

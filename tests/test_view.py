@@ -140,7 +140,7 @@ def test_view_serves_the_live_loop_and_outlives_its_nodes(spawn, prefix):
     client, first, second = asyncio.run(session())
     check_potentials(client.decoder(), second)
     view.interrupt()
-    assert view.wait(30) == 0
+    assert view.wait(30) == 130  # it serves until Ctrl-C
     assert "messages forwarded" in view.err
 
 
@@ -165,7 +165,7 @@ def test_view_serves_a_recording_with_its_bytes_and_times(spawn, tmp_path):
     assert [int(decode(p).step) for _, p in frames] == list(range(len(recorded)))
     view.wait_for_text("played", timeout=60)
     view.interrupt()
-    assert view.wait(30) == 0
+    assert view.wait(30) == 130  # it serves until Ctrl-C
 
 
 def test_a_recording_served_to_a_client_that_subscribes_every_channel_loses_none(spawn, tmp_path):
@@ -204,7 +204,7 @@ def test_a_recording_served_to_a_client_that_subscribes_every_channel_loses_none
     got = asyncio.run(session())
     assert got.get(k.runinfo) == 1 and sum(got.values()) == want and set(got) == shown, got
     view.interrupt()
-    assert view.wait(30) == 0
+    assert view.wait(30) == 130  # it serves until Ctrl-C
     assert "on_unsubscribe" not in view.err and "Callback failed" not in view.err, view.err[-2000:]
 
 

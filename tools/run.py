@@ -142,8 +142,9 @@ def _child_setup(launcher: int) -> None:
 class Child:
     """A node started as a child process, its output passed through (and the plant's summary line read)."""
 
-    def __init__(self, name: str, argv: list[str], summary: dict, bar=None):
+    def __init__(self, name: str, argv: list[str], summary: dict, bar=None, stopped=None):
         self.name = name
+        self.stopped = stopped  # the launcher's stop: a Ctrl-C at a terminal reaches its nodes directly too
         self.bar = bar  # the plant's "progress k/n" lines move this bar instead (a terminal only)
         self.signalled = False
         self.stepping = False  # the plant has logged its first step
@@ -199,7 +200,8 @@ class Child:
         # A signal that lands before the node has set up its handler (while it
         # still imports) ends it by the signal itself: a stop, not a failure.
         stops = (-signal.SIGINT, 128 + signal.SIGINT, -signal.SIGTERM, 128 + signal.SIGTERM)
-        return rc not in (None, 0) and not (self.signalled and rc in stops)
+        return rc not in (None, 0) and not ((self.signalled or self.stopped is not None and self.stopped.is_set())
+                                            and rc in stops)
 
     @property
     def how(self) -> str:
@@ -420,13 +422,13 @@ def main(args: argparse.Namespace) -> int:
     failed: list[str] = []
     nodes: dict[str, Child] = {}
     try:
-        nodes[NodeName.PLANT] = Child(NodeName.PLANT, argvs[NodeName.PLANT], summary, bar)
+        nodes[NodeName.PLANT] = Child(NodeName.PLANT, argvs[NodeName.PLANT], summary, bar, stop)
         if not wait_listening(port, nodes[NodeName.PLANT].proc, 30.0):
             say(f"spikeloop run: the plant is not listening on port {port}")
             failed.append(NodeName.PLANT)
         for n in ORDER[1:]:
             if not failed:
-                nodes[n] = Child(n, argvs[n], summary, bar)
+                nodes[n] = Child(n, argvs[n], summary, bar, stop)
         supervise(nodes, failed, stop)
     finally:  # whatever ends the launcher, its nodes and scratch folder go with it
         wind_down(nodes)
