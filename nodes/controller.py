@@ -27,6 +27,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import threading
 import time
 
 import numpy as np
@@ -357,6 +358,13 @@ def main(args: argparse.Namespace) -> int:
             node.subscribe(node.keys.potentials, "potentials")
             node.subscribe(node.keys.events, "events")
             node.watch(node.keys.alive(NodeName.PLANT), "plant")
+            if hasattr(ctl, "cancelled"):
+                # A long first solve blocks the loop that would read the plant's going in the inbox:
+                # it gives way to that as it does to Ctrl-C, and the loop then reports it.
+                gone = threading.Event()
+                node.hold(node.session.liveliness().declare_subscriber(
+                    node.keys.alive(NodeName.PLANT), lambda s: s.kind == zenoh.SampleKind.DELETE and gone.set()))
+                ctl.cancelled = lambda: node.stop.is_set() or gone.is_set()
             # Only now: the plant starts stepping when it sees this token, and the
             # subscriber above must already exist so that no potentials are missed.
             node.declare_alive()

@@ -682,7 +682,7 @@ class DefaultMPC(_MPC):
                     best, best_score = cand, s
                     self.refined += 1
             if settle is not None and self.cancelled():
-                self.rescue_note = "the first solve was cut short by a stop signal"
+                self.rescue_note = "the first solve was cut short (a stop signal, or the plant went away)"
             elif settle is not None and (went_on > 0 or self.restarts_run or headed or self.evolve_run or self.evolve_won):
                 outcome = "succeed" if self._succeeds(k, v, u, best) else "fail"
                 n = self.restarts_run

@@ -576,7 +576,7 @@ def test_a_cancelled_first_solve_answers_at_once():
     ctl.cancelled = lambda: True
     i = ctl.act(0, v, u)
     assert i.shape == (5,) and calls[0] <= 3 and ctl.plan is not None
-    assert ctl.rescue_note == "the first solve was cut short by a stop signal"
+    assert ctl.rescue_note == "the first solve was cut short (a stop signal, or the plant went away)"
 
 
 # -- planning against process noise (controller.noise_std) ----------------------------------

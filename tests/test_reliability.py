@@ -473,3 +473,16 @@ def test_a_killed_launcher_takes_its_nodes_with_it_and_the_recording_is_kept(tmp
             os.killpg(p.pid, signal.SIGKILL)
         for line in _nodes_of(prefix):
             os.kill(int(line.split()[0]), signal.SIGKILL)
+
+
+def test_a_plant_killed_during_a_long_first_solve_ends_the_controller_at_once(spawn, port, prefix):
+    """paper-n30 seed 35: nothing wins it, so the first solve runs every stage (over a minute here)."""
+    plant = spawn.node("plant", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--config", "paper-n30",
+                       "--seed", "35", "--no-recorder")
+    ctl = spawn.node("controller", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix)
+    plant.wait_for_text("stepping:", 90)
+    ctl.wait_for_text("controlling network", 90)
+    time.sleep(2.0)  # inside the first solve
+    plant.popen.kill()
+    assert ctl.wait(20) == 1, ctl.err[-2000:]  # without giving way, the solve would run on for a minute
+    assert "the plant went away" in ctl.err and "cut short" in ctl.err, ctl.err[-2000:]
