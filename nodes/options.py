@@ -50,6 +50,8 @@ def endpoint(text: str) -> str:
 
 def existing_file(text: str) -> str:
     """argparse type of an input file that must be there (--zenoh-config)."""
+    if Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a directory, not a file")
     if not Path(text).is_file():
         raise argparse.ArgumentTypeError(f"no such file: {text}")
     return text
@@ -115,6 +117,17 @@ def positive_arg(text: str) -> float:
 def nonnegative_arg(text: str) -> float:
     """argparse type of a time that may be 0: a finite number >= 0."""
     return _number(text, 0.0, True, "a number >= 0")
+
+
+def count_arg(text: str) -> int:
+    """argparse type of a count that may be 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
 
 
 def positive_int(text: str) -> int:

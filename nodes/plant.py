@@ -561,7 +561,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None, help="overrides clock.mode")
     p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
     p.add_argument("--open-loop", action="store_true", help="no controller: lockstep applies zero input")
-    p.add_argument("--progress", type=int, default=None, metavar="N", help="log progress every N control steps (0: never)")
+    p.add_argument("--progress", type=options.count_arg, default=None, metavar="N", help="log progress every N control steps (0: never)")
     p.add_argument("--private", action="store_true",
                    help="publish no network, neuron parameters or seed (plant.private); controllers need --model")
 

@@ -624,19 +624,33 @@ def validate(cfg: Config) -> None:
     if cfg.controller.u_min > cfg.controller.u_max:
         raise ConfigError("controller.u_min must be <= controller.u_max")
     if net.ctrl or net.v1 or net.v2:
-        if any(len(set(m)) != len(m) for m in (net.ctrl, net.v1, net.v2)):
-            raise ConfigError("network.ctrl/v1/v2 must partition 0..N-1 (an index is repeated)")
-        mods = [set(net.ctrl), set(net.v1), set(net.v2)]
-        if any(not m for m in mods):
+        lists = {"ctrl": net.ctrl, "v1": net.v1, "v2": net.v2}
+        for name, m in lists.items():
+            if len(set(m)) != len(m):
+                twice = sorted({i for i in m if list(m).count(i) > 1})
+                raise ConfigError(f"network.ctrl/v1/v2 must partition 0..N-1: network.{name} repeats {twice}")
+        if any(not m for m in lists.values()):
             raise ConfigError("network.ctrl, v1 and v2 must all be given (non-empty)")
-        allidx = sorted(set().union(*mods))
-        if sum(len(m) for m in mods) != len(allidx) or allidx != list(range(len(allidx))):
-            raise ConfigError("network.ctrl/v1/v2 must partition 0..N-1")
+        seen: dict[int, str] = {}
+        for name, m in lists.items():
+            for i in m:
+                if i in seen:
+                    raise ConfigError(f"network.ctrl/v1/v2 must partition 0..N-1: {i} is in both network.{seen[i]} "
+                                      f"and network.{name}")
+                seen[i] = name
+        n_all = len(seen)
+        if sorted(seen) != list(range(n_all)):
+            gaps = sorted(set(range(n_all)) - set(seen))
+            over = sorted(i for i in seen if i >= n_all)
+            raise ConfigError(f"network.ctrl/v1/v2 must partition 0..N-1 (N = {n_all}): "
+                              f"{over} beyond it, {gaps} in none")
     elif len(net.module_sizes) != 3 or any(s < 1 for s in net.module_sizes):
         raise ConfigError("network.module_sizes needs three positive sizes")
     n = len(net.ctrl) + len(net.v1) + len(net.v2) or sum(net.module_sizes)
     if net.inhibitory is not None and any(not 0 <= i < n for i in net.inhibitory):
         raise ConfigError(f"network.inhibitory indices must be in [0, {n})")
+    if net.inhibitory is not None and len(set(net.inhibitory)) != len(net.inhibitory):
+        raise ConfigError(f"network.inhibitory repeats an index (got {list(net.inhibitory)})")
     from .izhikevich import NEURON_TYPES  # local: izhikevich imports nothing from here
 
     if neu.type not in NEURON_TYPES:
@@ -675,8 +689,8 @@ def parse_override(text: str, flag: str = "--set") -> tuple[list[str], Any]:
     if "=" not in text:
         raise ConfigError(f"{flag} expects FIELD=VALUE, got {text!r}")
     key, raw = text.split("=", 1)
-    path = [p for p in key.strip().split(".") if p]
-    if len(path) != 2:
+    path = [p.strip() for p in key.strip().split(".")]
+    if len(path) != 2 or not all(path):
         raise ConfigError(f"{flag} field must be section.field, got {key!r}")
     try:
         value = tomllib.loads(f"x = {raw}")["x"]

@@ -246,3 +246,9 @@ def test_nodes_name_a_bad_config_or_policy_before_they_wait_for_a_plant(capsys, 
     rc = spikeloop_cli.main([node, *argv, "--wait-timeout", "60", "--prefix", "never/started", *out_arg(node)])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and named in err and len(err.splitlines()) == 1, err
+
+
+def test_a_directory_given_as_a_file_is_named_a_directory(capsys, tmp_path):
+    err = parse_error(capsys, "router", "--zenoh-config", str(tmp_path))
+    assert "is a directory, not a file" in err
+    assert "expected an integer >= 0" in parse_error(capsys, "plant", "--progress", "-3")

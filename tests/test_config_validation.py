@@ -221,3 +221,22 @@ def test_noise_and_private_default_off():
 @pytest.mark.parametrize("device", ["cpu", "cuda", "cuda:1"])
 def test_torch_device_names_load(device):
     assert config.load("paper-n15", [f"controller.device={device}"]).controller.device == device
+
+
+@pytest.mark.parametrize("override, named", [
+    ("network.v1=[0,5,6,7,8,9]", "0 is in both network.ctrl and network.v1"),
+    ("network.ctrl=[0,1,20]", "[13, 14, 20] beyond it, [2, 3, 4] in none"),
+    ("network.v1=[5,5,6,7,8]", "network.v1 repeats [5]"),
+    ("network.inhibitory=[6,6]", "network.inhibitory repeats an index"),
+])
+def test_a_bad_module_layout_names_the_index_that_is_wrong(override, named):
+    with pytest.raises(ConfigError, match=None) as e:
+        config.load("paper-n15", [override])
+    assert named in str(e.value)
+
+
+@pytest.mark.parametrize("text", ["network..p_in=0.5", ".network.p_in=0.5", "network.p_in.=0.5"])
+def test_an_override_with_an_empty_key_chunk_is_refused(text):
+    with pytest.raises(ConfigError, match="section.field"):
+        config.load("paper-n15", [text])
+    assert config.load("paper-n15", [" network.p_in = 0.4"]).network.p_in == 0.4  # spaces around it are fine

@@ -96,6 +96,7 @@ def test_json_marks_reachability_and_margins(capsys):
         ["paper-n15", "--seeds", "a:b"],
         ["paper-n15", "--seeds", "0:1", "--controller", "no-such-controller"],
         ["paper-n15", "--seeds", "0:1", "--set", "controller.nope=1"],
+        ["paper-n15", "--seeds", "0:1", "--identify", "20.5"],
     ],
 )
 def test_bad_arguments_exit_2(argv, capsys):
@@ -170,3 +171,11 @@ def test_the_report_says_whether_the_controller_plans_against_the_plants_process
     # a controller that plans nothing is told nothing
     blind = run_json(capsys, ["paper-n15", *small, "--controller", "none", "--json"])
     assert "process_noise" not in blind and blind["plant_differs"] == {"noise.current_std": [0.0, 0.5]}
+
+
+def test_no_reachable_seed_is_no_success_rate_not_zero(capsys):
+    assert cli.main(["evaluate", "paper-n15", "--seeds", "7:8", "--controller", "none", "--no-progress", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["reachable_seeds"] == 0 and res["success_rate_reachable"] is None
+    assert cli.main(["evaluate", "paper-n15", "--seeds", "7:8", "--controller", "none", "--no-progress"]) == 0
+    assert "n/a (none)" in capsys.readouterr().out

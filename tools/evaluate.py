@@ -62,7 +62,7 @@ def summarize(rows: list[dict[str, Any]], solve_ms: Iterable[np.ndarray]) -> dic
         "seeds": len(rows),
         "success_rate": float(np.mean([r["success"] for r in rows])) if rows else 0.0,
         "reachable_seeds": len(reach),
-        "success_rate_reachable": float(np.mean([r["success"] for r in reach])) if reach else 0.0,
+        "success_rate_reachable": float(np.mean([r["success"] for r in reach])) if reach else None,
         "median_margins": {
             "i1": float(np.median([r["fires"]["v1_i1"] - r["fires"]["v2_i1"] for r in rows])) if rows else 0.0,
             "i2": float(np.median([r["fires"]["v2_i2"] - r["fires"]["v1_i2"] for r in rows])) if rows else 0.0,
@@ -188,7 +188,8 @@ def render(res: dict[str, Any]) -> str:
     ]
 
     def summary_line(label: str, s: dict[str, Any]) -> str:
-        reach = f"{100 * s['success_rate_reachable']:>5.1f} % of {s['reachable_seeds']}"
+        rate = s["success_rate_reachable"]
+        reach = f"{100 * rate:>5.1f} % of {s['reachable_seeds']}" if rate is not None else "n/a (none)"
         m = s["median_margins"]
         return (
             f"  {label:<16} {100 * s['success_rate']:>6.1f} %  {reach:>12}  {s['median_objective']:>10g}  "
@@ -239,6 +240,9 @@ def main(args: argparse.Namespace) -> int:
         plant_cfg = config.load(args.config, sets + config.plant_overrides(args.plant_sets)) if args.plant_sets else None
         if args.identify is not None and not (math.isfinite(args.identify) and args.identify >= 20):
             raise ConfigError(f"--identify {args.identify:g}: give a finite number of ms, at least 20 (the exploration's length)")
+        dt = (plant_cfg or cfg).neuron.dt
+        if args.identify is not None and abs(args.identify / dt - round(args.identify / dt)) > 1e-9:
+            raise ConfigError(f"--identify {args.identify:g}: give whole steps of neuron.dt = {dt:g} ms")
         if args.stimulated_start:
             if args.identify is None:
                 raise ConfigError("--stimulated-start: it starts the exploration of --identify MS; give --identify")

@@ -97,7 +97,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prefix", type=options.prefix_arg, default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})")
     p.add_argument("--port", type=port_arg, default=None, help="loopback port of the plant (default: a free one)")
     p.add_argument("--wait-timeout", type=options.positive_arg, default=60.0, metavar="S")
-    p.add_argument("--progress", type=int, default=None, metavar="N", help="plant progress every N control steps")
+    p.add_argument("--progress", type=options.count_arg, default=None, metavar="N", help="plant progress every N control steps")
     p.add_argument("--model", type=options.existing_file, default=None, metavar="MODEL.json",
                    help="the controller plans with this model (spikeloop identify) instead of the plant's network")
     p.add_argument("--plant-set", dest="plant_sets", action="append", default=[], metavar="FIELD=VALUE",
