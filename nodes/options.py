@@ -119,26 +119,24 @@ def nonnegative_arg(text: str) -> float:
     return _number(text, 0.0, True, "a number >= 0")
 
 
-def count_arg(text: str) -> int:
-    """argparse type of a count that may be 0."""
+def _integer(text: str, low: int) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+        raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}") from None
+    if value < low:
+        raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value}")
     return value
+
+
+def count_arg(text: str) -> int:
+    """argparse type of a count that may be 0."""
+    return _integer(text, 0)
 
 
 def positive_int(text: str) -> int:
     """argparse type of a count that must be at least 1 (sizes, steps, repetitions)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
+    return _integer(text, 1)
 
 
 def prefix_arg(text: str) -> str:
