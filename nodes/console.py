@@ -53,7 +53,18 @@ def setup(verbosity: int = 0, zenoh_log: bool = True) -> None:
     if zenoh_log:
         import zenoh
 
+        # Zenoh's log lines (on stdout) are coloured unless NO_COLOR is set: escape codes in a log file or
+        # in `spikeloop run`'s relayed output are noise
+        if not _isatty(sys.stdout):
+            os.environ.setdefault("NO_COLOR", "1")
         zenoh.init_log_from_env_or(_ZENOH_LEVELS[max(-1, min(1, verbosity))])
+
+
+def _isatty(stream) -> bool:
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):
+        return False
 
 
 def logger(name: str) -> logging.Logger:

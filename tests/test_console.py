@@ -99,3 +99,22 @@ def test_a_closed_pipe_ends_quietly_with_the_run_finished(tmp_path):
     assert p.wait(timeout=300) == 0, err
     assert "Traceback" not in err and "BrokenPipe" not in err, err
     assert out.is_file(), err
+
+
+@pytest.mark.slow
+def test_zenohs_own_log_has_no_colour_codes_in_a_file(tmp_path):
+    log = tmp_path / "router.log"
+    port = runtime.free_port()
+    env = {k: v for k, v in os.environ.items() if k != "NO_COLOR"} | {"RUST_LOG": "info"}
+    with open(log, "w") as f:
+        p = subprocess.Popen([sys.executable, "-m", "spikeloop", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+                             stdout=f, stderr=subprocess.STDOUT, cwd=REPO, env=env)
+        try:
+            deadline = time.monotonic() + 30
+            while "routing on" not in log.read_text() and time.monotonic() < deadline:
+                time.sleep(0.1)
+        finally:
+            p.terminate()
+            p.wait(timeout=30)
+    text = log.read_text()
+    assert "zenoh" in text and "\x1b[" not in text, text[-2000:]
