@@ -335,3 +335,14 @@ def test_info_on_a_killed_recorders_name_points_at_its_unfinished_file(recording
     p = spikeloop("info", str(name), timeout=60)
     assert p.returncode == 2
     one_line_error(p.stderr, f"{name}.part", "spikeloop recover")
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs /proc")
+def test_a_folder_that_takes_no_file_is_refused_before_any_node_starts(tmp_path):
+    """access() says yes to root on /proc; the check tries to create a file there instead."""
+    from spikeloop.tools import outputs
+
+    with pytest.raises(outputs.OutputError, match="cannot write into /proc"):
+        outputs.check(Path("/proc/x.mcap"))
+    outputs.check(tmp_path / "fine.mcap")
+    assert list(tmp_path.iterdir()) == []  # the probe is gone

@@ -49,6 +49,14 @@ def _folder_problem(folder: Path) -> str | None:
         return f"{at} is not a folder"
     if not os.access(at, os.W_OK | os.X_OK):
         return f"cannot write into {at}: permission denied"
+    # access() answers yes where creating a file still fails (a read-only or
+    # special file system, root's view of /proc): try it.
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".spikeloop-probe-", dir=at)
+    except OSError as exc:
+        return f"cannot write into {at}: {_why(exc)}"
+    os.close(fd)
+    os.unlink(probe)
     return None
 
 
