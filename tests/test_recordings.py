@@ -23,6 +23,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
+from mcap.opcode import Opcode
 from mcap_ros2.decoder import DecoderFactory
 
 from spikeloop.tools import cli
@@ -30,7 +31,7 @@ from spikeloop import messages
 from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo
 from spikeloop.tools import report as report_cmd
 from spikeloop.messages import RUN_METADATA
-from spikeloop.tools.recording import open_recording, scan
+from spikeloop.tools.recording import MAGIC, open_recording, scan
 from spikeloop import config, controllers, episode
 from spikeloop.network import generate
 from spikeloop.observer import UObserver
@@ -453,3 +454,23 @@ def test_foxglove_layout_paths_name_recorded_topics_and_fields():
             assert fname in {f.name for f in dataclasses.fields(schema_of[topic])}, p
         if index is not None:
             assert int(index) < 15
+
+
+def test_recover_says_what_a_damaged_chunk_took_with_it_when_there_is_no_summary(tmp_path, capsys):
+    """A killed writer's file: the channel record sits in the first chunk only, so its damage orphans the rest."""
+    part = tmp_path / "b.mcap.part"
+    with open(part, "wb") as f:
+        w = Writer(f, chunk_size=200)
+        w.start(profile="", library="test")
+        cid = w.register_channel(topic="t", message_encoding="json",
+                                 schema_id=w.register_schema(name="x", encoding="jsonschema", data=b"{}"))
+        for i in range(50):
+            w.add_message(channel_id=cid, log_time=i, publish_time=i, data=b'{"a": %d}' % i)
+    data = bytearray(part.read_bytes())
+    first = data.index(bytes([Opcode.CHUNK]), len(MAGIC))
+    data[first + 60] ^= 0xFF  # inside the first chunk's compressed records
+    part.write_bytes(bytes(data))
+    assert cli.main(["recover", str(tmp_path / "b.mcap"), str(tmp_path / "fixed.mcap")]) == 1
+    err = capsys.readouterr().err
+    assert "no message could be kept" in err and "whose channel record was in one" in err, err
+    assert not (tmp_path / "fixed.mcap").exists()

@@ -155,6 +155,8 @@ class Scan:
     last_log_time: int | None = None  # of the last message kept, in file order
     # chunks skipped as damaged (scan(..., skip_damaged=True)): (byte offset, length, why)
     damaged: list[tuple[int, int, str]] = field(default_factory=list)
+    # messages dropped because no channel record defines their channel (it was in a damaged chunk)
+    orphaned: int = 0
 
     @property
     def lost_bytes(self) -> int:
@@ -313,6 +315,8 @@ def _take(out: Scan, recs: list, start: int, end: int, first_pos: int) -> None:
             # A message whose channel record was lost cannot be interpreted.
             if rec.channel_id in out.channels:
                 kept.append(rec)
+            else:
+                out.orphaned += 1
         elif isinstance(rec, Metadata):
             out.metadata.append(rec)
         elif isinstance(rec, Attachment):

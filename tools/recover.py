@@ -93,6 +93,10 @@ def main(args: argparse.Namespace) -> int:
         return 2
     if src != given:
         print(f"{given} does not exist; reading {src}, the unfinished recording a recorder left for it")
+    if s.damaged and not s.message_count:
+        print(f"spikeloop recover: {src}: no message could be kept ({len(s.damaged)} damaged chunk(s), "
+              f"{s.orphaned} messages whose channel record was in one); nothing written", file=sys.stderr)
+        return 1
     try:
         n = rewrite(s, out)
     except OutputError as exc:
@@ -116,6 +120,9 @@ def main(args: argparse.Namespace) -> int:
     )
     for at, length, why in s.damaged:
         print(f"skipped a damaged chunk at byte {at} ({length} bytes, its messages lost): {why}")
+    if s.orphaned:
+        print(f"dropped {s.orphaned} messages of channels whose only record was in a damaged chunk "
+              "(the file has no summary to take it from)")
     for topic, count in sorted(per_topic.items()):
         print(f"  {topic}: {count}")
     if s.last_log_time is not None:
