@@ -167,7 +167,8 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     r = bench(a.config, a.t_end, a.reps, log=lambda m: print(m, file=sys.stderr))
     print(json.dumps(r, indent=2) if a.json else (r.get("skipped") or format_result(r)))
-    return 0 if "skipped" not in r else 1
+    # a run that failed is a failure; an optional dependency that is not installed is not
+    return 1 if "skipped" in r and not r["skipped"].startswith("needs ") else 0
 
 
 if __name__ == "__main__":

@@ -178,6 +178,7 @@ class Loop:
         if ev.node != NodeName.PLANT or ev.kind not in RUN_OVER:
             return None
         self.node.log(f"plant {ev.kind} at step {ev.step}; answered {self.acted} control steps")
+        runtime.mark_finished()
         if self.anytime and self.answers:
             self.node.log(render_plan_age(plan_age_stats(self.ctl.counts)))
         self.node.step, self.node.time_ms = int(ev.step), float(ev.time_ms)

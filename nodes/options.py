@@ -220,6 +220,9 @@ def run_verb(module, parser: argparse.ArgumentParser, argv: list[str]) -> int:
         parser.error(problem)
     console.setup(args.verbosity)
     console.survive_closed_pipe()
+    runtime = sys.modules.get("spikeloop.nodes.runtime")
+    if runtime is not None:
+        runtime.reset_signals()
     try:
         rc = int(module.main(args) or 0)
     except KeyboardInterrupt:  # a command without signal handling of its own (evaluate, identify, ...)
@@ -227,7 +230,7 @@ def run_verb(module, parser: argparse.ArgumentParser, argv: list[str]) -> int:
         return 130
     # A node stopped by Ctrl-C or SIGTERM ended cleanly, but not its run: a script
     # (`plant ... && report ...`) must be able to tell.
-    runtime = sys.modules.get("spikeloop.nodes.runtime")
+    runtime = sys.modules.get("spikeloop.nodes.runtime")  # imported by the command, if it is a node
     sig = runtime.signalled() if runtime is not None else None
     return 128 + sig if rc == 0 and sig is not None else rc
 

@@ -45,7 +45,7 @@ NODE = NodeName.REPLAY
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", help="an MCAP file written by spikeloop recorder")
     speed = p.add_mutually_exclusive_group()
-    speed.add_argument("--rate", type=options.positive_arg, default=1.0, metavar="R", help="speed factor (default 1: as recorded)")
+    speed.add_argument("--rate", type=options.positive_arg, default=None, metavar="R", help="speed factor (default 1: as recorded)")
     speed.add_argument("--as-fast-as-possible", action="store_true", help="no pauses between samples")
     p.add_argument("--loop", action="store_true", help="start over at the end, until interrupted")
     p.add_argument("--topics", nargs="+", default=None, metavar="KEY",
@@ -80,6 +80,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def check_args(args: argparse.Namespace) -> str | None:
     if args.replace is None and (args.controller or args.overrides or args.spawn_controller or args.strict):
         return "--controller, --set, --spawn-controller and --strict need --replace plant"
+    if args.replace is not None:
+        # the recording stands in for the plant in lock-step, step by step, from its start
+        given = [flag for flag, on in (("--rate", args.rate is not None), ("--as-fast-as-possible", args.as_fast_as_possible),
+                                       ("--loop", args.loop), ("--topics", args.topics), ("--start", args.start is not None),
+                                       ("--end", args.end is not None), ("--wait-for", args.wait_for),
+                                       ("--no-wait", args.no_wait)) if on]
+        if given:
+            return f"{', '.join(given)}: not with --replace plant, which feeds the whole recording in lock-step"
     if args.start is not None and args.end is not None and args.start >= args.end:
         return f"--start {args.start:g} must be before --end {args.end:g} (ms of recording time)"
     if args.controller is not None:
@@ -192,7 +200,7 @@ def wait_for_subscribers(node: runtime.Node, pubs: Publishers) -> None:
 
 def send(plan: list[Record], pub_of: list, encodings: list, args: argparse.Namespace, stop: threading.Event) -> tuple[int, int]:
     """Publish the plan with its recorded timing (scaled by --rate), once or in a loop; (samples, rounds)."""
-    scale = 0.0 if args.as_fast_as_possible else 1.0 / args.rate
+    scale = 0.0 if args.as_fast_as_possible else 1.0 / (args.rate or 1.0)
     base = plan[0].log_time
     sent, rounds = 0, 0
     while not stop.is_set():

@@ -113,7 +113,9 @@ def fetch_runinfos(
         infos = valid_runinfos(session, keys, reject)
         if infos:
             (stop.wait if stop is not None else time.sleep)(SECOND_ANSWER_S)
-            again = valid_runinfos(session, keys, reject)
+            if stop is not None and stop.is_set():
+                return []
+            again = valid_runinfos(session, keys)  # a bad reply was counted once already
             return again if len(again) > len(infos) else infos
         time.sleep(0.1)
     return []
@@ -141,15 +143,17 @@ def check_runinfo(args: argparse.Namespace, info: RunInfo, own: tuple[str, ...] 
 
     plant_cfg = cfgmod.from_json(info.config_json)
     for text in overrides(args):
-        (sec, key), value = cfgmod.parse_override(text)
+        (sec, key), _ = cfgmod.parse_override(text)
         if _own(sec, key, own):
             continue
-        data = plant_cfg.to_dict()
-        data.setdefault(sec, {})[key] = value
-        mine, theirs = (getattr(getattr(c, sec), key) for c in (cfgmod.from_dict(data), plant_cfg))
+        # resolved as load() would (a module_sizes override drops the index lists), then compared whole
+        resolved = cfgmod.with_overrides(plant_cfg, [text])
+        mine, theirs = getattr(getattr(resolved, sec), key), getattr(getattr(plant_cfg, sec), key)
         if mine != theirs:
             who = "enforces" if f"{sec}.{key}" in PLANT_ENFORCED else "sets"
             return f"--set {text}: the plant runs {sec}.{key} = {theirs!r}, and only the plant {who} it"
+        if resolved != plant_cfg:
+            return f"--set {text}: it would change more of the run than {sec}.{key}, which only the plant sets"
     if getattr(args, "config", None) is None and getattr(args, "seed", None) is None:
         return None
     if plant_cfg.plant.private:

@@ -133,6 +133,12 @@ def signalled() -> int | None:
     return _SIGNALLED[0] if _SIGNALLED and not _FINISHED else None
 
 
+def reset_signals() -> None:
+    """Forget what an earlier command of this process caught (options.run_verb, before each command)."""
+    _SIGNALLED.clear()
+    _FINISHED.clear()
+
+
 def mark_finished() -> None:
     """The node's run is over (the plant's summary is out, the recorder saw the end): a signal after
     this, while it lingers, stops nothing that was not done."""
@@ -141,7 +147,7 @@ def mark_finished() -> None:
 
 
 def stop_on_signals(on_stop=None) -> threading.Event:
-    """SIGINT / SIGTERM set the returned event (and call `on_stop`); the node's loop ends, and the
+    """SIGINT / SIGTERM / SIGHUP set the returned event (and call `on_stop`); the node's loop ends, and the
     command exits 128 + the signal's number (130, 143) where it would have exited 0 (options.run_verb)."""
     stop = threading.Event()
     _SIGNALLED.clear()  # a new command's handlers (in-process callers, tests, run one after another)
@@ -155,6 +161,10 @@ def stop_on_signals(on_stop=None) -> threading.Event:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    # a closed terminal or a lost ssh session: the node still ends its run cleanly (recording
+    # finished); under nohup (SIGHUP ignored) it runs on, as asked
+    if hasattr(signal, "SIGHUP") and signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN:
+        signal.signal(signal.SIGHUP, handler)
     # `kill -USR1 <pid>`: every thread's Python stack on stderr (a node that stopped stepping says where)
     if hasattr(signal, "SIGUSR1"):
         try:

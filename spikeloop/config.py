@@ -601,7 +601,8 @@ _RULES: dict[str, dict[str, tuple]] = {
 _RULES["neuron"]["jitter"] = (lambda x: _finite(x) and 0 <= x < 1, "in [0, 1)")
 
 
-def _whole_steps(t: float, dt: float) -> bool:
+def whole_steps(t: float, dt: float) -> bool:
+    """Whether t is a whole number of dt steps (to a relative 1e-9)."""
     n = t / dt
     return abs(n - round(n)) <= 1e-9 * max(1.0, abs(n))
 
@@ -617,7 +618,7 @@ def validate(cfg: Config) -> None:
     net, task, neu = cfg.network, cfg.task, cfg.neuron
     for key in ("t_s", "t_e"):
         t = getattr(task, key)
-        if t < neu.dt or not _whole_steps(t, neu.dt):
+        if t < neu.dt or not whole_steps(t, neu.dt):
             raise ConfigError(f"task.{key} must be a whole number (>= 1) of neuron.dt = {neu.dt:g} ms steps (got {t!r})")
     if not task.t_s < task.t_e:
         raise ConfigError(f"task needs t_s < t_e: task.t_s is {task.t_s!r}, task.t_e {task.t_e!r}")
@@ -640,10 +641,11 @@ def validate(cfg: Config) -> None:
                 seen[i] = name
         n_all = len(seen)
         if sorted(seen) != list(range(n_all)):
+            outside = sorted(i for i in seen if not 0 <= i < n_all)
             gaps = sorted(set(range(n_all)) - set(seen))
-            over = sorted(i for i in seen if i >= n_all)
             raise ConfigError(f"network.ctrl/v1/v2 must partition 0..N-1 (N = {n_all}): "
-                              f"{over} beyond it, {gaps} in none")
+                              + "; ".join(x for x in (f"{outside} outside it" if outside else "",
+                                                      f"{gaps} in none" if gaps else "") if x))
     elif len(net.module_sizes) != 3 or any(s < 1 for s in net.module_sizes):
         raise ConfigError("network.module_sizes needs three positive sizes")
     n = len(net.ctrl) + len(net.v1) + len(net.v2) or sum(net.module_sizes)
@@ -707,6 +709,7 @@ def parse_override(text: str, flag: str = "--set") -> tuple[list[str], Any]:
 NOT_PLANT_ONLY = {
     "task": "the experiment's, for the plant's schedule and the controller's objective alike",
     "controller": "the controller's (u_min and u_max bound the plant's inputs and the controller's plans alike)",
+    "neuron.dt": "the step that the task's intervals and every plan are counted in, shared by plant and controller",
 }
 
 
@@ -714,8 +717,10 @@ def plant_overrides(overrides: list[str] | tuple[str, ...]) -> list[str]:
     """--plant-set's FIELD=VALUE list, refused where a field is not the plant's alone (NOT_PLANT_ONLY)."""
     for text in overrides:
         (sec, key), _ = parse_override(text, "--plant-set")
-        if sec in NOT_PLANT_ONLY:
-            raise ConfigError(f"--plant-set {sec}.{key}: [{sec}] is {NOT_PLANT_ONLY[sec]}; give it with --set")
+        for what in (sec, f"{sec}.{key}"):
+            if what in NOT_PLANT_ONLY:
+                name = f"[{sec}]" if what == sec else what
+                raise ConfigError(f"--plant-set {sec}.{key}: {name} is {NOT_PLANT_ONLY[what]}; give it with --set")
     return list(overrides)
 
 

@@ -142,3 +142,21 @@ def test_module_sizes_and_inhibitory_fraction_overrides_are_not_silently_beaten_
     both = config.load("paper-n15", ["network.module_sizes=[4,4,4]", "network.inhibitory=[1]"])
     assert both.network.inhibitory == (1,) and generate(both, 0).n == 12
     assert config.load("paper-n15").network.inhibitory == (6, 9, 13)
+
+
+def test_a_nodes_set_is_checked_against_the_plant_as_load_would_resolve_it():
+    """--set network.module_sizes=[5,5,5] equals paper-n15's sizes, yet drops its inhibitory list: not the plant's run."""
+    import argparse
+
+    from spikeloop.messages import RunInfo
+    from spikeloop.network import generate
+    from spikeloop.nodes.runinfo import check_runinfo
+
+    cfg = config.load("paper-n15")
+    net = generate(cfg, 0)
+    info = RunInfo(cfg.to_json(), json.dumps(net.to_dict()), net.fingerprint(), 0, "test")
+    args = lambda *sets: argparse.Namespace(overrides=list(sets), t_end=None, config=None, seed=None)  # noqa: E731
+    assert check_runinfo(args("network.p_in=0.5"), info) is None  # what the plant runs
+    why = check_runinfo(args("network.module_sizes=[5,5,5]"), info)
+    assert why is not None and "more of the run than network.module_sizes" in why
+    assert "the plant runs network.p_in = 0.5" in check_runinfo(args("network.p_in=0.4"), info)

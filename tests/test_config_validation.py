@@ -225,7 +225,7 @@ def test_torch_device_names_load(device):
 
 @pytest.mark.parametrize("override, named", [
     ("network.v1=[0,5,6,7,8,9]", "0 is in both network.ctrl and network.v1"),
-    ("network.ctrl=[0,1,20]", "[13, 14, 20] beyond it, [2, 3, 4] in none"),
+    ("network.ctrl=[0,1,20]", "[13, 14, 20] outside it; [2, 3, 4] in none"),
     ("network.v1=[5,5,6,7,8]", "network.v1 repeats [5]"),
     ("network.inhibitory=[6,6]", "network.inhibitory repeats an index"),
 ])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import socket
+import signal
 import time
 
 import numpy as np
@@ -361,10 +362,15 @@ def test_realtime_hold_stops_at_staleness_and_the_counters_add_up(spawn, port, p
     assert len(accepted) >= 3 and held >= 3 and stale_zeroed >= 3, (len(accepted), held, stale_zeroed)
 
 
-def test_a_plant_stopped_by_ctrl_c_says_so_in_its_exit_status(spawn, port, prefix):
+def test_a_plant_stopped_by_ctrl_c_or_a_hangup_says_so_in_its_exit_status(spawn, port, prefix):
     common = ("--listen", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder", "--open-loop")
     plant = spawn.node("plant", *common, "--t-end", "600000", "--clock", "realtime")
     plant.wait_for_text("stepping:", 60)
     plant.interrupt()
     assert plant.wait(30) == 130, plant.err[-2000:]  # `plant ... && report ...` must not go on as if it had finished
     assert "stopped by signal" in plant.err
+    hung = spawn.node("plant", "--listen", f"tcp/127.0.0.1:{runtime.free_port()}", *common[2:], "--t-end", "600000",
+                      "--clock", "realtime")
+    hung.wait_for_text("stepping:", 60)
+    hung.popen.send_signal(signal.SIGHUP)  # its terminal closed: it still ends its run cleanly
+    assert hung.wait(30) == 128 + signal.SIGHUP and "stopped by signal" in hung.err, hung.err[-2000:]

@@ -241,7 +241,7 @@ def main(args: argparse.Namespace) -> int:
         if args.identify is not None and not (math.isfinite(args.identify) and args.identify >= 20):
             raise ConfigError(f"--identify {args.identify:g}: give a finite number of ms, at least 20 (the exploration's length)")
         dt = (plant_cfg or cfg).neuron.dt
-        if args.identify is not None and abs(args.identify / dt - round(args.identify / dt)) > 1e-9:
+        if args.identify is not None and not config.whole_steps(args.identify, dt):
             raise ConfigError(f"--identify {args.identify:g}: give whole steps of neuron.dt = {dt:g} ms")
         if args.stimulated_start:
             if args.identify is None:

@@ -199,7 +199,7 @@ class Child:
         rc = self.proc.returncode
         # A signal that lands before the node has set up its handler (while it
         # still imports) ends it by the signal itself: a stop, not a failure.
-        stops = (-signal.SIGINT, 128 + signal.SIGINT, -signal.SIGTERM, 128 + signal.SIGTERM)
+        stops = tuple(x for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP) for x in (-s, 128 + s))
         return rc not in (None, 0) and not ((self.signalled or self.stopped is not None and self.stopped.is_set())
                                             and rc in stops)
 
@@ -392,7 +392,7 @@ def conclude(nodes: dict[str, Child], failed: list[str], summary: dict, name: st
         return 1
     if stop.is_set():
         say("spikeloop run: interrupted; every node stopped")
-        return 130
+        return 128 + (runtime.signalled() or signal.SIGINT)
     if not summary:
         say("spikeloop run: the plant ended without a summary")
         return 1
