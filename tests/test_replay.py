@@ -174,7 +174,7 @@ def test_a_selection_that_cannot_select_is_named_before_anything_is_sent(tmp_pat
                         (["--start", "100000"], "no samples selected between --start 100000"),
                         (["--replace", "plant", "--controller", "nosuch"], "--controller nosuch: unknown"),
                         (["--replace", "plant", "--rate", "2", "--loop"], "--rate, --loop: not with --replace plant")):
-        out = spikeloop("replay", str(path), "--no-wait", "--prefix", "never/used", *argv)
+        out = spikeloop("replay", str(path), *([] if "--replace" in argv else ["--no-wait"]), "--prefix", "never/used", *argv)
         err = out.stderr.strip()
         assert out.returncode == 2 and named in err and len(err.splitlines()) == 1, (argv, err)
 
