@@ -13,7 +13,6 @@ over all steps of all seeds, as ``spikeloop evaluate`` pools them.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
@@ -22,6 +21,7 @@ import torch
 
 from spikeloop import config, episode
 from spikeloop.tools.evaluate import parse_seeds
+from spikeloop.nodes.options import Parser
 
 
 def run_variant(preset: str, seeds: range, overrides: list[str], controller: str | None) -> dict:
@@ -47,7 +47,7 @@ def run_variant(preset: str, seeds: range, overrides: list[str], controller: str
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = Parser(description=__doc__.splitlines()[0])
     ap.add_argument("config")
     ap.add_argument("--seeds", default="100:130")
     ap.add_argument("--controller", default=None)

@@ -10,13 +10,13 @@ identify.STIMULATED_START, 200:20).
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 
 import numpy as np
 
 from spikeloop import config, episode, identify, plant
+from spikeloop.nodes.options import Parser
 
 NOISY = ["noise.current_std=1.0", "noise.v_std=0.5", "neuron.jitter=0.1"]
 
@@ -179,7 +179,7 @@ def summary_rows(preset, res):
 def main():
     from spikeloop.benchmarks.realtime import parse_seeds
 
-    ap = argparse.ArgumentParser()
+    ap = Parser()
     ap.add_argument("--part", default="all",
                     choices=["ident", "control", "robust", "stimulated", "stimulated-ident", "stimulated-control", "all"])
     ap.add_argument("--start", type=parse_start, default=identify.STIMULATED_START, metavar="STEPS:AMPLITUDE",

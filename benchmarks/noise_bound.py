@@ -25,7 +25,6 @@ robust controller knew of no plan likely to succeed.
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 import numpy as np
@@ -35,6 +34,7 @@ from spikeloop.config import Config
 from spikeloop.network import Network
 from spikeloop.objective import meets_criterion
 from spikeloop.plant import process_noise_rng
+from spikeloop.nodes.options import Parser
 
 HELD_OUT_PATHS = 256
 PROBE_STREAM = 0x70726F62  # the held-out paths' own stream, apart from the controller's
@@ -151,7 +151,7 @@ def format_rows(r: dict) -> list[str]:
 def main(argv=None) -> int:
     from spikeloop.benchmarks.realtime import parse_seeds
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--presets", nargs="+", default=["paper-n15", "paper-n30"])
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 10), metavar="A:B")
     ap.add_argument("--std", type=float, default=1.0, help="noise.current_std of the noisy plant (> 0)")

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from spikeloop import config
 from spikeloop.objective import PAPER
+from spikeloop.nodes.options import Parser
 
 # 10 Adam steps per stage is the controller's default (1x); 4000 is about the paper's 106 s per step here
 DEFAULT_POINTS = [
@@ -130,7 +131,7 @@ def plot(rows: list[dict], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = Parser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True, help="folder for the per-point JSON files (kept, resumed)")
     ap.add_argument("--points", type=parse_point, nargs="+", default=None, metavar="PRESET:ITERATIONS:A:B",
                     help="the points to run (default: " + " ".join(DEFAULT_POINTS) + ")")

@@ -34,6 +34,7 @@ from spikeloop import config, controllers, episode, network
 from spikeloop import izhikevich as izh
 from spikeloop.objective import Fires, targets_v1
 from spikeloop.tools.evaluate import parse_seeds
+from spikeloop.nodes.options import Parser
 
 
 def first_step(preset: str, seed: int):
@@ -218,7 +219,7 @@ def _at_least_2(text: str) -> int:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = Parser(description=__doc__.splitlines()[0])
     ap.add_argument("--presets", nargs="+", default=["paper-n15", "paper-n30"], metavar="PRESET",
                     help="presets, space- or comma-separated (default paper-n15 paper-n30)")
     ap.add_argument("--seeds", default="0:4")

@@ -35,6 +35,7 @@ import numpy as np
 from spikeloop import config, episode, network
 from spikeloop.mpc import Model, whole_run_counts
 from spikeloop.objective import meets_criterion, phase_met, targets_v1
+from spikeloop.nodes.options import Parser
 
 PLANS = 512
 ELITE = 64
@@ -133,7 +134,7 @@ def _count(text: str) -> int:
 def main(argv=None) -> int:
     from spikeloop.benchmarks.realtime import parse_seeds
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = Parser(description=__doc__.split("\n")[0])
     ap.add_argument("preset")
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 20), metavar="A:B", help="seed range (default 0:20)")
     ap.add_argument("--generations", type=_count, default=1000, help="at most this many (default 1000)")

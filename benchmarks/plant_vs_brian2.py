@@ -21,7 +21,6 @@ dense W below network.DENSE_LIMIT) as a second baseline.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -184,7 +183,7 @@ def first_divergence(n: int, steps: int, py: Path, target: str) -> int | None:
 def main(argv: list[str] | None = None) -> int:
     from spikeloop.nodes import options
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = options.Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", type=options.positive_int, nargs="+", default=[1000, 10000])
     ap.add_argument("--steps", type=options.positive_int, default=1000)
     ap.add_argument("--target", choices=["cython", "numpy"], default="cython")

@@ -31,7 +31,6 @@ per period, and the CPU each costs (see ``bound``).
 
 from __future__ import annotations
 
-import argparse
 import os
 import signal
 import subprocess
@@ -250,7 +249,7 @@ def parse_seeds(text: str) -> range:
 def main(argv=None) -> int:
     from spikeloop.nodes import options
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = options.Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 5), metavar="A:B")
     ap.add_argument("--seconds", type=options.positive_arg, default=60.0)
     ap.add_argument("--presets", nargs="+", default=list(PRESETS))

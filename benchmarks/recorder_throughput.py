@@ -12,7 +12,6 @@ the publisher is reported beside the one asked for.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
@@ -139,7 +138,7 @@ def format_row(r: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     from spikeloop.nodes import options
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = options.Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, nargs="+", default=[30, 10000], choices=sorted(PRESET))
     ap.add_argument("--rates", type=options.positive_arg, nargs="+", default=None, help="Hz (default: a ladder per N)")
     ap.add_argument("--seconds", type=options.positive_arg, default=2.0)

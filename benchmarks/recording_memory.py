@@ -31,7 +31,6 @@ also says whether the report's Table I agrees with them.
 
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
 import sys
@@ -44,6 +43,7 @@ from spikeloop import __version__, config
 from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo, encode, zenoh_encoding
 from spikeloop.network import generate
 from spikeloop.objective import FireCounter
+from spikeloop.nodes.options import Parser
 
 FULL = {"preset": "scale-10k", "seconds": (0.5, 1.0, 2.0)}
 QUICK = {"preset": "scale-1k", "seconds": (0.05, 0.1, 0.2)}
@@ -204,7 +204,7 @@ def format_result(r: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="N = 1,000 for 0.05 / 0.1 / 0.2 s")
     ap.add_argument("--no-baseline", action="store_true", help="skip the in-memory read")
     ap.add_argument("--json", action="store_true")

@@ -10,7 +10,6 @@ the end.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import secrets
@@ -125,7 +124,7 @@ def format_result(r: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     from spikeloop.nodes import options
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = options.Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=options.positive_arg, default=60.0)
     ap.add_argument("--preset", default="paper-n30")
     ap.add_argument("--controller", default="random", help="policy (default random: cheap, keeps up with 1 kHz)")

@@ -12,7 +12,6 @@ machine load; the same run, config and length in each.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import os
@@ -153,7 +152,7 @@ def format_result(r: dict) -> str:
 def main(argv=None) -> int:
     from spikeloop.nodes import options
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = options.Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="paper-n30")
     ap.add_argument("--t-end", type=options.positive_arg, default=2000.0)
     ap.add_argument("--reps", type=options.positive_int, default=2)

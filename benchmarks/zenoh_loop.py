@@ -194,7 +194,7 @@ def bench(n: int = 30, trips: int = 2000, real: bool = True, t_end_ms: float = 2
 def main(argv=None) -> int:
     from spikeloop.nodes import options
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = options.Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=options.positive_int, default=30)
     ap.add_argument("--trips", type=options.positive_int, default=2000)
     ap.add_argument("--t-end", type=options.positive_arg, default=2000.0, help="real-node run length in ms (steps)")
