@@ -146,14 +146,27 @@ def mark_finished() -> None:
         _FINISHED.append(True)
 
 
+class _SignalEvent(threading.Event):
+    """An Event that a signal handler may set while the thread it interrupts is inside this same
+    Event's set() or wait(): its condition's lock is re-entrant.  With a plain Event a second
+    signal landing in the first one's handler waits for a lock its own thread holds, for ever
+    (measured: 6 of 10 routers given a burst of SIGINT/SIGTERM never exited)."""
+
+    def __init__(self):
+        super().__init__()
+        self._cond = threading.Condition(threading.RLock())
+
+
 def stop_on_signals(on_stop=None) -> threading.Event:
     """SIGINT / SIGTERM / SIGHUP set the returned event (and call `on_stop`); the node's loop ends, and the
     command exits 128 + the signal's number (130, 143) where it would have exited 0 (options.run_verb)."""
-    stop = threading.Event()
+    stop = _SignalEvent()
     _SIGNALLED.clear()  # a new command's handlers (in-process callers, tests, run one after another)
     _FINISHED.clear()
 
     def handler(signum, frame):  # noqa: ARG001
+        if stop.is_set():  # a further signal: the first one is being handled
+            return
         _SIGNALLED.append(signum)
         stop.set()
         if on_stop is not None:

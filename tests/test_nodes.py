@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import socket
 import signal
 import time
@@ -374,3 +375,25 @@ def test_a_plant_stopped_by_ctrl_c_or_a_hangup_says_so_in_its_exit_status(spawn,
     hung.wait_for_text("stepping:", 60)
     hung.popen.send_signal(signal.SIGHUP)  # its terminal closed: it still ends its run cleanly
     assert hung.wait(30) == 128 + signal.SIGHUP and "stopped by signal" in hung.err, hung.err[-2000:]
+
+
+def test_the_stop_event_can_be_set_by_a_handler_that_interrupts_its_own_lock():
+    """A second signal landing inside the first one's stop.set() (or a signal inside stop.wait()) sets the
+    event from the thread that holds its lock.  A plain Event deadlocks there: 6 of 10 routers given a
+    burst of 200 SIGINT/SIGTERM never exited (a script outside the suite: the race is too narrow to
+    hit on demand)."""
+    import threading
+
+    def set_inside_its_lock(ev):
+        with ev._cond:  # where set() or wait() holds it when the signal lands
+            ev.set()  # the handler's set, from the same thread
+
+    for ev, should_finish in ((runtime.stop_on_signals(), True), (threading.Event(), False)):
+        t = threading.Thread(target=set_inside_its_lock, args=(ev,), daemon=True)
+        t.start()
+        t.join(timeout=2.0)
+        assert (not t.is_alive()) == should_finish  # the plain Event shows what the test guards against
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, signal.SIG_DFL)
