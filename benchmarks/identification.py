@@ -177,7 +177,7 @@ def summary_rows(preset, res):
 
 
 def main():
-    from spikeloop.benchmarks.realtime import parse_seeds
+    from spikeloop.nodes.options import seeds_arg as parse_seeds
 
     ap = Parser()
     ap.add_argument("--part", default="all",

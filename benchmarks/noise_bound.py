@@ -149,7 +149,7 @@ def format_rows(r: dict) -> list[str]:
 
 
 def main(argv=None) -> int:
-    from spikeloop.benchmarks.realtime import parse_seeds
+    from spikeloop.nodes.options import seeds_arg as parse_seeds
 
     ap = Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--presets", nargs="+", default=["paper-n15", "paper-n30"])

@@ -132,7 +132,7 @@ def _count(text: str) -> int:
 
 
 def main(argv=None) -> int:
-    from spikeloop.benchmarks.realtime import parse_seeds
+    from spikeloop.nodes.options import seeds_arg as parse_seeds
 
     ap = Parser(description=__doc__.split("\n")[0])
     ap.add_argument("preset")

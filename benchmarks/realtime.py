@@ -40,6 +40,7 @@ import time
 from pathlib import Path
 
 from spikeloop import config
+from spikeloop.nodes.options import seeds_arg as parse_seeds  # the benchmarks' --seeds: A:B or one seed A
 
 PRESETS = ("paper-n15", "paper-n30")
 GOALS = {"late_missing_pct": 0.1, "latency_p99_ms": 1.0, "period_gap_points": 10.0}
@@ -237,13 +238,6 @@ def format_rows(r: dict) -> list[str]:
         + f"age: plan age in steps; goals {r['goals']})"
     )
     return lines
-
-
-def parse_seeds(text: str) -> range:
-    """argparse type of the benchmarks' --seeds: A:B or one seed A (spikeloop.nodes.options.seed_range)."""
-    from spikeloop.nodes.options import seeds_arg
-
-    return seeds_arg(text)
 
 
 def main(argv=None) -> int:

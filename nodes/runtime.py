@@ -121,10 +121,10 @@ class RejectLog:
         return True
 
 
-_SIGNALLED: list[int] = []  # the signals stop_on_signals caught, first first
-
-
-_FINISHED: list[bool] = []  # the node's run reached its end (mark_finished)
+# Per command (reset_signals, before each): the signal stop_on_signals caught, and whether the
+# node's run had reached its end (mark_finished).
+_SIGNALLED: list[int] = []
+_FINISHED: list[bool] = []
 
 
 def signalled() -> int | None:
@@ -161,8 +161,6 @@ def stop_on_signals(on_stop=None) -> threading.Event:
     """SIGINT / SIGTERM / SIGHUP set the returned event (and call `on_stop`); the node's loop ends, and the
     command exits 128 + the signal's number (130, 143) where it would have exited 0 (options.run_verb)."""
     stop = _SignalEvent()
-    _SIGNALLED.clear()  # a new command's handlers (in-process callers, tests, run one after another)
-    _FINISHED.clear()
 
     def handler(signum, frame):  # noqa: ARG001
         if stop.is_set():  # a further signal: the first one is being handled

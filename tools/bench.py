@@ -157,7 +157,7 @@ def part_view(quick: bool, log) -> dict:
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    from spikeloop.benchmarks.realtime import parse_seeds
+    from spikeloop.nodes.options import seeds_arg as parse_seeds
 
     ap.add_argument("--json", action="store_true", help="print one JSON object with every figure")
     ap.add_argument("--quick", action="store_true", help="fewer seeds and steps: about a minute")
