@@ -458,7 +458,8 @@ def test_a_killed_launcher_takes_its_nodes_with_it_and_the_recording_is_kept(tmp
     out = tmp_path / "k.mcap"
     p = subprocess.Popen([sys.executable, "-m", "spikeloop", "run", "paper-n15", "--controller", "random",
                           "--t-end", "60000", "--prefix", prefix, "--out", str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, start_new_session=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, start_new_session=True,
+                         env=dict(os.environ, TMPDIR=str(tmp_path)))  # the scratch folder a killed launcher leaves
     try:
         for line in p.stdout:  # until the plant steps
             if "stepping" in line:
