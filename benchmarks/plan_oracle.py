@@ -21,6 +21,12 @@ nominal model (neuron.jitter, noise) is refused: the search would rank plans
 on a model that is not the plant.
 
     python -m spikeloop.benchmarks.plan_oracle PRESET --seeds A:B [--generations 1000] [--restart 0] [--set FIELD=VALUE ...] [--json]
+
+With ``--pulses J`` it scans instead every single pulse into V_ctrl neuron J
+(start step 0-8, 1-4 steps long, PULSE_LEVELS amplitudes over the input
+range, every other input at u_min, nothing after): the fires each leaves in
+I1, and for the pulses that meet I1's criterion, what follows in I2 with no
+further input (a success needs I2's on top of it).
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from spikeloop.objective import meets_criterion, phase_met, targets_v1
 from spikeloop.nodes.options import Parser
 
 PLANS = 512
+PULSE_LEVELS = 501
 ELITE = 64
 BATCH = 256  # plans a rollout
 
@@ -124,6 +131,44 @@ def search(cfg: config.Config, seed: int, generations: int, restart: int = 0) ->
             "reachable": network.reachable(net), "seconds": round(time.perf_counter() - t0, 1), "plan": pop[i]}
 
 
+def pulse_scan(cfg: config.Config, seed: int, neuron: int) -> dict:
+    """Every single pulse into V_ctrl `neuron` (see the module docstring): its I1 fires, tallied, and for
+    each pulse that meets I1's criterion the V1 neurons it fires there, its I2 fires (V1, V2) and the
+    first V1 neuron to fire in I2."""
+    if (why := refusal(cfg)) is not None:
+        raise ValueError(why)
+    net = network.generate(cfg, seed)
+    if neuron not in net.ctrl:
+        raise ValueError(f"--pulses {neuron}: not a V_ctrl neuron (V_ctrl is {net.ctrl.tolist()})")
+    plant, _ = episode.initialise(cfg, net, seed)
+    v0, u0 = plant.state.v.copy(), plant.state.u.copy()
+    m = Model(cfg, net)
+    h, lo, hi = cfg.n_steps, cfg.controller.u_min, cfg.controller.u_max
+    col = int(np.flatnonzero(net.ctrl == neuron)[0])
+    shapes = [(k, w, a) for k in range(9) for w in range(1, 5) for a in np.linspace(lo, hi, PULSE_LEVELS)]
+    i1 = targets_v1(1 + np.arange(h), m.k_switch, m.k_end)  # the fires at v[1..h] in I1
+    tally: dict[tuple[int, int], int] = {}
+    heads = []
+    for i in range(0, len(shapes), BATCH):
+        plans = np.full((len(shapes[i:i + BATCH]), h, net.ctrl.size), lo)
+        for b, (k, w, a) in enumerate(shapes[i:i + BATCH]):
+            plans[b, k:k + w, col] = a
+        _, vs, _ = m.rollout_exact(v0, u0, plans, keep=True)
+        fired = vs >= cfg.neuron.v_peak
+        for b in range(len(plans)):
+            f1, f2 = fired[b, i1], fired[b, ~i1]
+            c = (int(f1[:, net.v1].sum()), int(f1[:, net.v2].sum()))
+            tally[c] = tally.get(c, 0) + 1
+            if phase_met(*c):
+                first = np.argwhere(f2[:, net.v1])
+                heads.append({"pulse": [shapes[i + b][0], shapes[i + b][1], round(float(shapes[i + b][2]), 3)],
+                              "v1_i1": net.v1[f1[:, net.v1].any(0)].tolist(),
+                              "i2": [int(f2[:, net.v1].sum()), int(f2[:, net.v2].sum())],
+                              "v1_first_i2": int(net.v1[first[0, 1]]) if len(first) else None})
+    return {"preset": cfg.name, "seed": seed, "neuron": neuron, "pulses": len(shapes),
+            "i1_fires": {f"{a}/{b}": n for (a, b), n in sorted(tally.items())}, "i1_met": heads}
+
+
 def _count(text: str) -> int:
     n = int(text)
     if n < 0:
@@ -140,6 +185,7 @@ def main(argv=None) -> int:
     ap.add_argument("--generations", type=_count, default=1000, help="at most this many (default 1000)")
     ap.add_argument("--restart", type=_count, default=0, help="another random start: the rng's second seed (default 0)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
+    ap.add_argument("--pulses", type=int, metavar="J", help="scan the single pulses into V_ctrl neuron J instead")
     ap.add_argument("--json", action="store_true", help="one JSON object per seed")
     a = ap.parse_args(argv)
     try:
@@ -148,6 +194,8 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     if (why := refusal(cfg)) is not None:
         ap.error(why)
+    if a.pulses is not None:
+        return _scan(cfg, a)
     wins = done = 0
     try:
         for seed in a.seeds:
@@ -164,6 +212,33 @@ def main(argv=None) -> int:
         return 130
     if not a.json:
         print(f"won {wins} of {len(a.seeds)}")
+    return 0
+
+
+def _scan(cfg: config.Config, a) -> int:
+    try:
+        for seed in a.seeds:
+            r = pulse_scan(cfg, seed, a.pulses)
+            if a.json:
+                print(json.dumps(r), flush=True)
+                continue
+            heads = r["i1_met"]
+            text = ", ".join(f"{k} {n}" for k, n in r["i1_fires"].items())
+            line = f"seed {seed}: {r['pulses']} pulses into V_ctrl {a.pulses}, V1/V2 fires in I1: {text}"
+            if heads:
+                i2 = np.array([x["i2"] for x in heads])
+                firsts = sorted({x["v1_first_i2"] for x in heads}, key=lambda x: (x is None, x))
+                fired = sorted({n for x in heads for n in x["v1_i1"]})
+                line += (f"; the {len(heads)} that meet I1 (firing V1 {fired} there) leave V1 "
+                         f"{i2[:, 0].min()}-{i2[:, 0].max()} and V2 {i2[:, 1].min()}-{i2[:, 1].max()} fires in I2 "
+                         f"(best V2 - 2 V1: {int((i2[:, 1] - 2 * i2[:, 0]).max())}), V1 {firsts} first there")
+            print(line, flush=True)
+    except ValueError as exc:
+        print(f"plan_oracle: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("plan_oracle: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

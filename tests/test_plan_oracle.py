@@ -51,3 +51,23 @@ def test_the_command_prints_a_line_per_seed_and_refuses_a_plant_unlike_its_model
         assert e.value.code == 2 and why in capsys.readouterr().err
     with pytest.raises(ValueError, match="noise.current_std=1"):
         plan_oracle.search(config.load("paper-n15", ["noise.current_std=1.0"]), 0, 1)
+
+
+def test_the_pulse_scan_tallies_every_pulse_and_its_heads_replay_on_the_plant(capsys):
+    cfg = config.load("paper-n30")
+    r = plan_oracle.pulse_scan(cfg, 24, 7)
+    assert sum(r["i1_fires"].values()) == r["pulses"] == 9 * 4 * plan_oracle.PULSE_LEVELS
+    met = r["i1_met"]
+    assert met and len(met) < r["pulses"]  # some pulses meet I1, most do not: a test that can fail
+    net = network.generate(cfg, 24)
+    col = int(np.flatnonzero(net.ctrl == 7)[0])
+    for head in met[:: max(1, len(met) // 5)]:
+        k, w, a = head["pulse"]
+        plan = np.full((cfg.n_steps, net.ctrl.size), cfg.controller.u_min)
+        plan[k:k + w, col] = a  # the amplitude as printed, rounded: a replay that can differ near a threshold
+        f, _ = replayed(cfg, 24, plan)
+        assert f.v1_i1 > 0 and f.v1_i1 >= 2 * f.v2_i1 and [f.v1_i2, f.v2_i2] == head["i2"], (head, f)
+    assert plan_oracle.main(["paper-n30", "--seeds", "24:25", "--pulses", "7"]) == 0
+    assert f"the {len(met)} that meet I1" in capsys.readouterr().out
+    assert plan_oracle.main(["paper-n30", "--seeds", "24:25", "--pulses", "12"]) == 2
+    assert "--pulses 12: not a V_ctrl neuron" in capsys.readouterr().err
