@@ -301,3 +301,64 @@ def test_the_draws_summary_names_the_draw_of_every_failed_run(capsys):
     two = summary_rows("paper-n15", {"k": [run(0, cfgs[0], False), run(0, cfgs[1], True), run(1, cfgs[1], False)]})[0]
     offsets = [c.noise.seed_offset for c in cfgs]
     assert two["failed_seeds"] == [[0, offsets[0]], [1, offsets[1]]] and two["success"] == 1 and two["of"] == 3
+
+
+# -- the feedback rule in I1 (benchmarks/noise_gate.py) ------------------------------
+
+
+def _gated(seed):
+    from spikeloop.benchmarks.noise_gate import Gated
+
+    cfg = config.load("paper-n15", ["controller.noise_std=1.0", "controller.noise_paths=2"])
+    net = network.generate(cfg, seed)
+    ctl = Gated(cfg, net, seed)
+    ctl.reset()
+    p = pl.Plant(cfg, net, seed=seed)
+    for cur in p.init_currents(seed):
+        p.advance(cur)
+    return cfg, ctl, p.state.v.copy(), p.state.u.copy()
+
+
+def test_the_gated_rollout_is_the_plans_own_with_the_inputs_held_from_the_step_i1_is_met():
+    from spikeloop.objective import phase_met
+
+    cfg, ctl, v, u = _gated(3)
+    rng = np.random.default_rng(4)
+    plans = rng.choice([ctl.lo, ctl.hi], size=(64, cfg.n_steps, ctl.net.ctrl.size), p=[0.5, 0.5])
+    noise = rng.normal(0.0, 1.0, (cfg.n_steps, ctl.net.n))
+    got = ctl.gated_fires(0, v, u, plans, noise)
+    gate = ctl.gated_steps(0, cfg.n_steps)
+    in_i1 = np.arange(cfg.n_steps) < cfg.switch_step - 1  # the fires at steps 1..T_s - 1
+    held = 0
+    for plan, fires in zip(plans, got):
+        # replay open loop, step by step: a gated input is held where the plan's fires before it meet I1
+        replay = plan.copy()
+        for h in np.flatnonzero(gate):
+            f = ctl.model.rollout_exact(v, u, replay[None], keep=False, noise=noise)[0][0]
+            if phase_met(*f[:h][in_i1[:h]].sum(0)):
+                replay[h] = ctl.lo
+        held += not np.array_equal(replay, plan)
+        assert np.array_equal(fires, ctl.model.rollout_exact(v, u, replay[None], keep=False, noise=noise)[0][0])
+    assert 0 < held < len(plans)  # both kinds of plan: a test that can fail
+
+
+def test_the_gated_controller_holds_its_inputs_in_i1_once_its_criterion_is_met():
+    cfg, ctl, v, u = _gated(1)
+    ctl.seen[:2] = (1, 0)  # V1 fired once and V2 not: I1 is met
+    assert (ctl.act(1, v, u) == ctl.lo).all()
+    late = _gated(1)[1]
+    late.seen[:2] = (1, 0)
+    assert not ctl.gated_steps(cfg.switch_step - 2, 1)[0]  # an input that reaches I2 is not held
+    assert (late.act(cfg.switch_step - 2, v, u) > late.lo).any()
+
+
+def test_noise_gate_refuses_bad_input_in_one_line(capsys):
+    from spikeloop.benchmarks import noise_gate
+
+    before = set(controllers.REGISTRY)
+    for argv, what in ((["--std", "0"], "--std must be a positive number"), (["--presets", "nope"], "unknown preset"),
+                       (["--seeds", "3:1"], "--seeds")):
+        with pytest.raises(SystemExit) as e:
+            noise_gate.main(argv)
+        assert e.value.code == 2 and what in capsys.readouterr().err
+    assert set(controllers.REGISTRY) == before

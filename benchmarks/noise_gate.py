@@ -1,0 +1,140 @@
+"""A feedback rule in I1 under process noise: the robust controller against itself holding every input once I1 is met.
+
+The robust controller (``controller.noise_std``) scores open-loop plans on
+sampled noise paths, but it re-plans at every step.  "Drive V1 until it fires,
+then stop" is a feedback policy that an open-loop score cannot represent: on
+the paths where V1 fires early, the plan's later drive ignites it.  The gated
+controller here adds that rule, in its sampled rollouts (every path by its
+own predicted fires) and in what it sends: every input that reaches V1 and
+V2 only within I1 (those of the steps before T_s - GATE_LEAD: an input
+reaches V_ctrl a step later and V1/V2 two) is held at u_min once the run's
+fires so far meet I1's criterion.  Everything else is the robust controller's.
+It is an experiment, not a controller of spikeloop: measured in README.md
+("The unknown plant"), it does not close the gap to the nominal plant.
+
+    python -m spikeloop.benchmarks.noise_gate [--presets paper-n15 paper-n30] [--seeds 0:10] [--std 1.0] [--json]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+from spikeloop import config, controllers, episode, izhikevich as izh, mpc
+from spikeloop.objective import meets_criterion, phase_met, plan_score, targets_v1
+from spikeloop.nodes.options import Parser
+
+GATE_LEAD = 2  # an input at step s reaches V1 and V2 at s + 2
+
+
+class Gated(mpc.DefaultMPC):
+    """The robust controller that holds every input reaching only I1 once I1's criterion is met."""
+
+    name = "noise-gated"
+
+    def gated_steps(self, k: int, hz: int) -> np.ndarray:
+        """Which of the inputs at k..k+hz-1 reach V1 and V2 only within I1 (the rule may hold them)."""
+        return (k + np.arange(hz)) < self.model.k_switch - GATE_LEAD
+
+    def gated_fires(self, k: int, v, u, plans: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+        """rollout_exact's fires (B, H, 2) of plans from step k, each row holding its gated inputs at
+        u_min from the step on which its fires so far (observed and its own predicted) meet I1."""
+        m = self.model
+        b, hz, _ = plans.shape
+        vv, uu = np.broadcast_to(v, (b, v.size)), np.broadcast_to(u, (b, v.size))
+        out = np.empty((b, hz, 2))
+        c1, c2 = np.full(b, self.seen[0]), np.full(b, self.seen[1])
+        gate = self.gated_steps(k, hz)
+        in_i1 = targets_v1(k + 1 + np.arange(hz), m.k_switch, m.k_end)
+        for h in range(hz):
+            cur = izh.synaptic_current(m.w_csr, izh.sigmoid_drive(vv, m.syn))
+            row = plans[:, h]
+            if gate[h]:
+                row = np.where(phase_met(c1, c2)[:, None], self.lo, row)
+            cur[:, m.ctrl] += row
+            if noise is not None:
+                cur += noise[h]
+            vv, uu = izh.step(vv, uu, cur, m.p)
+            np.matmul(izh.fired(vv, m.p), m.count, out=out[:, h])
+            if in_i1[h]:
+                c1, c2 = c1 + out[:, h, 0], c2 + out[:, h, 1]
+        return out
+
+    def _robust(self, k: int, v, u, plans: np.ndarray) -> np.ndarray:
+        # the robust score of mpc.DefaultMPC._robust, on the gated rollout
+        c = self.cfg.controller
+        b, hz, _ = plans.shape
+        paths = c.noise_paths
+        if self.noise_at != (k, hz):
+            self.paths = self.noise_rng.normal(0.0, c.noise_std, (hz, 1, paths, v.size))
+            self.noise_at = (k, hz)
+        noise = np.broadcast_to(self.paths, (hz, b, paths, v.size)).reshape(hz, b * paths, v.size)
+        f = self.counts(k, self.gated_fires(k, v, u, np.repeat(plans, paths, axis=0), noise))
+        chance = meets_criterion(f).reshape(b, paths).mean(1)
+        i1 = phase_met(f[:, 0], f[:, 1]).reshape(b, paths).mean(1)
+        mean = plan_score(f, self.cfg, c.violation_weight).reshape(b, paths).mean(1)
+        return mpc.ROBUST_SUCCESS * chance + mpc.ROBUST_I1 * i1 + mpc.ROBUST_MEAN * mean
+
+    def act(self, k: int, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        out = super().act(k, v, u)
+        if self.gated_steps(k, 1)[0] and phase_met(self.seen[0], self.seen[1]):
+            out = np.full_like(out, self.lo)
+        return out
+
+
+def bench(presets, seeds, std: float = 1.0, log=None) -> list[dict]:
+    """Robust and gated on the noisy plant of every seed: a row per (preset, seed)."""
+    rows = []
+    controllers.register(Gated.name, Gated)
+    try:
+        for preset in presets:
+            robust = config.load(preset, [f"controller.noise_std={std!r}"])
+            noisy = config.load(preset, [f"noise.current_std={std!r}"])
+            for seed in seeds:
+                row = {"preset": preset, "seed": seed}
+                for case, name in (("robust", None), ("gated", Gated.name)):
+                    ep = episode.run(robust, seed, name, plant_cfg=noisy)
+                    row[case] = {"success": ep.success, "objective": ep.objective, "fires": ep.fires.as_dict()}
+                if log:
+                    log(json.dumps(row))
+                rows.append(row)
+    finally:
+        controllers.REGISTRY.pop(Gated.name, None)
+    return rows
+
+
+def main(argv=None) -> int:
+    from spikeloop.nodes.options import seeds_arg as parse_seeds
+
+    ap = Parser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--presets", nargs="+", default=["paper-n15", "paper-n30"])
+    ap.add_argument("--seeds", type=parse_seeds, default=range(0, 10), metavar="A:B")
+    ap.add_argument("--std", type=float, default=1.0, help="noise.current_std of the noisy plant (> 0)")
+    ap.add_argument("--json", action="store_true", help="a JSON line per seed on stdout, not the log on stderr")
+    args = ap.parse_args(argv)
+    if not args.std > 0 or not np.isfinite(args.std):
+        ap.error(f"--std must be a positive number, got {args.std:g}")
+    for preset in args.presets:
+        try:
+            config.load(preset)
+        except config.ConfigError as exc:
+            ap.error(str(exc))
+    out = sys.stdout if args.json else sys.stderr
+    try:
+        rows = bench(args.presets, args.seeds, args.std, log=lambda m: print(m, file=out, flush=True))
+    except KeyboardInterrupt:
+        print("noise_gate: interrupted", file=sys.stderr)
+        return 130
+    if not args.json:
+        for preset in args.presets:
+            rs = [r for r in rows if r["preset"] == preset]
+            print(f"{preset} seeds {args.seeds.start}:{args.seeds.stop}, noise.current_std={args.std:g}: "
+                  f"robust {sum(r['robust']['success'] for r in rs)}/{len(rs)}, "
+                  f"gated {sum(r['gated']['success'] for r in rs)}/{len(rs)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
