@@ -23,7 +23,7 @@ import sys
 import numpy as np
 
 from spikeloop import config, controllers, episode, izhikevich as izh, mpc
-from spikeloop.objective import meets_criterion, phase_met, plan_score, targets_v1
+from spikeloop.objective import phase_met, targets_v1
 from spikeloop.nodes.options import Parser
 
 GATE_LEAD = 2  # an input at step s reaches V1 and V2 at s + 2
@@ -62,20 +62,8 @@ class Gated(mpc.DefaultMPC):
                 c1, c2 = c1 + out[:, h, 0], c2 + out[:, h, 1]
         return out
 
-    def _robust(self, k: int, v, u, plans: np.ndarray) -> np.ndarray:
-        # the robust score of mpc.DefaultMPC._robust, on the gated rollout
-        c = self.cfg.controller
-        b, hz, _ = plans.shape
-        paths = c.noise_paths
-        if self.noise_at != (k, hz):
-            self.paths = self.noise_rng.normal(0.0, c.noise_std, (hz, 1, paths, v.size))
-            self.noise_at = (k, hz)
-        noise = np.broadcast_to(self.paths, (hz, b, paths, v.size)).reshape(hz, b * paths, v.size)
-        f = self.counts(k, self.gated_fires(k, v, u, np.repeat(plans, paths, axis=0), noise))
-        chance = meets_criterion(f).reshape(b, paths).mean(1)
-        i1 = phase_met(f[:, 0], f[:, 1]).reshape(b, paths).mean(1)
-        mean = plan_score(f, self.cfg, c.violation_weight).reshape(b, paths).mean(1)
-        return mpc.ROBUST_SUCCESS * chance + mpc.ROBUST_I1 * i1 + mpc.ROBUST_MEAN * mean
+    def path_fires(self, k: int, v, u, plans: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        return self.gated_fires(k, v, u, plans, noise)  # the robust score, on the gated rollout
 
     def act(self, k: int, v: np.ndarray, u: np.ndarray) -> np.ndarray:
         out = super().act(k, v, u)

@@ -380,12 +380,15 @@ class DefaultMPC(_MPC):
             self.paths = self.noise_rng.normal(0.0, c.noise_std, (hz, 1, m, v.size))
             self.noise_at = (k, hz)
         noise = np.broadcast_to(self.paths, (hz, b, m, v.size)).reshape(hz, b * m, v.size)
-        fires = self.model.rollout_exact(v, u, np.repeat(plans, m, axis=0), keep=False, noise=noise)[0]
-        f = self.counts(k, fires)
+        f = self.counts(k, self.path_fires(k, v, u, np.repeat(plans, m, axis=0), noise))
         chance = meets_criterion(f).reshape(b, m).mean(1)
         i1 = phase_met(f[:, 0], f[:, 1]).reshape(b, m).mean(1)
         mean = plan_score(f, self.cfg, c.violation_weight).reshape(b, m).mean(1)
         return ROBUST_SUCCESS * chance + ROBUST_I1 * i1 + ROBUST_MEAN * mean
+
+    def path_fires(self, k: int, v, u, plans: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """The fires (B, H, 2) of plans from step k on their noise paths (H, B, n): what _robust scores."""
+        return self.model.rollout_exact(v, u, plans, keep=False, noise=noise)[0]
 
     def _observe(self, k: int, v: np.ndarray) -> None:
         f = izh.fired(v, self.model.p)
