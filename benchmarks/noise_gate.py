@@ -5,10 +5,12 @@ sampled noise paths, but it re-plans at every step.  "Drive V1 until it fires,
 then stop" is a feedback policy that an open-loop score cannot represent: on
 the paths where V1 fires early, the plan's later drive ignites it.  The gated
 controller here adds that rule, in its sampled rollouts (every path by its
-own predicted fires) and in what it sends: every input that reaches V1 and
-V2 only within I1 (those of the steps before T_s - GATE_LEAD: an input
-reaches V_ctrl a step later and V1/V2 two) is held at u_min once the run's
-fires so far meet I1's criterion.  Everything else is the robust controller's.
+own predicted fires) and in what it sends: every input whose first effect on
+V1 and V2 falls in I1 (those of the steps before T_s - GATE_LEAD: an input
+reaches V_ctrl a step later and V1/V2 two; charge left in V_ctrl can act on
+I2 too) is held at u_min once the run's fires so far meet I1's criterion.
+Everything else is the robust controller's, which it needs: without
+``controller.noise_std`` its plans would be scored without the rule.
 It is an experiment, not a controller of spikeloop: measured in README.md
 ("The unknown plant"), it does not close the gap to the nominal plant.
 
@@ -30,12 +32,17 @@ GATE_LEAD = 2  # an input at step s reaches V1 and V2 at s + 2
 
 
 class Gated(mpc.DefaultMPC):
-    """The robust controller that holds every input reaching only I1 once I1's criterion is met."""
+    """The robust controller that holds every input whose first effect falls in I1 once I1's criterion is met."""
 
     name = "noise-gated"
 
+    def __init__(self, cfg, net, seed):
+        if not cfg.controller.noise_std > 0:
+            raise ValueError("noise-gated: needs controller.noise_std > 0 (its rule is in the robust score's rollouts)")
+        super().__init__(cfg, net, seed)
+
     def gated_steps(self, k: int, hz: int) -> np.ndarray:
-        """Which of the inputs at k..k+hz-1 reach V1 and V2 only within I1 (the rule may hold them)."""
+        """Which of the inputs at k..k+hz-1 first reach V1 and V2 within I1 (the rule may hold them)."""
         return (k + np.arange(hz)) < self.model.k_switch - GATE_LEAD
 
     def gated_fires(self, k: int, v, u, plans: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:

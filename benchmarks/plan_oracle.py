@@ -21,12 +21,15 @@ nominal model (neuron.jitter, noise) is refused: the search would rank plans
 on a model that is not the plant.
 
     python -m spikeloop.benchmarks.plan_oracle PRESET --seeds A:B [--generations 1000] [--restart 0] [--set FIELD=VALUE ...] [--json]
+    python -m spikeloop.benchmarks.plan_oracle PRESET --seeds A:B --pulses J [--set FIELD=VALUE ...] [--json]
 
 With ``--pulses J`` it scans instead every single pulse into V_ctrl neuron J
-(start step 0-8, 1-4 steps long, PULSE_LEVELS amplitudes over the input
-range, every other input at u_min, nothing after): the fires each leaves in
-I1, and for the pulses that meet I1's criterion, what follows in I2 with no
-further input (a success needs I2's on top of it).
+(starting at any step 0 .. T_s - 3, whose first effect on V1 and V2, two
+steps on, falls in I1; 1-4 steps long; PULSE_LEVELS amplitudes over the
+input range; all other inputs at u_min, and nothing after): the fires each
+leaves in I1 (those at t = 0 included), and for the pulses that meet I1's
+criterion, what follows in I2 with no further input (a success needs I2's
+criterion on top of it).
 """
 
 from __future__ import annotations
@@ -134,7 +137,7 @@ def search(cfg: config.Config, seed: int, generations: int, restart: int = 0) ->
 def pulse_scan(cfg: config.Config, seed: int, neuron: int) -> dict:
     """Every single pulse into V_ctrl `neuron` (see the module docstring): its I1 fires, tallied, and for
     each pulse that meets I1's criterion the V1 neurons it fires there, its I2 fires (V1, V2) and the
-    first V1 neuron to fire in I2."""
+    V1 neurons that fire first in I2 (none where V1 stays silent there)."""
     if (why := refusal(cfg)) is not None:
         raise ValueError(why)
     net = network.generate(cfg, seed)
@@ -145,8 +148,13 @@ def pulse_scan(cfg: config.Config, seed: int, neuron: int) -> dict:
     m = Model(cfg, net)
     h, lo, hi = cfg.n_steps, cfg.controller.u_min, cfg.controller.u_max
     col = int(np.flatnonzero(net.ctrl == neuron)[0])
-    shapes = [(k, w, a) for k in range(9) for w in range(1, 5) for a in np.linspace(lo, hi, PULSE_LEVELS)]
+    starts = range(max(0, min(m.k_switch, h) - 2))
+    if not starts:
+        raise ValueError(f"task.t_s = {cfg.task.t_s:g}: no input reaches V1 or V2 within I1 (it takes two steps)")
+    shapes = [(k, w, a) for k in starts for w in range(1, 5) for a in np.linspace(lo, hi, PULSE_LEVELS)]
     i1 = targets_v1(1 + np.arange(h), m.k_switch, m.k_end)  # the fires at v[1..h] in I1
+    f0 = v0 >= cfg.neuron.v_peak  # the fires at t = 0 fall in I1, as the run counts them
+    seen = (int(f0[net.v1].sum()), int(f0[net.v2].sum()))
     tally: dict[tuple[int, int], int] = {}
     heads = []
     for i in range(0, len(shapes), BATCH):
@@ -157,14 +165,14 @@ def pulse_scan(cfg: config.Config, seed: int, neuron: int) -> dict:
         fired = vs >= cfg.neuron.v_peak
         for b in range(len(plans)):
             f1, f2 = fired[b, i1], fired[b, ~i1]
-            c = (int(f1[:, net.v1].sum()), int(f1[:, net.v2].sum()))
+            c = (seen[0] + int(f1[:, net.v1].sum()), seen[1] + int(f1[:, net.v2].sum()))
             tally[c] = tally.get(c, 0) + 1
             if phase_met(*c):
-                first = np.argwhere(f2[:, net.v1])
+                steps = np.flatnonzero(f2[:, net.v1].any(1))
                 heads.append({"pulse": [shapes[i + b][0], shapes[i + b][1], round(float(shapes[i + b][2]), 3)],
                               "v1_i1": net.v1[f1[:, net.v1].any(0)].tolist(),
                               "i2": [int(f2[:, net.v1].sum()), int(f2[:, net.v2].sum())],
-                              "v1_first_i2": int(net.v1[first[0, 1]]) if len(first) else None})
+                              "v1_first_i2": net.v1[f2[steps[0], net.v1]].tolist() if steps.size else []})
     return {"preset": cfg.name, "seed": seed, "neuron": neuron, "pulses": len(shapes),
             "i1_fires": {f"{a}/{b}": n for (a, b), n in sorted(tally.items())}, "i1_met": heads}
 
@@ -182,8 +190,8 @@ def main(argv=None) -> int:
     ap = Parser(description=__doc__.split("\n")[0])
     ap.add_argument("preset")
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 20), metavar="A:B", help="seed range (default 0:20)")
-    ap.add_argument("--generations", type=_count, default=1000, help="at most this many (default 1000)")
-    ap.add_argument("--restart", type=_count, default=0, help="another random start: the rng's second seed (default 0)")
+    ap.add_argument("--generations", type=_count, help="at most this many (default 1000)")
+    ap.add_argument("--restart", type=_count, help="another random start: the rng's second seed (default 0)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--pulses", type=int, metavar="J", help="scan the single pulses into V_ctrl neuron J instead")
     ap.add_argument("--json", action="store_true", help="one JSON object per seed")
@@ -195,7 +203,12 @@ def main(argv=None) -> int:
     if (why := refusal(cfg)) is not None:
         ap.error(why)
     if a.pulses is not None:
+        given = [f for f in ("generations", "restart") if getattr(a, f) is not None]
+        if given:
+            ap.error(f"--{given[0]} is the search's, not the pulse scan's (--pulses)")
         return _scan(cfg, a)
+    a.generations = 1000 if a.generations is None else a.generations
+    a.restart = 0 if a.restart is None else a.restart
     wins = done = 0
     try:
         for seed in a.seeds:
@@ -216,28 +229,33 @@ def main(argv=None) -> int:
 
 
 def _scan(cfg: config.Config, a) -> int:
+    done = 0
     try:
         for seed in a.seeds:
             r = pulse_scan(cfg, seed, a.pulses)
             if a.json:
                 print(json.dumps(r), flush=True)
+                done += 1
                 continue
             heads = r["i1_met"]
             text = ", ".join(f"{k} {n}" for k, n in r["i1_fires"].items())
             line = f"seed {seed}: {r['pulses']} pulses into V_ctrl {a.pulses}, V1/V2 fires in I1: {text}"
             if heads:
                 i2 = np.array([x["i2"] for x in heads])
-                firsts = sorted({x["v1_first_i2"] for x in heads}, key=lambda x: (x is None, x))
+                firsts = sorted({n for x in heads for n in x["v1_first_i2"]})
+                quiet = sum(not x["v1_first_i2"] for x in heads)
                 fired = sorted({n for x in heads for n in x["v1_i1"]})
                 line += (f"; the {len(heads)} that meet I1 (firing V1 {fired} there) leave V1 "
                          f"{i2[:, 0].min()}-{i2[:, 0].max()} and V2 {i2[:, 1].min()}-{i2[:, 1].max()} fires in I2 "
-                         f"(best V2 - 2 V1: {int((i2[:, 1] - 2 * i2[:, 0]).max())}), V1 {firsts} first there")
+                         f"(best V2 - 2 V1: {int((i2[:, 1] - 2 * i2[:, 0]).max())}); V1 {firsts} fire first there"
+                         + (f", and on {quiet} V1 stays silent there" if quiet else ""))
             print(line, flush=True)
+            done += 1
     except ValueError as exc:
         print(f"plan_oracle: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("plan_oracle: interrupted", file=sys.stderr)
+        print(f"plan_oracle: interrupted after {done} of {len(a.seeds)} seeds", file=sys.stderr)
         return 130
     return 0
 

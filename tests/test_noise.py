@@ -343,7 +343,14 @@ def test_the_gated_rollout_is_the_plans_own_with_the_inputs_held_from_the_step_i
 
 
 def test_the_gated_controller_holds_its_inputs_in_i1_once_its_criterion_is_met():
+    from spikeloop.benchmarks.noise_gate import Gated
+
     cfg, ctl, v, u = _gated(1)
+    ts = cfg.switch_step
+    assert ctl.gated_steps(0, cfg.n_steps).tolist() == [True] * (ts - 2) + [False] * (cfg.n_steps - ts + 2)
+    assert ctl.gated_steps(ts - 3, 2).tolist() == [True, False]
+    with pytest.raises(ValueError, match="needs controller.noise_std"):
+        Gated(N15, ctl.net, 1)
     ctl.seen[:2] = (1, 0)  # V1 fired once and V2 not: I1 is met
     assert (ctl.act(1, v, u) == ctl.lo).all()
     late = _gated(1)[1]

@@ -56,7 +56,7 @@ def test_the_command_prints_a_line_per_seed_and_refuses_a_plant_unlike_its_model
 def test_the_pulse_scan_tallies_every_pulse_and_its_heads_replay_on_the_plant(capsys):
     cfg = config.load("paper-n30")
     r = plan_oracle.pulse_scan(cfg, 24, 7)
-    assert sum(r["i1_fires"].values()) == r["pulses"] == 9 * 4 * plan_oracle.PULSE_LEVELS
+    assert sum(r["i1_fires"].values()) == r["pulses"] == (cfg.switch_step - 2) * 4 * plan_oracle.PULSE_LEVELS
     met = r["i1_met"]
     assert met and len(met) < r["pulses"]  # some pulses meet I1, most do not: a test that can fail
     net = network.generate(cfg, 24)
@@ -71,3 +71,14 @@ def test_the_pulse_scan_tallies_every_pulse_and_its_heads_replay_on_the_plant(ca
     assert f"the {len(met)} that meet I1" in capsys.readouterr().out
     assert plan_oracle.main(["paper-n30", "--seeds", "24:25", "--pulses", "12"]) == 2
     assert "--pulses 12: not a V_ctrl neuron" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        plan_oracle.main(["paper-n30", "--seeds", "24:25", "--pulses", "7", "--restart", "1"])
+    assert e.value.code == 2 and "--restart is the search's" in capsys.readouterr().err
+
+
+def test_the_pulse_scan_counts_the_fires_at_t0_in_i1_as_the_run_does():
+    r = plan_oracle.pulse_scan(ACTIVE, 0, 0)
+    silent = np.full((ACTIVE.n_steps, 5), ACTIVE.controller.u_min)  # a pulse at u_min is no pulse
+    f, at_start = replayed(ACTIVE, 0, silent)
+    assert at_start > 0  # the active start fires at t = 0: a test that can fail
+    assert r["i1_fires"].get(f"{f.v1_i1}/{f.v2_i1}", 0) >= 4 * 8  # one u_min pulse per start and width
