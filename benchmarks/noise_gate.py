@@ -14,7 +14,10 @@ Everything else is the robust controller's, which it needs: without
 It is an experiment, not a controller of spikeloop: measured in README.md
 ("The unknown plant"), it does not close the gap to the nominal plant.
 
-    python -m spikeloop.benchmarks.noise_gate [--presets paper-n15 paper-n30] [--seeds 0:10] [--std 1.0] [--json]
+With ``--into-v1`` a third column holds only the V_ctrl neurons with an
+excitatory edge into V1, leaving the drive of the others (into V2) alone.
+
+    python -m spikeloop.benchmarks.noise_gate [--presets paper-n15 paper-n30] [--seeds 0:10] [--std 1.0] [--into-v1] [--json]
 """
 
 from __future__ import annotations
@@ -41,6 +44,14 @@ class Gated(mpc.DefaultMPC):
             raise ValueError("noise-gated: needs controller.noise_std > 0 (its rule is in the robust score's rollouts)")
         super().__init__(cfg, net, seed)
 
+    def reset(self) -> None:
+        super().reset()
+        self.held = self.held_neurons()
+
+    def held_neurons(self) -> np.ndarray:
+        """Which V_ctrl neurons the rule holds (a bool per plan column): all of them."""
+        return np.ones(self.net.ctrl.size, dtype=bool)
+
     def gated_steps(self, k: int, hz: int) -> np.ndarray:
         """Which of the inputs at k..k+hz-1 first reach V1 and V2 within I1 (the rule may hold them)."""
         return (k + np.arange(hz)) < self.model.k_switch - GATE_LEAD
@@ -59,7 +70,7 @@ class Gated(mpc.DefaultMPC):
             cur = izh.synaptic_current(m.w_csr, izh.sigmoid_drive(vv, m.syn))
             row = plans[:, h]
             if gate[h]:
-                row = np.where(phase_met(c1, c2)[:, None], self.lo, row)
+                row = np.where(phase_met(c1, c2)[:, None] & self.held, self.lo, row)
             cur[:, m.ctrl] += row
             if noise is not None:
                 cur += noise[h]
@@ -75,28 +86,43 @@ class Gated(mpc.DefaultMPC):
     def act(self, k: int, v: np.ndarray, u: np.ndarray) -> np.ndarray:
         out = super().act(k, v, u)
         if self.gated_steps(k, 1)[0] and phase_met(self.seen[0], self.seen[1]):
-            out = np.full_like(out, self.lo)
+            out = np.where(self.held, self.lo, out)
         return out
 
 
-def bench(presets, seeds, std: float = 1.0, log=None) -> list[dict]:
-    """Robust and gated on the noisy plant of every seed: a row per (preset, seed)."""
+class GatedIntoV1(Gated):
+    """The same rule holding only the V_ctrl neurons with an excitatory edge into V1."""
+
+    name = "noise-gated-v1"
+
+    def held_neurons(self) -> np.ndarray:
+        net = self.net
+        into_v1 = np.isin(net.dst, net.v1) & (net.presyn_weight[net.src] > 0)
+        return np.isin(net.ctrl, net.src[into_v1])
+
+
+def bench(presets, seeds, std: float = 1.0, log=None, into_v1: bool = False) -> list[dict]:
+    """Robust and gated (and with `into_v1` gated-v1, GatedIntoV1) on the noisy plant of every seed:
+    a row per (preset, seed)."""
     rows = []
-    controllers.register(Gated.name, Gated)
+    cases = [("robust", None), ("gated", Gated)] + ([("gated-v1", GatedIntoV1)] if into_v1 else [])
+    for _, cls in cases[1:]:
+        controllers.register(cls.name, cls)
     try:
         for preset in presets:
             robust = config.load(preset, [f"controller.noise_std={std!r}"])
             noisy = config.load(preset, [f"noise.current_std={std!r}"])
             for seed in seeds:
                 row = {"preset": preset, "seed": seed}
-                for case, name in (("robust", None), ("gated", Gated.name)):
-                    ep = episode.run(robust, seed, name, plant_cfg=noisy)
+                for case, cls in cases:
+                    ep = episode.run(robust, seed, cls and cls.name, plant_cfg=noisy)
                     row[case] = {"success": ep.success, "objective": ep.objective, "fires": ep.fires.as_dict()}
                 if log:
                     log(json.dumps(row))
                 rows.append(row)
     finally:
-        controllers.REGISTRY.pop(Gated.name, None)
+        for _, cls in cases[1:]:
+            controllers.REGISTRY.pop(cls.name, None)
     return rows
 
 
@@ -107,6 +133,8 @@ def main(argv=None) -> int:
     ap.add_argument("--presets", nargs="+", default=["paper-n15", "paper-n30"])
     ap.add_argument("--seeds", type=parse_seeds, default=range(0, 10), metavar="A:B")
     ap.add_argument("--std", type=float, default=1.0, help="noise.current_std of the noisy plant (> 0)")
+    ap.add_argument("--into-v1", action="store_true",
+                    help="a third column: the rule holding only the V_ctrl neurons with an excitatory edge into V1")
     ap.add_argument("--json", action="store_true", help="a JSON line per seed on stdout, not the log on stderr")
     args = ap.parse_args(argv)
     if not args.std > 0 or not np.isfinite(args.std):
@@ -118,16 +146,17 @@ def main(argv=None) -> int:
             ap.error(str(exc))
     out = sys.stdout if args.json else sys.stderr
     try:
-        rows = bench(args.presets, args.seeds, args.std, log=lambda m: print(m, file=out, flush=True))
+        rows = bench(args.presets, args.seeds, args.std, log=lambda m: print(m, file=out, flush=True),
+                     into_v1=args.into_v1)
     except KeyboardInterrupt:
         print("noise_gate: interrupted", file=sys.stderr)
         return 130
     if not args.json:
         for preset in args.presets:
             rs = [r for r in rows if r["preset"] == preset]
+            cols = [c for c in ("robust", "gated", "gated-v1") if rs and c in rs[0]]
             print(f"{preset} seeds {args.seeds.start}:{args.seeds.stop}, noise.current_std={args.std:g}: "
-                  f"robust {sum(r['robust']['success'] for r in rs)}/{len(rs)}, "
-                  f"gated {sum(r['gated']['success'] for r in rs)}/{len(rs)}")
+                  + ", ".join(f"{c} {sum(r[c]['success'] for r in rs)}/{len(rs)}" for c in cols))
     return 0
 
 

@@ -369,3 +369,18 @@ def test_noise_gate_refuses_bad_input_in_one_line(capsys):
             noise_gate.main(argv)
         assert e.value.code == 2 and what in capsys.readouterr().err
     assert set(controllers.REGISTRY) == before
+
+
+def test_the_v1_variant_of_the_rule_holds_only_the_v_ctrl_neurons_with_an_edge_into_v1():
+    from spikeloop.benchmarks.noise_gate import GatedIntoV1
+
+    cfg, full, v, u = _gated(1)
+    ctl = GatedIntoV1(cfg, full.net, 1)
+    ctl.reset()
+    net = ctl.net
+    want = [any(d in net.v1 and not net.inhibitory[j] for d in net.dst[net.src == j]) for j in net.ctrl]
+    assert ctl.held.tolist() == want and 0 < sum(want) < len(want)  # some held, some not: a test that can fail
+    assert full.held.all()
+    ctl.seen[:2] = (1, 0)
+    out = ctl.act(1, v, u)
+    assert (out[ctl.held] == ctl.lo).all()
