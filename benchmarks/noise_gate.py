@@ -27,7 +27,7 @@ import sys
 
 import numpy as np
 
-from spikeloop import config, controllers, episode, izhikevich as izh, mpc
+from spikeloop import config, controllers, episode, mpc
 from spikeloop.objective import phase_met, targets_v1
 from spikeloop.nodes.options import Parser
 
@@ -60,25 +60,16 @@ class Gated(mpc.DefaultMPC):
         """rollout_exact's fires (B, H, 2) of plans from step k, each row holding its gated inputs at
         u_min from the step on which its fires so far (observed and its own predicted) meet I1."""
         m = self.model
-        b, hz, _ = plans.shape
-        vv, uu = np.broadcast_to(v, (b, v.size)), np.broadcast_to(u, (b, v.size))
-        out = np.empty((b, hz, 2))
-        c1, c2 = np.full(b, self.seen[0]), np.full(b, self.seen[1])
-        gate = self.gated_steps(k, hz)
-        in_i1 = targets_v1(k + 1 + np.arange(hz), m.k_switch, m.k_end)
-        for h in range(hz):
-            cur = izh.synaptic_current(m.w_csr, izh.sigmoid_drive(vv, m.syn))
-            row = plans[:, h]
-            if gate[h]:
-                row = np.where(phase_met(c1, c2)[:, None] & self.held, self.lo, row)
-            cur[:, m.ctrl] += row
-            if noise is not None:
-                cur += noise[h]
-            vv, uu = izh.step(vv, uu, cur, m.p)
-            np.matmul(izh.fired(vv, m.p), m.count, out=out[:, h])
-            if in_i1[h]:
-                c1, c2 = c1 + out[:, h, 0], c2 + out[:, h, 1]
-        return out
+        gate = self.gated_steps(k, plans.shape[1])
+        in_i1 = targets_v1(k + 1 + np.arange(plans.shape[1]), m.k_switch, m.k_end)
+
+        def rule(h, rows, fires):
+            if not gate[h]:
+                return rows
+            c = self.seen[:2] + fires[:, in_i1[:h]].sum(1)  # the run's V1, V2 fires in I1 so far
+            return np.where(phase_met(c[:, 0], c[:, 1])[:, None] & self.held, self.lo, rows)
+
+        return m.rollout_exact(v, u, plans, keep=False, noise=noise, feedback=rule)[0]
 
     def path_fires(self, k: int, v, u, plans: np.ndarray, noise: np.ndarray) -> np.ndarray:
         return self.gated_fires(k, v, u, plans, noise)  # the robust score, on the gated rollout

@@ -174,13 +174,16 @@ class Model:
         _, vs, us = self.rollout_exact(v, u, plan[None], keep=True)
         return vs[0], us[0]
 
-    def rollout_exact(self, v, u, plans, keep: bool, noise: np.ndarray | None = None):
+    def rollout_exact(self, v, u, plans, keep: bool, noise: np.ndarray | None = None, feedback=None):
         """Exact model, numpy float64: plans (B, H, n_ctrl) from state v, u (n,).
 
         Returns the fires of (V1, V2) at steps k+1..k+H, (B, H, 2), and, with
         `keep`, v and u there, (B, H, n) each (else None).  `noise`, (H, n)
         where given, is added to every neuron's current at each step, as the
-        plant adds its process noise.
+        plant adds its process noise.  `feedback`, where given, is a policy
+        on top of the plans: feedback(h, rows, fires) returns the inputs
+        (B, n_ctrl) applied at step h from the plans' rows there and the fires
+        predicted so far, (B, h, 2).
         """
         b, hz, nc = plans.shape
         n = v.size
@@ -191,7 +194,7 @@ class Model:
         us = np.empty((b, hz, n)) if keep else None
         for h in range(hz):
             cur = izh.synaptic_current(self.w_csr, izh.sigmoid_drive(vv, self.syn))
-            cur[:, self.ctrl] += plans[:, h]
+            cur[:, self.ctrl] += plans[:, h] if feedback is None else feedback(h, plans[:, h], out[:, :h])
             if noise is not None:
                 cur += noise[h]
             vv, uu = izh.step(vv, uu, cur, self.p)
