@@ -22,6 +22,7 @@ on a model that is not the plant.
 
     python -m spikeloop.benchmarks.plan_oracle PRESET --seeds A:B [--generations 1000] [--restart 0] [--set FIELD=VALUE ...] [--json]
     python -m spikeloop.benchmarks.plan_oracle PRESET --seeds A:B --pulses J [--set FIELD=VALUE ...] [--json]
+    python -m spikeloop.benchmarks.plan_oracle PRESET --seeds A:B --grid J[,J ...]|into-v1 [--levels L] [--json]
 
 With ``--pulses J`` it scans instead every single pulse into V_ctrl neuron J
 (starting at any step 0 .. T_s - 3, whose first effect on V1 and V2, two
@@ -30,6 +31,18 @@ input range; all other inputs at u_min, and nothing after): the fires each
 leaves in I1 (those at t = 0 included), and for the pulses that meet I1's
 criterion, what follows in I2 with no further input (a success needs I2's
 criterion on top of it).
+
+With ``--grid J,...`` it tries instead every plan of those V_ctrl neurons on
+L levels from u_min to u_max (``--levels``; by default the most, up to 6,
+that keep the grid within GRID_MAX plans: 6 for one neuron, 2 for two, at
+T_s = 10; ``--grid into-v1``: the V_ctrl neurons with an excitatory edge into
+V1, the first two where there are more) over the same steps
+(0 .. T_s - 3), all other inputs at u_min, each followed in I2 by each of
+CONTINUATIONS (from step T_s - 2 on, where the first effect falls in I2): the
+fires each leaves in I1, how many meet I1's criterion, and how many of those
+succeed.  Exhaustive over that grid, so where it finds no success, none
+exists among those plans; other neurons, levels or continuations stay
+untried.
 """
 
 from __future__ import annotations
@@ -50,6 +63,11 @@ PLANS = 512
 PULSE_LEVELS = 501
 ELITE = 64
 BATCH = 256  # plans a rollout
+GRID_MAX = 1 << 22  # plans a grid scan may try (about 2 minutes at N = 30)
+GRID_CHUNK = 4096
+# What the V_ctrl neurons do in I2 after a grid plan: which of them are driven at u_max (the rest held)
+CONTINUATIONS = ("held", "into V2", "all but into V1", "all")
+INTO_V1 = "into-v1"
 
 
 def counts_and_scores(m: Model, v0, u0, seen, in_i1, plans, rng):
@@ -177,6 +195,97 @@ def pulse_scan(cfg: config.Config, seed: int, neuron: int) -> dict:
             "i1_fires": {f"{a}/{b}": n for (a, b), n in sorted(tally.items())}, "i1_met": heads}
 
 
+def into(net: network.Network, module: np.ndarray) -> list[int]:
+    """The V_ctrl neurons with an excitatory edge into `module`."""
+    ex = ~net.inhibitory[net.src] & np.isin(net.src, net.ctrl) & np.isin(net.dst, module)
+    return sorted(set(net.src[ex].tolist()))
+
+
+def continuations(net: network.Network) -> dict[str, list[int]]:
+    """CONTINUATIONS: name -> the V_ctrl neurons driven at u_max in I2 ("into V2": those with an
+    excitatory edge into V2; "all but into V1": all but those with one into V1)."""
+    v1, ctrl = into(net, net.v1), net.ctrl.tolist()
+    return {"held": [], "into V2": into(net, net.v2), "all but into V1": [j for j in ctrl if j not in v1], "all": ctrl}
+
+
+def grid_scan(cfg: config.Config, seed: int, neurons: list[int] | str, levels: int | None = None) -> dict:
+    """Every plan of V_ctrl `neurons` (or INTO_V1) on `levels` levels (None: the most up to 6 within
+    GRID_MAX) over the steps whose first effect falls in I1, each with every continuation in I2 (see
+    the module docstring): the I1 fires tallied, how many plans meet I1, the successes per
+    continuation and the best I2 margin (V2 - 2 V1) among those that meet I1, with its plan ("best";
+    None where none meets I1)."""
+    if (why := refusal(cfg)) is not None:
+        raise ValueError(why)
+    net = network.generate(cfg, seed)
+    if neurons == INTO_V1:
+        neurons = into(net, net.v1)[:2]
+        if not neurons:
+            raise ValueError(f"--grid {INTO_V1}: seed {seed} has no excitatory edge from V_ctrl into V1")
+    bad = [j for j in neurons if j not in net.ctrl]
+    if bad or len(set(neurons)) != len(neurons) or not neurons:
+        raise ValueError(f"--grid {','.join(map(str, neurons))}: distinct V_ctrl neurons, please "
+                         f"(V_ctrl is {net.ctrl.tolist()})")
+    m = Model(cfg, net)
+    h, lo, hi = cfg.n_steps, cfg.controller.u_min, cfg.controller.u_max
+    k = min(m.k_switch, h) - 2
+    if k <= 0:
+        raise ValueError(f"task.t_s = {cfg.task.t_s:g}: no input reaches V1 or V2 within I1 (it takes two steps)")
+    digits = k * len(neurons)
+    if levels is None:
+        levels = max([2] + [n for n in range(2, 7) if n ** digits <= GRID_MAX])
+    if levels < 2:
+        raise ValueError(f"--levels {levels}: at least 2 (u_min and u_max)")
+    if levels ** digits > GRID_MAX:
+        raise ValueError(f"--grid: {levels}^{digits} = {levels ** digits:,} plans, over {GRID_MAX:,}: "
+                         "fewer neurons or levels")
+    plant, _ = episode.initialise(cfg, net, seed)
+    v0, u0 = plant.state.v.copy(), plant.state.u.copy()
+    in_i1 = targets_v1(1 + np.arange(h), m.k_switch, m.k_end)
+    f0 = v0 >= cfg.neuron.v_peak
+    seen = np.array([f0[net.v1].sum(), f0[net.v2].sum(), 0, 0], float)  # the fires at t = 0 fall in I1
+    col = {int(j): i for i, j in enumerate(net.ctrl)}
+    cols = [col[j] for j in neurons]
+    vals = np.linspace(lo, hi, levels)
+    conts = continuations(net)
+    n = levels ** digits
+    tally: dict[tuple[int, int], int] = {}
+    met, wins, best = 0, dict.fromkeys(conts, 0), None
+    for start in range(0, n, GRID_CHUNK):
+        idx = np.arange(start, min(n, start + GRID_CHUNK))
+        grid = vals[(idx[:, None] // levels ** np.arange(digits)) % levels].reshape(-1, k, len(neurons))
+        plans = np.full((idx.size, h, net.ctrl.size), lo)
+        plans[:, :k, cols] = grid
+        c = whole_run_counts(seen, m.fires_exact(v0, u0, plans), in_i1)
+        for key, cnt in zip(*np.unique(c[:, :2].astype(int), axis=0, return_counts=True)):
+            tally[tuple(key)] = tally.get(tuple(key), 0) + int(cnt)
+        ok = phase_met(c[:, 0], c[:, 1])
+        met += int(ok.sum())
+        for name, driven in conts.items():  # inputs from step k on act on I2 only: I1's counts stay
+            p2 = plans[ok]
+            p2[:, k:, [col[j] for j in driven]] = hi
+            c2 = whole_run_counts(seen, m.fires_exact(v0, u0, p2), in_i1)
+            wins[name] += int(meets_criterion(c2).sum())
+            if c2.size:
+                i = int(np.argmax(c2[:, 3] - 2 * c2[:, 2]))
+                margin = int(c2[i, 3] - 2 * c2[i, 2])
+                if best is None or margin > best["i2_margin"]:
+                    best = {"i2_margin": margin, "continuation": name,
+                            "fires": dict(zip(("v1_i1", "v2_i1", "v1_i2", "v2_i2"), c2[i].astype(int).tolist())),
+                            "plan": p2[i]}
+    return {"preset": cfg.name, "seed": seed, "neurons": neurons, "levels": vals.tolist(), "steps": k,
+            "plans": n, "i1_fires": {f"{a}/{b}": c for (a, b), c in sorted(tally.items())}, "i1_met": met,
+            "continuations": conts, "successes": wins, "best": best}
+
+
+def _neurons(text: str) -> list[int] | str:
+    if text == INTO_V1:
+        return text
+    try:
+        return [int(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: V_ctrl neurons, comma-separated (e.g. 7,0), or {INTO_V1}") from None
+
+
 def _count(text: str) -> int:
     n = int(text)
     if n < 0:
@@ -194,6 +303,12 @@ def main(argv=None) -> int:
     ap.add_argument("--restart", type=_count, help="another random start: the rng's second seed (default 0)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--pulses", type=int, metavar="J", help="scan the single pulses into V_ctrl neuron J instead")
+    ap.add_argument("--grid", type=_neurons, metavar="J[,J...]",
+                    help=f"try every plan of these V_ctrl neurons over I1 instead ({INTO_V1}: those with an "
+                         "excitatory edge into V1, the first two)")
+    ap.add_argument("--levels", type=_count,
+                    help="--grid: input levels from u_min to u_max (default: the most, up to 6, within "
+                         f"{GRID_MAX:,} plans)")
     ap.add_argument("--json", action="store_true", help="one JSON object per seed")
     a = ap.parse_args(argv)
     try:
@@ -202,11 +317,16 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     if (why := refusal(cfg)) is not None:
         ap.error(why)
-    if a.pulses is not None:
+    if a.pulses is not None and a.grid is not None:
+        ap.error("--pulses and --grid are two scans: give one")
+    if a.levels is not None and a.grid is None:
+        ap.error("--levels is the grid scan's (--grid)")
+    if a.pulses is not None or a.grid is not None:
         given = [f for f in ("generations", "restart") if getattr(a, f) is not None]
         if given:
-            ap.error(f"--{given[0]} is the search's, not the pulse scan's (--pulses)")
-        return _scan(cfg, a)
+            scan = "--pulses" if a.pulses is not None else "--grid"
+            ap.error(f"--{given[0]} is the search's, not the {'pulse' if scan == '--pulses' else 'grid'} scan's ({scan})")
+        return _scan(cfg, a) if a.pulses is not None else _grid(cfg, a)
     a.generations = 1000 if a.generations is None else a.generations
     a.restart = 0 if a.restart is None else a.restart
     wins = done = 0
@@ -249,6 +369,41 @@ def _scan(cfg: config.Config, a) -> int:
                          f"{i2[:, 0].min()}-{i2[:, 0].max()} and V2 {i2[:, 1].min()}-{i2[:, 1].max()} fires in I2 "
                          f"(best V2 - 2 V1: {int((i2[:, 1] - 2 * i2[:, 0]).max())}); V1 {firsts} fire first there"
                          + (f", and on {quiet} V1 stays silent there" if quiet else ""))
+            print(line, flush=True)
+            done += 1
+    except ValueError as exc:
+        print(f"plan_oracle: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"plan_oracle: interrupted after {done} of {len(a.seeds)} seeds", file=sys.stderr)
+        return 130
+    return 0
+
+
+def _grid(cfg: config.Config, a) -> int:
+    done = 0
+    try:
+        for seed in a.seeds:
+            if a.grid == INTO_V1 and not into(net := network.generate(cfg, seed), net.v1):
+                print(json.dumps({"preset": cfg.name, "seed": seed, "neurons": [], "plans": 0}) if a.json else
+                      f"seed {seed}: no excitatory edge from V_ctrl into V1, no grid to scan", flush=True)
+                done += 1
+                continue
+            r = grid_scan(cfg, seed, a.grid, a.levels)
+            best = r.pop("best")
+            if a.json:
+                r["best"] = best and {**best, "plan": best["plan"].tolist()}
+                print(json.dumps(r), flush=True)
+                done += 1
+                continue
+            text = ", ".join(f"{k} {n}" for k, n in r["i1_fires"].items())
+            wins = ", ".join(f"{name} {r['continuations'][name]}: {w}" for name, w in r["successes"].items())
+            line = (f"seed {seed}: {r['plans']:,} plans of V_ctrl {r['neurons']} over steps 0-{r['steps'] - 1} "
+                    f"({len(r['levels'])} levels), V1/V2 fires in I1: {text}; {r['i1_met']:,} meet I1")
+            if best is not None:
+                f = best["fires"]
+                line += (f"; successes, by what V_ctrl does in I2 (driven at u_max): {wins}; best V2 - 2 V1 in I2 "
+                         f"{best['i2_margin']} (V1 {f['v1_i2']}, V2 {f['v2_i2']}; {best['continuation']})")
             print(line, flush=True)
             done += 1
     except ValueError as exc:

@@ -82,3 +82,54 @@ def test_the_pulse_scan_counts_the_fires_at_t0_in_i1_as_the_run_does():
     f, at_start = replayed(ACTIVE, 0, silent)
     assert at_start > 0  # the active start fires at t = 0: a test that can fail
     assert r["i1_fires"].get(f"{f.v1_i1}/{f.v2_i1}", 0) >= 4 * 8  # one u_min pulse per start and width
+
+
+def test_the_grid_scan_tries_every_plan_and_its_best_replays_on_the_plant(capsys):
+    cfg = config.load("paper-n15")
+    r = plan_oracle.grid_scan(cfg, 2, [0, 1])
+    k = cfg.switch_step - 2
+    assert r["plans"] == 2 ** (2 * k) == sum(r["i1_fires"].values()) and r["steps"] == k
+    assert 0 < r["i1_met"] < r["plans"] and 0 < sum(r["successes"].values()), r["successes"]
+    best = r["best"]
+    assert (best["plan"][k:] != cfg.controller.u_min).any() == bool(r["continuations"][best["continuation"]])
+    assert set(np.unique(best["plan"][:k])) <= {cfg.controller.u_min, cfg.controller.u_max}
+    f, _ = replayed(cfg, 2, best["plan"])
+    assert f.success and f.as_dict() == best["fires"] and best["i2_margin"] == f.v2_i2 - 2 * f.v1_i2, (f, best)
+    none = plan_oracle.grid_scan(cfg, 0, [0, 1])  # a grid where V1 never fires without V2: nothing meets I1
+    assert none["i1_met"] == 0 and none["best"] is None and not any(none["successes"].values())
+    assert plan_oracle.main(["paper-n15", "--seeds", "2:3", "--grid", "0,1"]) == 0
+    assert f"{r['i1_met']:,} meet I1; successes" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args, code, why", [
+    (["--grid", "12"], 2, "distinct V_ctrl neurons"),
+    (["--grid", "0,0"], 2, "distinct V_ctrl neurons"),
+    (["--grid", "0,x"], 2, "comma-separated"),
+    (["--grid", "0,1,2", "--levels", "3"], 2, "over 4,194,304"),
+    (["--grid", "0", "--levels", "1"], 2, "at least 2"),
+    (["--levels", "3"], 2, "--levels is the grid scan's"),
+    (["--grid", "0", "--pulses", "0"], 2, "two scans"),
+    (["--grid", "0", "--generations", "5"], 2, "--generations is the search's, not the grid scan's"),
+])
+def test_the_grid_scan_refuses_what_it_cannot_scan_in_one_line(capsys, args, code, why):
+    try:
+        got = plan_oracle.main(["paper-n15", "--seeds", "0:1", *args])
+    except SystemExit as e:
+        got = e.code
+    err = capsys.readouterr().err
+    assert got == code and why in err and "Traceback" not in err, err
+
+
+def test_the_grid_into_v1_scans_the_ways_into_v1_on_as_many_levels_as_fit(capsys, monkeypatch):
+    cfg = config.load("paper-n15")
+    monkeypatch.setattr(plan_oracle, "GRID_MAX", 1 << 16)  # 4^8 or 2^16 plans over the 8 steps of I1
+    for seed, ways in ((1, [2]), (2, [0, 1, 4])):  # one way into V1, and three (the first two scanned)
+        net = network.generate(cfg, seed)
+        assert plan_oracle.into(net, net.v1) == ways
+        r = plan_oracle.grid_scan(cfg, seed, plan_oracle.INTO_V1)
+        assert r["neurons"] == ways[:2] and r["plans"] == 1 << 16, r["plans"]
+        assert len(r["levels"]) == {1: 4, 2: 2}[len(r["neurons"])], r["levels"]
+    net = network.generate(config.load("paper-n30"), 31)
+    assert plan_oracle.into(net, net.v1) == []
+    assert plan_oracle.main(["paper-n30", "--seeds", "31:32", "--grid", "into-v1"]) == 0
+    assert "seed 31: no excitatory edge from V_ctrl into V1" in capsys.readouterr().out
