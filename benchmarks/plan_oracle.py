@@ -348,28 +348,13 @@ def main(argv=None) -> int:
     return 0
 
 
-def _scan(cfg: config.Config, a) -> int:
+def _each_seed(a, line_of) -> int:
+    """Print line_of(seed) for every seed: a scan it cannot make is one line (exit 2), and on Ctrl-C the
+    seeds printed stand."""
     done = 0
     try:
         for seed in a.seeds:
-            r = pulse_scan(cfg, seed, a.pulses)
-            if a.json:
-                print(json.dumps(r), flush=True)
-                done += 1
-                continue
-            heads = r["i1_met"]
-            text = ", ".join(f"{k} {n}" for k, n in r["i1_fires"].items())
-            line = f"seed {seed}: {r['pulses']} pulses into V_ctrl {a.pulses}, V1/V2 fires in I1: {text}"
-            if heads:
-                i2 = np.array([x["i2"] for x in heads])
-                firsts = sorted({n for x in heads for n in x["v1_first_i2"]})
-                quiet = sum(not x["v1_first_i2"] for x in heads)
-                fired = sorted({n for x in heads for n in x["v1_i1"]})
-                line += (f"; the {len(heads)} that meet I1 (firing V1 {fired} there) leave V1 "
-                         f"{i2[:, 0].min()}-{i2[:, 0].max()} and V2 {i2[:, 1].min()}-{i2[:, 1].max()} fires in I2 "
-                         f"(best V2 - 2 V1: {int((i2[:, 1] - 2 * i2[:, 0]).max())}); V1 {firsts} fire first there"
-                         + (f", and on {quiet} V1 stays silent there" if quiet else ""))
-            print(line, flush=True)
+            print(line_of(seed), flush=True)
             done += 1
     except ValueError as exc:
         print(f"plan_oracle: {exc}", file=sys.stderr)
@@ -378,41 +363,50 @@ def _scan(cfg: config.Config, a) -> int:
         print(f"plan_oracle: interrupted after {done} of {len(a.seeds)} seeds", file=sys.stderr)
         return 130
     return 0
+
+
+def _scan(cfg: config.Config, a) -> int:
+    def line_of(seed: int) -> str:
+        r = pulse_scan(cfg, seed, a.pulses)
+        if a.json:
+            return json.dumps(r)
+        heads = r["i1_met"]
+        text = ", ".join(f"{k} {n}" for k, n in r["i1_fires"].items())
+        line = f"seed {seed}: {r['pulses']} pulses into V_ctrl {a.pulses}, V1/V2 fires in I1: {text}"
+        if heads:
+            i2 = np.array([x["i2"] for x in heads])
+            firsts = sorted({n for x in heads for n in x["v1_first_i2"]})
+            quiet = sum(not x["v1_first_i2"] for x in heads)
+            fired = sorted({n for x in heads for n in x["v1_i1"]})
+            line += (f"; the {len(heads)} that meet I1 (firing V1 {fired} there) leave V1 "
+                     f"{i2[:, 0].min()}-{i2[:, 0].max()} and V2 {i2[:, 1].min()}-{i2[:, 1].max()} fires in I2 "
+                     f"(best V2 - 2 V1: {int((i2[:, 1] - 2 * i2[:, 0]).max())}); V1 {firsts} fire first there"
+                     + (f", and on {quiet} V1 stays silent there" if quiet else ""))
+        return line
+
+    return _each_seed(a, line_of)
 
 
 def _grid(cfg: config.Config, a) -> int:
-    done = 0
-    try:
-        for seed in a.seeds:
-            if a.grid == INTO_V1 and not into(net := network.generate(cfg, seed), net.v1):
-                print(json.dumps({"preset": cfg.name, "seed": seed, "neurons": [], "plans": 0}) if a.json else
-                      f"seed {seed}: no excitatory edge from V_ctrl into V1, no grid to scan", flush=True)
-                done += 1
-                continue
-            r = grid_scan(cfg, seed, a.grid, a.levels)
-            best = r.pop("best")
-            if a.json:
-                r["best"] = best and {**best, "plan": best["plan"].tolist()}
-                print(json.dumps(r), flush=True)
-                done += 1
-                continue
-            text = ", ".join(f"{k} {n}" for k, n in r["i1_fires"].items())
+    def line_of(seed: int) -> str:
+        if a.grid == INTO_V1 and not into(net := network.generate(cfg, seed), net.v1):
+            return (json.dumps({"preset": cfg.name, "seed": seed, "neurons": [], "plans": 0}) if a.json else
+                    f"seed {seed}: no excitatory edge from V_ctrl into V1, no grid to scan")
+        r = grid_scan(cfg, seed, a.grid, a.levels)
+        best = r.pop("best")
+        if a.json:
+            return json.dumps({**r, "best": best and {**best, "plan": best["plan"].tolist()}})
+        text = ", ".join(f"{k} {n}" for k, n in r["i1_fires"].items())
+        line = (f"seed {seed}: {r['plans']:,} plans of V_ctrl {r['neurons']} over steps 0-{r['steps'] - 1} "
+                f"({len(r['levels'])} levels), V1/V2 fires in I1: {text}; {r['i1_met']:,} meet I1")
+        if best is not None:
             wins = ", ".join(f"{name} {r['continuations'][name]}: {w}" for name, w in r["successes"].items())
-            line = (f"seed {seed}: {r['plans']:,} plans of V_ctrl {r['neurons']} over steps 0-{r['steps'] - 1} "
-                    f"({len(r['levels'])} levels), V1/V2 fires in I1: {text}; {r['i1_met']:,} meet I1")
-            if best is not None:
-                f = best["fires"]
-                line += (f"; successes, by what V_ctrl does in I2 (driven at u_max): {wins}; best V2 - 2 V1 in I2 "
-                         f"{best['i2_margin']} (V1 {f['v1_i2']}, V2 {f['v2_i2']}; {best['continuation']})")
-            print(line, flush=True)
-            done += 1
-    except ValueError as exc:
-        print(f"plan_oracle: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"plan_oracle: interrupted after {done} of {len(a.seeds)} seeds", file=sys.stderr)
-        return 130
-    return 0
+            f = best["fires"]
+            line += (f"; successes, by what V_ctrl does in I2 (driven at u_max): {wins}; best V2 - 2 V1 in I2 "
+                     f"{best['i2_margin']} (V1 {f['v1_i2']}, V2 {f['v2_i2']}; {best['continuation']})")
+        return line
+
+    return _each_seed(a, line_of)
 
 
 if __name__ == "__main__":
