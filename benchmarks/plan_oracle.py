@@ -22,7 +22,7 @@ on a model that is not the plant.
 
     python -m spikeloop.benchmarks.plan_oracle PRESET --seeds A:B [--generations 1000] [--restart 0] [--set FIELD=VALUE ...] [--json]
     python -m spikeloop.benchmarks.plan_oracle PRESET --seeds A:B --pulses J [--set FIELD=VALUE ...] [--json]
-    python -m spikeloop.benchmarks.plan_oracle PRESET --seeds A:B --grid J[,J ...]|into-v1 [--levels L] [--json]
+    python -m spikeloop.benchmarks.plan_oracle PRESET --seeds A:B --grid J[,J ...]|into-v1 [--levels L] [--set FIELD=VALUE ...] [--json]
 
 With ``--pulses J`` it scans instead every single pulse into V_ctrl neuron J
 (starting at any step 0 .. T_s - 3, whose first effect on V1 and V2, two
@@ -40,9 +40,10 @@ V1, the first two where there are more) over the same steps
 (0 .. T_s - 3), all other inputs at u_min, each followed in I2 by each of
 CONTINUATIONS (from step T_s - 2 on, where the first effect falls in I2): the
 fires each leaves in I1, how many meet I1's criterion, and how many of those
-succeed.  Exhaustive over that grid, so where it finds no success, none
-exists among those plans; other neurons, levels or continuations stay
-untried.
+succeed with each continuation and with any.  Exhaustive over that grid, so
+where it finds no success, none exists among those plans; other neurons,
+levels or continuations stay untried.  It scans one I1 and one I2 (task.t_e =
+2 task.t_s, as in the paper) and refuses other schedules.
 """
 
 from __future__ import annotations
@@ -57,16 +58,18 @@ import numpy as np
 from spikeloop import config, episode, network
 from spikeloop.mpc import Model, whole_run_counts
 from spikeloop.objective import meets_criterion, phase_met, targets_v1
+from spikeloop.nodes import console
 from spikeloop.nodes.options import Parser
 
 PLANS = 512
 PULSE_LEVELS = 501
 ELITE = 64
 BATCH = 256  # plans a rollout
-GRID_MAX = 1 << 22  # plans a grid scan may try (about 2 minutes at N = 30)
+GRID_MAX = 1 << 22  # plans a grid scan may try (about a minute a seed at N = 30)
 GRID_CHUNK = 4096
-# What the V_ctrl neurons do in I2 after a grid plan: which of them are driven at u_max (the rest held)
-CONTINUATIONS = ("held", "into V2", "all but into V1", "all")
+# What the V_ctrl neurons do in I2 after a grid plan: which of them are driven at u_max, the rest held
+# at u_min (below rest: an inhibiting input, not none)
+CONTINUATIONS = ("held at u_min", "into V2", "all but into V1", "all")
 INTO_V1 = "into-v1"
 
 
@@ -113,6 +116,14 @@ def mutate(rng, kids, lo, hi):
     return kids
 
 
+class ScanError(ValueError):
+    """What a search or scan cannot do, in one line."""
+
+
+class GridTooLarge(ScanError):
+    pass
+
+
 def refusal(cfg: config.Config) -> str | None:
     """Why the search cannot rank plans on this plant, or None."""
     differs = [f"{k}={v:g}" for k, v in (("neuron.jitter", cfg.neuron.jitter), ("noise.current_std", cfg.noise.current_std),
@@ -122,19 +133,25 @@ def refusal(cfg: config.Config) -> str | None:
     return None
 
 
+def start_state(cfg: config.Config, net: network.Network, seed: int):
+    """The model, the plant's state at t = 0, the V1 and V2 fires seen there (they fall in I1, as the run
+    counts them: (V1, V2, 0, 0)) and which predicted steps, v[1..n_steps], fall in I1."""
+    plant, _ = episode.initialise(cfg, net, seed)
+    v0, u0 = plant.state.v.copy(), plant.state.u.copy()
+    m = Model(cfg, net)
+    f0 = v0 >= cfg.neuron.v_peak
+    seen = np.array([f0[net.v1].sum(), f0[net.v2].sum(), 0, 0], float)
+    return m, v0, u0, seen, targets_v1(1 + np.arange(cfg.n_steps), m.k_switch, m.k_end)
+
+
 def search(cfg: config.Config, seed: int, generations: int, restart: int = 0) -> dict:
     """The best plan found for `seed` in `generations` (fewer where one succeeds), its fires and
     its input ("plan", (steps, V_ctrl), to replay it)."""
     if (why := refusal(cfg)) is not None:
-        raise ValueError(why)
+        raise ScanError(why)
     net = network.generate(cfg, seed)
-    plant, _ = episode.initialise(cfg, net, seed)
-    v0, u0 = plant.state.v.copy(), plant.state.u.copy()
-    m = Model(cfg, net)
+    m, v0, u0, seen, in_i1 = start_state(cfg, net, seed)
     h, lo, hi = cfg.n_steps, cfg.controller.u_min, cfg.controller.u_max
-    in_i1 = targets_v1(1 + np.arange(h), m.k_switch, m.k_end)
-    f0 = v0 >= cfg.neuron.v_peak
-    seen = np.array([f0[net.v1].sum(), f0[net.v2].sum(), 0, 0], float)  # the fires at t = 0 fall in I1
     rng = np.random.default_rng([seed, restart, 7])
     t0 = time.perf_counter()
     pop = first_plans(rng, (h, net.ctrl.size), lo, hi)
@@ -157,22 +174,18 @@ def pulse_scan(cfg: config.Config, seed: int, neuron: int) -> dict:
     each pulse that meets I1's criterion the V1 neurons it fires there, its I2 fires (V1, V2) and the
     V1 neurons that fire first in I2 (none where V1 stays silent there)."""
     if (why := refusal(cfg)) is not None:
-        raise ValueError(why)
+        raise ScanError(why)
     net = network.generate(cfg, seed)
     if neuron not in net.ctrl:
-        raise ValueError(f"--pulses {neuron}: not a V_ctrl neuron (V_ctrl is {net.ctrl.tolist()})")
-    plant, _ = episode.initialise(cfg, net, seed)
-    v0, u0 = plant.state.v.copy(), plant.state.u.copy()
-    m = Model(cfg, net)
+        raise ScanError(f"--pulses {neuron}: not a V_ctrl neuron (V_ctrl is {net.ctrl.tolist()})")
+    m, v0, u0, seen4, i1 = start_state(cfg, net, seed)
     h, lo, hi = cfg.n_steps, cfg.controller.u_min, cfg.controller.u_max
     col = int(np.flatnonzero(net.ctrl == neuron)[0])
     starts = range(max(0, min(m.k_switch, h) - 2))
     if not starts:
-        raise ValueError(f"task.t_s = {cfg.task.t_s:g}: no input reaches V1 or V2 within I1 (it takes two steps)")
+        raise ScanError(f"task.t_s = {cfg.task.t_s:g}: no input reaches V1 or V2 within I1 (it takes two steps)")
     shapes = [(k, w, a) for k in starts for w in range(1, 5) for a in np.linspace(lo, hi, PULSE_LEVELS)]
-    i1 = targets_v1(1 + np.arange(h), m.k_switch, m.k_end)  # the fires at v[1..h] in I1
-    f0 = v0 >= cfg.neuron.v_peak  # the fires at t = 0 fall in I1, as the run counts them
-    seen = (int(f0[net.v1].sum()), int(f0[net.v2].sum()))
+    seen = (int(seen4[0]), int(seen4[1]))
     tally: dict[tuple[int, int], int] = {}
     heads = []
     for i in range(0, len(shapes), BATCH):
@@ -205,76 +218,80 @@ def continuations(net: network.Network) -> dict[str, list[int]]:
     """CONTINUATIONS: name -> the V_ctrl neurons driven at u_max in I2 ("into V2": those with an
     excitatory edge into V2; "all but into V1": all but those with one into V1)."""
     v1, ctrl = into(net, net.v1), net.ctrl.tolist()
-    return {"held": [], "into V2": into(net, net.v2), "all but into V1": [j for j in ctrl if j not in v1], "all": ctrl}
+    driven = ([], into(net, net.v2), [j for j in ctrl if j not in v1], ctrl)
+    return dict(zip(CONTINUATIONS, driven))
 
 
 def grid_scan(cfg: config.Config, seed: int, neurons: list[int] | str, levels: int | None = None) -> dict:
     """Every plan of V_ctrl `neurons` (or INTO_V1) on `levels` levels (None: the most up to 6 within
     GRID_MAX) over the steps whose first effect falls in I1, each with every continuation in I2 (see
-    the module docstring): the I1 fires tallied, how many plans meet I1, the successes per
-    continuation and the best I2 margin (V2 - 2 V1) among those that meet I1, with its plan ("best";
-    None where none meets I1)."""
+    the module docstring): the I1 fires tallied, how many plans meet I1, how many of those succeed
+    with each continuation and with any ("successes", "any"), and the best of them, a success where
+    there is one and then the largest I2 margin (V2 - 2 V1), with its plan ("best"; None where no
+    plan meets I1)."""
     if (why := refusal(cfg)) is not None:
-        raise ValueError(why)
+        raise ScanError(why)
     net = network.generate(cfg, seed)
     if neurons == INTO_V1:
         neurons = into(net, net.v1)[:2]
         if not neurons:
-            raise ValueError(f"--grid {INTO_V1}: seed {seed} has no excitatory edge from V_ctrl into V1")
+            raise ScanError(f"--grid {INTO_V1}: no excitatory edge from V_ctrl into V1")
     bad = [j for j in neurons if j not in net.ctrl]
     if bad or len(set(neurons)) != len(neurons) or not neurons:
-        raise ValueError(f"--grid {','.join(map(str, neurons))}: distinct V_ctrl neurons, please "
-                         f"(V_ctrl is {net.ctrl.tolist()})")
-    m = Model(cfg, net)
+        raise ScanError(f"--grid {','.join(map(str, neurons))}: distinct V_ctrl neurons, please "
+                        f"(V_ctrl is {net.ctrl.tolist()})")
+    m, v0, u0, seen, in_i1 = start_state(cfg, net, seed)
     h, lo, hi = cfg.n_steps, cfg.controller.u_min, cfg.controller.u_max
-    k = min(m.k_switch, h) - 2
+    if h != 2 * m.k_switch:  # with more phases a continuation would drive a later I1 too
+        raise ScanError(f"--grid scans one I1 and one I2: task.t_e must be twice task.t_s "
+                        f"(here {cfg.task.t_s:g} and {cfg.task.t_e:g})")
+    k = m.k_switch - 2
     if k <= 0:
-        raise ValueError(f"task.t_s = {cfg.task.t_s:g}: no input reaches V1 or V2 within I1 (it takes two steps)")
+        raise ScanError(f"task.t_s = {cfg.task.t_s:g}: no input reaches V1 or V2 within I1 (it takes two steps)")
     digits = k * len(neurons)
     if levels is None:
         levels = max([2] + [n for n in range(2, 7) if n ** digits <= GRID_MAX])
     if levels < 2:
-        raise ValueError(f"--levels {levels}: at least 2 (u_min and u_max)")
-    if levels ** digits > GRID_MAX:
-        raise ValueError(f"--grid: {levels}^{digits} = {levels ** digits:,} plans, over {GRID_MAX:,}: "
-                         "fewer neurons or levels")
-    plant, _ = episode.initialise(cfg, net, seed)
-    v0, u0 = plant.state.v.copy(), plant.state.u.copy()
-    in_i1 = targets_v1(1 + np.arange(h), m.k_switch, m.k_end)
-    f0 = v0 >= cfg.neuron.v_peak
-    seen = np.array([f0[net.v1].sum(), f0[net.v2].sum(), 0, 0], float)  # the fires at t = 0 fall in I1
+        raise ScanError(f"--levels {levels}: at least 2 (u_min and u_max)")
+    n = levels ** digits
+    if n > GRID_MAX:
+        size = f"{n:,}" if n < 10 ** 15 else "over 10^15"
+        raise GridTooLarge(f"--grid V_ctrl {neurons} at {levels} levels over {k} steps: {levels}^{digits} = {size} "
+                           f"plans, over {GRID_MAX:,}: fewer neurons" + ("" if levels == 2 else " or levels"))
     col = {int(j): i for i, j in enumerate(net.ctrl)}
-    cols = [col[j] for j in neurons]
     vals = np.linspace(lo, hi, levels)
     conts = continuations(net)
-    n = levels ** digits
     tally: dict[tuple[int, int], int] = {}
-    met, wins, best = 0, dict.fromkeys(conts, 0), None
+    met, wins, anyway, best = 0, dict.fromkeys(conts, 0), 0, None
     for start in range(0, n, GRID_CHUNK):
         idx = np.arange(start, min(n, start + GRID_CHUNK))
         grid = vals[(idx[:, None] // levels ** np.arange(digits)) % levels].reshape(-1, k, len(neurons))
         plans = np.full((idx.size, h, net.ctrl.size), lo)
-        plans[:, :k, cols] = grid
+        plans[:, :k, [col[j] for j in neurons]] = grid
         c = whole_run_counts(seen, m.fires_exact(v0, u0, plans), in_i1)
         for key, cnt in zip(*np.unique(c[:, :2].astype(int), axis=0, return_counts=True)):
             tally[tuple(key)] = tally.get(tuple(key), 0) + int(cnt)
         ok = phase_met(c[:, 0], c[:, 1])
         met += int(ok.sum())
+        won = np.zeros(int(ok.sum()), bool)
         for name, driven in conts.items():  # inputs from step k on act on I2 only: I1's counts stay
             p2 = plans[ok]
             p2[:, k:, [col[j] for j in driven]] = hi
-            c2 = whole_run_counts(seen, m.fires_exact(v0, u0, p2), in_i1)
-            wins[name] += int(meets_criterion(c2).sum())
+            c2 = c[ok] if not driven else whole_run_counts(seen, m.fires_exact(v0, u0, p2), in_i1)
+            good = meets_criterion(c2)
+            wins[name] += int(good.sum())
+            won |= good
             if c2.size:
-                i = int(np.argmax(c2[:, 3] - 2 * c2[:, 2]))
-                margin = int(c2[i, 3] - 2 * c2[i, 2])
-                if best is None or margin > best["i2_margin"]:
-                    best = {"i2_margin": margin, "continuation": name,
+                rank = good * 10 ** 6 + (c2[:, 3] - 2 * c2[:, 2])
+                i = int(np.argmax(rank))
+                if best is None or (bool(good[i]), c2[i, 3] - 2 * c2[i, 2]) > (best["success"], best["i2_margin"]):
+                    best = {"success": bool(good[i]), "i2_margin": int(c2[i, 3] - 2 * c2[i, 2]), "continuation": name,
                             "fires": dict(zip(("v1_i1", "v2_i1", "v1_i2", "v2_i2"), c2[i].astype(int).tolist())),
                             "plan": p2[i]}
+        anyway += int(won.sum())
     return {"preset": cfg.name, "seed": seed, "neurons": neurons, "levels": vals.tolist(), "steps": k,
             "plans": n, "i1_fires": {f"{a}/{b}": c for (a, b), c in sorted(tally.items())}, "i1_met": met,
-            "continuations": conts, "successes": wins, "best": best}
+            "continuations": conts, "successes": wins, "any": anyway, "best": best}
 
 
 def _neurons(text: str) -> list[int] | str:
@@ -287,7 +304,10 @@ def _neurons(text: str) -> list[int] | str:
 
 
 def _count(text: str) -> int:
-    n = int(text)
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a whole number") from None
     if n < 0:
         raise argparse.ArgumentTypeError(f"{text}: must be 0 or more")
     return n
@@ -311,6 +331,7 @@ def main(argv=None) -> int:
                          f"{GRID_MAX:,} plans)")
     ap.add_argument("--json", action="store_true", help="one JSON object per seed")
     a = ap.parse_args(argv)
+    console.survive_closed_pipe()  # `plan_oracle ... | head` ends quietly
     try:
         cfg = config.load(a.preset, a.overrides)
     except config.ConfigError as exc:
@@ -356,7 +377,7 @@ def _each_seed(a, line_of) -> int:
         for seed in a.seeds:
             print(line_of(seed), flush=True)
             done += 1
-    except ValueError as exc:
+    except ScanError as exc:
         print(f"plan_oracle: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -389,10 +410,16 @@ def _scan(cfg: config.Config, a) -> int:
 
 def _grid(cfg: config.Config, a) -> int:
     def line_of(seed: int) -> str:
-        if a.grid == INTO_V1 and not into(net := network.generate(cfg, seed), net.v1):
-            return (json.dumps({"preset": cfg.name, "seed": seed, "neurons": [], "plans": 0}) if a.json else
-                    f"seed {seed}: no excitatory edge from V_ctrl into V1, no grid to scan")
-        r = grid_scan(cfg, seed, a.grid, a.levels)
+        try:
+            r = grid_scan(cfg, seed, a.grid, a.levels)
+        except ScanError as exc:  # into-v1 picks other neurons per seed: this seed's, not the scan's
+            net = network.generate(cfg, seed)
+            if a.grid != INTO_V1 or (into(net, net.v1) and not isinstance(exc, GridTooLarge)):
+                raise
+            empty = {"preset": cfg.name, "seed": seed, "neurons": into(net, net.v1)[:2], "levels": [], "steps": 0,
+                     "plans": 0, "i1_fires": {}, "i1_met": 0, "continuations": {}, "successes": {}, "any": 0,
+                     "best": None, "not_scanned": str(exc)}
+            return json.dumps(empty) if a.json else f"seed {seed}: not scanned: {exc}"
         best = r.pop("best")
         if a.json:
             return json.dumps({**r, "best": best and {**best, "plan": best["plan"].tolist()}})
@@ -402,8 +429,9 @@ def _grid(cfg: config.Config, a) -> int:
         if best is not None:
             wins = ", ".join(f"{name} {r['continuations'][name]}: {w}" for name, w in r["successes"].items())
             f = best["fires"]
-            line += (f"; successes, by what V_ctrl does in I2 (driven at u_max): {wins}; best V2 - 2 V1 in I2 "
-                     f"{best['i2_margin']} (V1 {f['v1_i2']}, V2 {f['v2_i2']}; {best['continuation']})")
+            line += (f"; successes, by what V_ctrl does in I2 (driven at u_max): {wins}; with any: {r['any']:,}; "
+                     f"best V2 - 2 V1 in I2 {best['i2_margin']} (V1 {f['v1_i2']}, V2 {f['v2_i2']}; "
+                     f"{best['continuation']})")
         return line
 
     return _each_seed(a, line_of)

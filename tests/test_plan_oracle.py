@@ -89,14 +89,14 @@ def test_the_grid_scan_tries_every_plan_and_its_best_replays_on_the_plant(capsys
     r = plan_oracle.grid_scan(cfg, 2, [0, 1])
     k = cfg.switch_step - 2
     assert r["plans"] == 2 ** (2 * k) == sum(r["i1_fires"].values()) and r["steps"] == k
-    assert 0 < r["i1_met"] < r["plans"] and 0 < sum(r["successes"].values()), r["successes"]
+    assert 0 < r["i1_met"] < r["plans"] and 0 < r["any"] <= sum(r["successes"].values()), r["successes"]
     best = r["best"]
     assert (best["plan"][k:] != cfg.controller.u_min).any() == bool(r["continuations"][best["continuation"]])
     assert set(np.unique(best["plan"][:k])) <= {cfg.controller.u_min, cfg.controller.u_max}
     f, _ = replayed(cfg, 2, best["plan"])
     assert f.success and f.as_dict() == best["fires"] and best["i2_margin"] == f.v2_i2 - 2 * f.v1_i2, (f, best)
     none = plan_oracle.grid_scan(cfg, 0, [0, 1])  # a grid where V1 never fires without V2: nothing meets I1
-    assert none["i1_met"] == 0 and none["best"] is None and not any(none["successes"].values())
+    assert none["i1_met"] == 0 and none["best"] is None and not any(none["successes"].values()) and none["any"] == 0
     assert plan_oracle.main(["paper-n15", "--seeds", "2:3", "--grid", "0,1"]) == 0
     assert f"{r['i1_met']:,} meet I1; successes" in capsys.readouterr().out
 
@@ -132,4 +132,62 @@ def test_the_grid_into_v1_scans_the_ways_into_v1_on_as_many_levels_as_fit(capsys
     net = network.generate(config.load("paper-n30"), 31)
     assert plan_oracle.into(net, net.v1) == []
     assert plan_oracle.main(["paper-n30", "--seeds", "31:32", "--grid", "into-v1"]) == 0
-    assert "seed 31: no excitatory edge from V_ctrl into V1" in capsys.readouterr().out
+    assert "seed 31: not scanned: --grid into-v1: no excitatory edge from V_ctrl into V1" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("sets, seed, neurons, levels", [
+    (["task.t_s=7", "task.t_e=14"], 15, [1, 4], 2),  # 2^10 plans: some meet I1, each drive wins others
+    (["task.t_s=6", "task.t_e=12", "init.amplitude=20"], 6, [2], 3),  # V1 fires at t = 0: it counts in I1
+])
+def test_the_grid_scan_agrees_with_every_plan_replayed_on_the_plant(sets, seed, neurons, levels, monkeypatch):
+    # short runs, every plan and each continuation replayed one by one on the plant, in an order of their own
+    import itertools
+
+    monkeypatch.setattr(plan_oracle, "GRID_CHUNK", 100)  # several chunks, the last one short
+    cfg = config.load("paper-n15", sets)
+    r = plan_oracle.grid_scan(cfg, seed, neurons, levels=levels)
+    net = network.generate(cfg, seed)
+    k, lo, hi = cfg.switch_step - 2, cfg.controller.u_min, cfg.controller.u_max
+    assert r["steps"] == k and r["plans"] == levels ** (k * len(neurons)) and r["levels"] == list(np.linspace(lo, hi, levels))
+    col = {int(j): i for i, j in enumerate(net.ctrl)}
+    tally, met, wins, anyway, best = {}, 0, dict.fromkeys(r["continuations"], 0), 0, None
+    for values in itertools.product(r["levels"], repeat=k * len(neurons)):
+        plan = np.full((cfg.n_steps, net.ctrl.size), lo)
+        plan[:k, [col[j] for j in neurons]] = np.reshape(values, (k, len(neurons)))
+        f, at_start = replayed(cfg, seed, plan)
+        tally[f"{f.v1_i1}/{f.v2_i1}"] = tally.get(f"{f.v1_i1}/{f.v2_i1}", 0) + 1
+        if not (f.v1_i1 > 0 and f.v1_i1 >= 2 * f.v2_i1):
+            continue
+        met, won = met + 1, False
+        for name, driven in r["continuations"].items():
+            p2 = plan.copy()
+            p2[k:, [col[j] for j in driven]] = hi
+            g, _ = replayed(cfg, seed, p2)
+            assert (g.v1_i1, g.v2_i1) == (f.v1_i1, f.v2_i1)  # a continuation acts on I2 only
+            wins[name] += g.success
+            won |= g.success
+            if best is None or (g.success, g.v2_i2 - 2 * g.v1_i2) > best:
+                best = (g.success, g.v2_i2 - 2 * g.v1_i2)
+        anyway += won
+    assert r["i1_fires"] == dict(sorted(tally.items())) and r["i1_met"] == met > 0
+    assert r["successes"] == wins and r["any"] == anyway and 0 < anyway <= met, (wins, anyway, met)
+    assert (r["best"]["success"], r["best"]["i2_margin"]) == best
+    if "init.amplitude=20" in sets:
+        f0, _ = replayed(cfg, seed, np.full((0, net.ctrl.size), lo))
+        assert f0.v1_i1 > 0  # the fires at t = 0, which the scan must count in I1 as the run does
+    else:
+        assert met < r["plans"] and anyway < met and len(set(wins.values())) > 2, wins  # tests that can fail
+
+
+def test_the_grid_scan_refuses_a_run_of_more_than_one_i1_and_one_i2():
+    cfg = config.load("paper-n15", ["task.t_s=5"])  # t_e = 20: I1, I2, I1, I2
+    with pytest.raises(plan_oracle.ScanError, match="t_e must be twice task.t_s"):
+        plan_oracle.grid_scan(cfg, 0, [0])
+
+
+def test_the_grid_into_v1_goes_on_past_a_seed_whose_grid_is_too_large(capsys):
+    # levels 4: paper-n15 seed 1 has one way into V1 (4^8 plans), seed 2 two (4^16: not scanned)
+    assert plan_oracle.main(["paper-n15", "--seeds", "1:3", "--grid", "into-v1", "--levels", "4"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("seed 1: 65,536 plans of V_ctrl [2]") and len(out) == 2, out
+    assert out[1].startswith("seed 2: not scanned: --grid V_ctrl [0, 1] at 4 levels over 8 steps"), out
