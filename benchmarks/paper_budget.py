@@ -23,12 +23,14 @@ from spikeloop import config
 from spikeloop.objective import PAPER
 from spikeloop.nodes.options import Parser
 
-# 10 Adam steps per stage is the controller's default (1x); 4000 is about the paper's 106 s per step here
+# 10 Adam steps per stage is the controller's default (1x); 7000 (700x) is about the paper's 106 s per
+# step at N = 15 here, 4000 (400x) some 60-80 s at both sizes (the paper's N = 30 took 353 s)
 DEFAULT_POINTS = [
     "paper-n15:10:0:20", "paper-n30:10:0:20",
     "paper-n15:100:0:4", "paper-n30:100:0:4",
     "paper-n15:1000:0:2", "paper-n30:1000:0:2",
-    "paper-n15:4000:0:1", "paper-n15:4000:1:2",
+    "paper-n15:4000:0:1", "paper-n15:4000:1:2", "paper-n30:4000:0:1", "paper-n30:4000:1:2",
+    "paper-n15:7000:0:1", "paper-n15:7000:1:2",
 ]
 
 
@@ -113,7 +115,8 @@ def plot(rows: list[dict], path: Path) -> None:
         ax1.plot(t, [100 * r["success"] / r["n"] for r in rs], "o-", color=colour, label=f"{preset} `paper`")
         ax2.plot(t, [r["median_objective"] for r in rs], "o-", color=colour, label=f"{preset} `paper`")
         for r, x in zip(rs, t):
-            ax2.annotate(f"{r['budget']:g}x, {r['n']} net", (x, r["median_objective"]), fontsize=7)
+            who = f"seed {r['seeds'][0]}" if r["n"] == 1 else f"{r['n']} nets"
+            ax2.annotate(f"{r['budget']:g}x, {who}", (x, r["median_objective"]), fontsize=7)
         ref = PAPER.get(preset)
         if ref is None:
             continue
