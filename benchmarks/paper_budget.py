@@ -1,6 +1,6 @@
 """The `paper` controller's budget sweep: success, objective and solve time against Adam steps per stage.
 
-    OMP_NUM_THREADS=1 python -m spikeloop.benchmarks.paper_budget --out DIR [--plot FILE]
+    OMP_NUM_THREADS=1 python -m spikeloop.benchmarks.paper_budget --out DIR [--plot FILE [--overwrite]]
         [--points paper-n15:10:0:20 paper-n30:1000:0:2 ...]
 
 Each point PRESET:ITERATIONS:A:B is one `spikeloop evaluate PRESET --seeds A:B --controller paper
@@ -139,9 +139,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--points", type=parse_point, nargs="+", default=None, metavar="PRESET:ITERATIONS:A:B",
                     help="the points to run (default: " + " ".join(DEFAULT_POINTS) + ")")
     ap.add_argument("--plot", type=Path, help="write the figure here (PNG; its folder is created)")
+    ap.add_argument("--overwrite", action="store_true", help="--plot may replace an existing file")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     points = args.points or [parse_point(p) for p in DEFAULT_POINTS]
+    if args.plot and args.plot.exists() and not args.overwrite:  # said before an hour of points, not after
+        ap.error(f"--plot {args.plot}: the file exists (--overwrite to replace it)")
     try:
         args.out.mkdir(parents=True, exist_ok=True)
         if args.plot:
