@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -67,7 +68,7 @@ def run_point(out: Path, preset: str, it: int, a: int, b: int) -> dict:
         if res.returncode:
             why = (res.stderr.strip().splitlines() or [f"exit status {res.returncode}"])[-1]
             raise PointFailed(f"point {preset}:{it}:{a}:{b} failed: {why}")
-        tmp = p.with_name(p.name + ".tmp")
+        tmp = p.with_name(f"{p.name}.{os.getpid()}.tmp")  # two sweeps into one DIR each write their own
         tmp.write_text(res.stdout)
         tmp.replace(p)  # complete or absent: an interrupted point runs again
     try:
