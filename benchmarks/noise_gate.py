@@ -27,7 +27,7 @@ import sys
 
 import numpy as np
 
-from spikeloop import config, controllers, episode, mpc
+from spikeloop import config, controllers, episode, mpc, network
 from spikeloop.objective import phase_met, targets_v1
 from spikeloop.nodes.options import Parser
 
@@ -87,9 +87,7 @@ class GatedIntoV1(Gated):
     name = "noise-gated-v1"
 
     def held_neurons(self) -> np.ndarray:
-        net = self.net
-        into_v1 = np.isin(net.dst, net.v1) & (net.presyn_weight[net.src] > 0)
-        return np.isin(net.ctrl, net.src[into_v1])
+        return np.isin(self.net.ctrl, network.ctrl_into(self.net, self.net.v1))
 
 
 def bench(presets, seeds, std: float = 1.0, log=None, into_v1: bool = False) -> list[dict]:

@@ -144,6 +144,11 @@ def start_state(cfg: config.Config, net: network.Network, seed: int):
     return m, v0, u0, seen, targets_v1(1 + np.arange(cfg.n_steps), m.k_switch, m.k_end)
 
 
+def fires_dict(counts: np.ndarray) -> dict[str, int]:
+    """One plan's whole-run counts (4,) as Fires.as_dict() names them."""
+    return dict(zip(("v1_i1", "v2_i1", "v1_i2", "v2_i2"), counts.astype(int).tolist()))
+
+
 def search(cfg: config.Config, seed: int, generations: int, restart: int = 0) -> dict:
     """The best plan found for `seed` in `generations` (fewer where one succeeds), its fires and
     its input ("plan", (steps, V_ctrl), to replay it)."""
@@ -165,7 +170,7 @@ def search(cfg: config.Config, seed: int, generations: int, restart: int = 0) ->
         g += 1
     i = int(np.argmax(s))
     return {"preset": cfg.name, "seed": seed, "restart": restart, "success": bool(meets_criterion(c[i][None])[0]),
-            "generations": g, "fires": dict(zip(("v1_i1", "v2_i1", "v1_i2", "v2_i2"), c[i].astype(int).tolist())),
+            "generations": g, "fires": fires_dict(c[i]),
             "reachable": network.reachable(net), "seconds": round(time.perf_counter() - t0, 1), "plan": pop[i]}
 
 
@@ -208,17 +213,11 @@ def pulse_scan(cfg: config.Config, seed: int, neuron: int) -> dict:
             "i1_fires": {f"{a}/{b}": n for (a, b), n in sorted(tally.items())}, "i1_met": heads}
 
 
-def into(net: network.Network, module: np.ndarray) -> list[int]:
-    """The V_ctrl neurons with an excitatory edge into `module`."""
-    ex = ~net.inhibitory[net.src] & np.isin(net.src, net.ctrl) & np.isin(net.dst, module)
-    return sorted(set(net.src[ex].tolist()))
-
-
 def continuations(net: network.Network) -> dict[str, list[int]]:
     """CONTINUATIONS: name -> the V_ctrl neurons driven at u_max in I2 ("into V2": those with an
     excitatory edge into V2; "all but into V1": all but those with one into V1)."""
-    v1, ctrl = into(net, net.v1), net.ctrl.tolist()
-    driven = ([], into(net, net.v2), [j for j in ctrl if j not in v1], ctrl)
+    v1, ctrl = network.ctrl_into(net, net.v1).tolist(), net.ctrl.tolist()
+    driven = ([], network.ctrl_into(net, net.v2).tolist(), [j for j in ctrl if j not in v1], ctrl)
     return dict(zip(CONTINUATIONS, driven))
 
 
@@ -233,7 +232,7 @@ def grid_scan(cfg: config.Config, seed: int, neurons: list[int] | str, levels: i
         raise ScanError(why)
     net = network.generate(cfg, seed)
     if neurons == INTO_V1:
-        neurons = into(net, net.v1)[:2]
+        neurons = network.ctrl_into(net, net.v1)[:2].tolist()
         if not neurons:
             raise ScanError(f"--grid {INTO_V1}: no excitatory edge from V_ctrl into V1")
     bad = [j for j in neurons if j not in net.ctrl]
@@ -282,12 +281,11 @@ def grid_scan(cfg: config.Config, seed: int, neurons: list[int] | str, levels: i
             wins[name] += int(good.sum())
             won |= good
             if c2.size:
-                rank = good * 10 ** 6 + (c2[:, 3] - 2 * c2[:, 2])
-                i = int(np.argmax(rank))
-                if best is None or (bool(good[i]), c2[i, 3] - 2 * c2[i, 2]) > (best["success"], best["i2_margin"]):
-                    best = {"success": bool(good[i]), "i2_margin": int(c2[i, 3] - 2 * c2[i, 2]), "continuation": name,
-                            "fires": dict(zip(("v1_i1", "v2_i1", "v1_i2", "v2_i2"), c2[i].astype(int).tolist())),
-                            "plan": p2[i]}
+                margin = c2[:, 3] - 2 * c2[:, 2]
+                i = int(np.argmax(good * 10 ** 6 + margin))  # a success first, then the largest margin
+                if best is None or (bool(good[i]), margin[i]) > (best["success"], best["i2_margin"]):
+                    best = {"success": bool(good[i]), "i2_margin": int(margin[i]), "continuation": name,
+                            "fires": fires_dict(c2[i]), "plan": p2[i]}
         anyway += int(won.sum())
     return {"preset": cfg.name, "seed": seed, "neurons": neurons, "levels": vals.tolist(), "steps": k,
             "plans": n, "i1_fires": {f"{a}/{b}": c for (a, b), c in sorted(tally.items())}, "i1_met": met,
@@ -414,9 +412,10 @@ def _grid(cfg: config.Config, a) -> int:
             r = grid_scan(cfg, seed, a.grid, a.levels)
         except ScanError as exc:  # into-v1 picks other neurons per seed: this seed's, not the scan's
             net = network.generate(cfg, seed)
-            if a.grid != INTO_V1 or (into(net, net.v1) and not isinstance(exc, GridTooLarge)):
+            ways = network.ctrl_into(net, net.v1)[:2].tolist()
+            if a.grid != INTO_V1 or (ways and not isinstance(exc, GridTooLarge)):
                 raise
-            empty = {"preset": cfg.name, "seed": seed, "neurons": into(net, net.v1)[:2], "levels": [], "steps": 0,
+            empty = {"preset": cfg.name, "seed": seed, "neurons": ways, "levels": [], "steps": 0,
                      "plans": 0, "i1_fires": {}, "i1_met": 0, "continuations": {}, "successes": {}, "any": 0,
                      "best": None, "not_scanned": str(exc)}
             return json.dumps(empty) if a.json else f"seed {seed}: not scanned: {exc}"

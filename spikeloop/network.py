@@ -173,6 +173,12 @@ def public(net: Network) -> Network:
                    src=np.zeros(0, dtype=np.int64), dst=np.zeros(0, dtype=np.int64), i_ex=0.0, i_in=0.0)
 
 
+def ctrl_into(net: Network, module: np.ndarray) -> np.ndarray:
+    """The V_ctrl neurons with an excitatory edge into `module`, sorted."""
+    exc = (net.presyn_weight[net.src] > 0) & np.isin(net.src, net.ctrl) & np.isin(net.dst, module)
+    return np.unique(net.src[exc])
+
+
 def reachability(net: Network) -> dict[str, str]:
     """How V_ctrl reaches each target module through excitatory edges.
 
@@ -194,11 +200,9 @@ def reachability(net: Network) -> dict[str, str]:
         nxt[dst[frontier[src]]] = True
         frontier = nxt & ~seen
         seen |= nxt
-    direct = np.zeros(net.n, dtype=bool)
-    direct[dst[ctrl[src]]] = True
     out = {}
     for name, idx in (("v1", net.v1), ("v2", net.v2)):
-        out[name] = "direct" if direct[idx].any() else "indirect" if seen[idx].any() else "none"
+        out[name] = "direct" if ctrl_into(net, idx).size else "indirect" if seen[idx].any() else "none"
     return out
 
 

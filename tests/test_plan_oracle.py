@@ -125,12 +125,12 @@ def test_the_grid_into_v1_scans_the_ways_into_v1_on_as_many_levels_as_fit(capsys
     monkeypatch.setattr(plan_oracle, "GRID_MAX", 1 << 16)  # 4^8 or 2^16 plans over the 8 steps of I1
     for seed, ways in ((1, [2]), (2, [0, 1, 4])):  # one way into V1, and three (the first two scanned)
         net = network.generate(cfg, seed)
-        assert plan_oracle.into(net, net.v1) == ways
+        assert network.ctrl_into(net, net.v1).tolist() == ways
         r = plan_oracle.grid_scan(cfg, seed, plan_oracle.INTO_V1)
         assert r["neurons"] == ways[:2] and r["plans"] == 1 << 16, r["plans"]
         assert len(r["levels"]) == {1: 4, 2: 2}[len(r["neurons"])], r["levels"]
     net = network.generate(config.load("paper-n30"), 31)
-    assert plan_oracle.into(net, net.v1) == []
+    assert network.ctrl_into(net, net.v1).tolist() == []
     assert plan_oracle.main(["paper-n30", "--seeds", "31:32", "--grid", "into-v1"]) == 0
     assert "seed 31: not scanned: --grid into-v1: no excitatory edge from V_ctrl into V1" in capsys.readouterr().out
 
