@@ -13,12 +13,19 @@ Channels (see :class:`Keys`, prefix ``spikeloop`` by default)::
     <prefix>/<node>/diagnostics   Diagnostics  any other node's counters
     <prefix>/events               Event        any node
     <prefix>/plant/runinfo        RunInfo      once at start, and a queryable
-    <prefix>/alive/<node>                      liveliness tokens
+    <prefix>/alive/<node>/<run_id>             liveliness tokens (``<prefix>/alive/<node>``
+                                               for a node bound to no run: view, replay)
 
 Steps count simulation steps from the start of initialisation;
 ``time_ms = (step - init_steps) * dt`` is negative during initialisation and
 0 when control starts. Messages carry no sequence number: the recorder detects
 loss from ``step`` continuity.
+
+Every message ends with ``run_id``: the plant mints one when it starts
+(:func:`new_run_id`: the network fingerprint and a random part), serves it in
+RunInfo and stamps it on all it publishes; the controller and the recorder
+bind to the first run they accept, stamp it on theirs, and treat a sample of
+any other run as a second plant's: counted, never applied or written.
 
 Payloads are ROS 2 CDR (little endian, header ``00 01 00 00``), so MCAP files
 record them with message encoding ``cdr`` and ``ros2msg`` schemas that any ROS 2
@@ -55,7 +62,7 @@ from .codec import (
     schema_text,
     zenoh_encoding,
 )
-from .keys import DEFAULT_PREFIX, Keys
+from .keys import DEFAULT_PREFIX, Keys, new_run_id
 from .names import MESSAGE_ENCODING, RUN_METADATA, RUN_OVER, SUMMARY_TAG, EventKind, NodeName
 from .types import ALL_TYPES, BY_SCHEMA_NAME, Currents, Diagnostics, Event, Plan, Potentials, RunInfo
 
@@ -85,6 +92,7 @@ __all__ = [
     "decode",
     "decode_any",
     "encode",
+    "new_run_id",
     "schema_from_encoding",
     "schema_record",
     "schema_text",

@@ -356,11 +356,7 @@ class _Layout(NamedTuple):
     shape_problem: Callable[[dict[str, Any]], str | None] | None
 
 
-def _build_layout(cls: type) -> _Layout:
-    parsed = _parse_definition(cls.MSG_DEFINITION)
-    declared = tuple(f.name for f in fields(cls))
-    if tuple(f.name for f in parsed) != declared:
-        raise TypeError(f"{cls.__name__}: fields {declared} do not match its definition")
+def _layout_of(parsed: tuple[_Field, ...], same_length: tuple[str, ...], shape_problem) -> _Layout:
     writers, readers = [], []
     for f in parsed:
         if f.kind == "string":
@@ -369,7 +365,32 @@ def _build_layout(cls: type) -> _Layout:
         else:
             writers.append(_array_writer(f) if f.is_sequence else _scalar_writer(f))
             readers.append(_array_reader(f) if f.is_sequence else _scalar_reader(f))
-    return _Layout(parsed, tuple(writers), tuple(readers), cls.SAME_LENGTH, cls.shape_problem)
+    return _Layout(parsed, tuple(writers), tuple(readers), same_length, shape_problem)
+
+
+def _build_layout(cls: type) -> _Layout:
+    parsed = _parse_definition(cls.MSG_DEFINITION)
+    declared = tuple(f.name for f in fields(cls))
+    if tuple(f.name for f in parsed) != declared:
+        raise TypeError(f"{cls.__name__}: fields {declared} do not match its definition")
+    return _layout_of(parsed, cls.SAME_LENGTH, cls.shape_problem)
+
+
+@functools.cache
+def _older_layout(cls: type, definition: str) -> _Layout | None:
+    """The layout of an older definition of ``cls`` (a recording's schema text), or None when it is not
+    one: fields are only appended, so an older definition's fields are a leading part of today's."""
+    try:
+        parsed = _parse_definition(definition)
+    except (TypeError, ValueError):
+        return None
+    current = _LAYOUTS[cls].fields
+    if not parsed or parsed != current[: len(parsed)]:
+        return None
+    names = {f.name for f in parsed}
+    if not set(cls.SAME_LENGTH) <= names:
+        return None
+    return _layout_of(parsed, cls.SAME_LENGTH, cls.shape_problem)
 
 
 _LAYOUTS = {cls: _build_layout(cls) for cls in ALL_TYPES}
@@ -415,14 +436,22 @@ def encode(msg: Any) -> bytes:
     return b"".join(out)
 
 
-def decode(data: bytes | bytearray | memoryview, cls: type, *, encoding: Any = None) -> Any:
+def decode(data: bytes | bytearray | memoryview, cls: type, *, encoding: Any = None, definition: str | None = None) -> Any:
     """Deserialize CDR bytes into a message of type ``cls``.
 
     ``encoding`` is the transport's claim about the payload (a zenoh
     Encoding or its string form); when given it must name ``cls``, else
-    DecodeError reason "encoding". Raises only DecodeError for bad bytes.
+    DecodeError reason "encoding". ``definition`` is the schema text the bytes
+    were written with (a recording's), when it may be an older one of ``cls``:
+    the fields it lacks take their defaults; one that is no older form of
+    ``cls`` is DecodeError reason "schema". Raises only DecodeError for bad bytes.
     """
     layout = _layout(cls)
+    if definition is not None and definition != cls.MSG_DEFINITION:
+        older = _older_layout(cls, definition)
+        if older is None:
+            raise DecodeError("schema", f"the recorded definition of {cls.SCHEMA_NAME} is no older form of today's")
+        layout = older
     if encoding is not None:
         claimed = schema_from_encoding(encoding)
         if claimed != cls.SCHEMA_NAME:
@@ -450,15 +479,17 @@ def decode(data: bytes | bytearray | memoryview, cls: type, *, encoding: Any = N
         problem = _same_length_problem(cls, layout, dict(zip((f.name for f in layout.fields), values)))
         if problem:
             raise DecodeError("mismatch", problem)
-    return cls(*values)
+    if len(values) == len(_LAYOUTS[cls].fields):
+        return cls(*values)
+    return cls(**{f.name: v for f, v in zip(layout.fields, values)})
 
 
-def decode_any(schema_name: str, data: bytes | bytearray | memoryview) -> Any:
-    """Deserialize a payload whose schema is known by name, e.g. from MCAP."""
+def decode_any(schema_name: str, data: bytes | bytearray | memoryview, definition: str | None = None) -> Any:
+    """Deserialize a payload whose schema is known by name (and maybe its text), e.g. from MCAP."""
     cls = BY_SCHEMA_NAME.get(schema_name)
     if cls is None:
         raise DecodeError("schema", f"unknown schema {schema_name!r}")
-    return decode(data, cls)
+    return decode(data, cls, definition=definition)
 
 
 def schema_text(cls: type) -> str:

@@ -7,6 +7,10 @@ and types here are a public contract and must not change silently.
 
 Arrays may be given as anything numpy accepts; decoded messages always hold
 writeable numpy arrays that the receiver owns.
+
+Every type ends with ``run_id``, the run the sample belongs to. Fields are only
+ever appended: a recording made with an older definition (a leading part of
+today's fields) still decodes, the fields it lacks taking their defaults.
 """
 
 from __future__ import annotations
@@ -70,11 +74,15 @@ class Potentials(_Message):
         "float64 time_ms\n"
         "# One value per neuron, in mV, indexed by neuron id.\n"
         "float64[] v\n"
+        "# The run this sample belongs to (RunInfo.run_id, minted by the plant at start); a node bound to\n"
+        "# one run treats any other as a second plant. Empty in recordings made before run ids.\n"
+        "string run_id\n"
     )
 
     step: int
     time_ms: float
     v: np.ndarray
+    run_id: str = ""
 
 
 @dataclass(eq=False)
@@ -93,6 +101,9 @@ class Currents(_Message):
         "float64[] amplitude\n"
         "# Wall time the controller spent computing this input, in ms.\n"
         "float64 solve_ms\n"
+        "# The run this sample belongs to (RunInfo.run_id, minted by the plant at start); a node bound to\n"
+        "# one run treats any other as a second plant. Empty in recordings made before run ids.\n"
+        "string run_id\n"
     )
     SAME_LENGTH: ClassVar[tuple[str, ...]] = ("neurons", "amplitude")
 
@@ -100,6 +111,7 @@ class Currents(_Message):
     neurons: np.ndarray = field(default_factory=_empty_u4)
     amplitude: np.ndarray = field(default_factory=_empty_f8)
     solve_ms: float = 0.0
+    run_id: str = ""
 
 
 @dataclass(eq=False)
@@ -116,6 +128,9 @@ class Diagnostics(_Message):
         "# Counter names and values, pairwise; same length.\n"
         "string[] names\n"
         "uint64[] counts\n"
+        "# The run this sample belongs to (RunInfo.run_id, minted by the plant at start); a node bound to\n"
+        "# one run treats any other as a second plant. Empty in recordings made before run ids.\n"
+        "string run_id\n"
     )
     SAME_LENGTH: ClassVar[tuple[str, ...]] = ("names", "counts")
 
@@ -124,6 +139,7 @@ class Diagnostics(_Message):
     node: str
     names: list[str] = field(default_factory=list)
     counts: np.ndarray = field(default_factory=_empty_u8)
+    run_id: str = ""
 
 
 @dataclass(eq=False)
@@ -141,6 +157,9 @@ class Event(_Message):
         "string kind\n"
         "# Free-form human-readable description.\n"
         "string detail\n"
+        "# The run this sample belongs to (RunInfo.run_id, minted by the plant at start); a node bound to\n"
+        "# one run treats any other as a second plant. Empty in recordings made before run ids.\n"
+        "string run_id\n"
     )
 
     step: int
@@ -148,6 +167,7 @@ class Event(_Message):
     node: str
     kind: str
     detail: str = ""
+    run_id: str = ""
 
 
 @dataclass(eq=False)
@@ -166,6 +186,9 @@ class RunInfo(_Message):
         "uint64 seed\n"
         "# spikeloop version that produced the run.\n"
         "string version\n"
+        "# The run this sample belongs to (RunInfo.run_id, minted by the plant at start); a node bound to\n"
+        "# one run treats any other as a second plant. Empty in recordings made before run ids.\n"
+        "string run_id\n"
     )
 
     config_json: str
@@ -173,6 +196,7 @@ class RunInfo(_Message):
     fingerprint: str
     seed: int
     version: str
+    run_id: str = ""
 
 
 @dataclass(eq=False)
@@ -199,6 +223,9 @@ class Plan(_Message):
         "float64 solve_ms\n"
         "# The sender's plan counter, increasing.\n"
         "uint64 plan_id\n"
+        "# The run this sample belongs to (RunInfo.run_id, minted by the plant at start); a node bound to\n"
+        "# one run treats any other as a second plant. Empty in recordings made before run ids.\n"
+        "string run_id\n"
     )
 
     made_at: int
@@ -208,6 +235,7 @@ class Plan(_Message):
     amplitudes: np.ndarray = field(default_factory=_empty_f8)
     solve_ms: float = 0.0
     plan_id: int = 0
+    run_id: str = ""
 
     @staticmethod
     def shape_problem(values: dict) -> str | None:

@@ -128,6 +128,8 @@ class Loop:
         except DecodeError as exc:
             self.node.reject(m.key, f"decode_{exc.reason}")
             return latest
+        if self.node.foreign(m.key, pot.run_id, "potentials"):
+            return latest
         step = int(pot.step)
         why = (
             "wrong_size" if pot.v.shape != (self.net.n,) else
@@ -177,6 +179,8 @@ class Loop:
             return None
         if ev.node != NodeName.PLANT or ev.kind not in RUN_OVER:
             return None
+        if self.node.foreign(m.key, ev.run_id, "events"):  # another run's end is not this one's
+            return None
         self.node.log(f"plant {ev.kind} at step {ev.step}; answered {self.acted} control steps")
         runtime.mark_finished()
         if self.anytime and self.answers:
@@ -184,6 +188,18 @@ class Loop:
         self.node.step, self.node.time_ms = int(ev.step), float(ev.time_ms)
         self.node.publish_counters(force=True)
         return 1 if ev.kind == EventKind.ERROR or self.planner_failed else 0
+
+    def plant_token(self, m: runtime.Received) -> int | None:
+        """The exit status if this plant token's going ends the run (the run's plant went away), else None."""
+        _, run = self.node.keys.parse_alive(m.key) or ("", "")
+        if run != self.node.run_id:
+            if m.kind == zenoh.SampleKind.PUT:
+                self.node.foreign(m.key, run, "a plant")
+            return None
+        if m.kind != zenoh.SampleKind.DELETE:
+            return None
+        self.node.log(f"error: the plant went away after {self.acted} control steps, before its end event")
+        return 1
 
     # seconds between idle() calls while no message arrives (None: never)
     tick_s: float | None = None
@@ -206,9 +222,8 @@ class Loop:
                     node.log(f"stopped by signal after {self.acted} control steps")
                     node.publish_counters(force=True)
                     return 1 if self.planner_failed else 0
-                if m.tag == "plant" and m.kind == zenoh.SampleKind.DELETE:
-                    node.log(f"error: the plant went away after {self.acted} control steps, before its end event")
-                    return 1
+                if m.tag == "plant" and (status := self.plant_token(m)) is not None:
+                    return status
                 if m.tag == "events" and (status := self.plant_over(m)) is not None:
                     return status
                 if m.tag == "potentials":
@@ -331,6 +346,7 @@ def main(args: argparse.Namespace) -> int:
             info = runinfo.plant_runinfo(node.session, node.keys, args, node.stop, node.reject, node.log, own=OWN)
             if isinstance(info, int):
                 return info
+            node.run_id = info.run_id
             other = runinfo.other_node(node.session, node.keys, NodeName.CONTROLLER)
             if other:  # the plant would apply whichever answered a step first
                 node.log(f"error: a controller is already running on prefix {node.keys.prefix} (its liveliness "
@@ -358,18 +374,24 @@ def main(args: argparse.Namespace) -> int:
             loop = (PlanLoop if cfgmod.plant_executes(cfg, policy) else Loop)(node, cfg, net, ctl)
             node.subscribe(node.keys.potentials, "potentials")
             node.subscribe(node.keys.events, "events")
-            node.watch(node.keys.alive(NodeName.PLANT), "plant")
+            node.watch(node.keys.alive_any(NodeName.PLANT), "plant")
             if hasattr(ctl, "cancelled"):
                 # A long first solve blocks the loop that would read the plant's going in the inbox:
                 # it gives way to that as it does to Ctrl-C, and the loop then reports it.
                 gone = threading.Event()
                 node.hold(node.session.liveliness().declare_subscriber(
-                    node.keys.alive(NodeName.PLANT), lambda s: s.kind == zenoh.SampleKind.DELETE and gone.set()))
+                    node.keys.alive(NodeName.PLANT, info.run_id), lambda s: s.kind == zenoh.SampleKind.DELETE and gone.set()))
                 ctl.cancelled = lambda: node.stop.is_set() or gone.is_set()
+            # The plant answered seconds ago: one that has gone since, and another run started on the
+            # prefix, must not be taken for it (its going is only seen from now on, by the watch above).
+            if (why := runinfo.plant_of_run_gone(node.session, node.keys, info)) is not None:
+                node.log(f"error: {why}")
+                return 1
             # Only now: the plant starts stepping when it sees this token, and the
             # subscriber above must already exist so that no potentials are missed.
             node.declare_alive()
-            node.log(f"controlling network {info.fingerprint} (seed {info.seed}) with {getattr(ctl, 'name', args.controller)}")
+            node.log(f"controlling network {info.fingerprint} (seed {info.seed}, run {info.run_id}) with "
+                     f"{getattr(ctl, 'name', args.controller)}")
             return loop.run()
         finally:
             for close in closers:

@@ -22,7 +22,7 @@ import numpy as np
 import zenoh
 
 from spikeloop.messages import SUMMARY_TAG, Currents, DecodeError, Event, EventKind, NodeName, Plan, Potentials, RunInfo, decode, encode
-from spikeloop.messages import zenoh_encoding
+from spikeloop.messages import new_run_id, zenoh_encoding
 from spikeloop import __version__
 from spikeloop import config as cfgmod
 from spikeloop import safety
@@ -77,12 +77,15 @@ STOP_GRACE_S = 0.3
 
 
 def run_info(cfg, net, seed: int) -> RunInfo:
-    """What the plant tells the bus it runs; a private plant (plant.private) withholds its network,
-    its neurons' parameters and its seed (see spikeloop.config.PRIVATE_FIELDS)."""
+    """What the plant tells the bus it runs, under a run id of its own; a private plant (plant.private)
+    withholds its network, its neurons' parameters and its seed (see spikeloop.config.PRIVATE_FIELDS)."""
     if not cfg.plant.private:
-        return RunInfo(cfg.to_json(), json.dumps(net.to_dict(), sort_keys=True), net.fingerprint(), seed, __version__)
-    shown = public(net)
-    return RunInfo(cfgmod.public_json(cfg), json.dumps(shown.to_dict(), sort_keys=True), shown.fingerprint(), 0, __version__)
+        shown, cfg_json = net, cfg.to_json()
+    else:
+        shown, cfg_json, seed = public(net), cfgmod.public_json(cfg), 0
+    fingerprint = shown.fingerprint()
+    return RunInfo(cfg_json, json.dumps(shown.to_dict(), sort_keys=True), fingerprint, seed, __version__,
+                   new_run_id(fingerprint))
 
 
 class PlantNode:
@@ -116,6 +119,7 @@ class PlantNode:
         self.last: tuple[int, np.ndarray, float] | None = None  # the latest accepted input (realtime hold)
         self.step = 0
         self.runinfo = run_info(cfg, net, int(self.args.seed))
+        node.run_id = self.runinfo.run_id
         self.runinfo_bytes = encode(self.runinfo)
         self.executor: PlanExecutor | None = None
         self.start_wait_ms: float | None = None  # clock.start_on_plan: the wait for the first plan
@@ -214,7 +218,11 @@ class PlantNode:
 
     def handle(self, m: runtime.Received) -> None:
         if m.tag == "alive":
-            node = m.key.rsplit("/", 1)[-1]
+            node, run = self.keys.parse_alive(m.key) or ("", "")
+            if node in (NodeName.CONTROLLER, NodeName.RECORDER) and run != self.node.run_id:
+                if m.kind == zenoh.SampleKind.PUT:
+                    self.node.foreign(m.key, run, f"a {node}")  # bound to another plant's run: not ours
+                return
             if m.kind == zenoh.SampleKind.PUT:
                 self.alive.add(node)
                 if node == NodeName.CONTROLLER:
@@ -240,6 +248,8 @@ class PlantNode:
             msg = decode(m.payload, Currents, encoding=m.encoding)
         except DecodeError as exc:
             self.reject(m.key, f"decode_{exc.reason}", None)
+            return
+        if self.node.foreign(m.key, msg.run_id, "currents"):
             return
         verdict = safety.validate(msg, self.spec, self.step, self.accepted)
         if not isinstance(verdict, str) or verdict == "past_step":
@@ -391,6 +401,8 @@ class PlantNode:
         except DecodeError as exc:
             self.reject(m.key, f"decode_{exc.reason}", None)
             return
+        if self.node.foreign(m.key, msg.run_id, "plans"):
+            return
         verdict = safety.validate_plan(msg, self.spec, self.step, self.last_step)
         if isinstance(verdict, str):
             if verdict == "past_step":
@@ -460,7 +472,7 @@ class PlantNode:
         self.event(EventKind.START, json.dumps({"clock": cfg.clock.mode, "n_steps": cfg.n_steps, "init_steps": self.init_steps}))
         self.log(
             f"stepping: {self.init_steps} init + {cfg.n_steps} control steps, clock {cfg.clock.mode}, "
-            f"network {self.net.fingerprint()} (seed {self.args.seed})"
+            f"network {self.net.fingerprint()} (seed {self.args.seed}), run {self.node.run_id}"
         )
 
     def take_step(self, s: int, take_at: float | None, init_cur, counters) -> None:

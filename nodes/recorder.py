@@ -10,7 +10,9 @@ The run itself (resolved config, network, fingerprint, seed) is asked from the
 plant and written as metadata "spikeloop.run" plus the attachments
 config.json and network.json, so the file alone suffices to re-simulate.
 
-A sample that is not a valid message of the schema its encoding names (or
+Only the run the recorder joined is written: a valid message of another run
+(its run_id: a second plant on the prefix, a replay) is counted as
+foreign_run and left out.  A sample that is not a valid message of the schema its encoding names (or
 names none) is still recorded, and counted per reason: the counters go out as
 Diagnostics on ``<prefix>/recorder/diagnostics``, and so into the file.
 
@@ -122,8 +124,19 @@ class RecordingWriter:
             self.sequence[cid] = 0
         return cid
 
-    def add(self, topic: str, encoding: str, data: bytes, log_ns: int, pub_ns: int | None) -> tuple[object, str | None]:
-        """Record one sample as it came; returns (the decoded message or None, why it is invalid or None)."""
+    def add(self, topic: str, encoding: str, data: bytes, log_ns: int, pub_ns: int | None,
+            run_id: str | None = None) -> tuple[object, str | None]:
+        """Record one sample as it came, unless it is a message of a run other than `run_id` (when given):
+        returns (the decoded message or None, why it is invalid (FOREIGN: not written) or None)."""
+        cls = BY_SCHEMA_NAME.get(schema_from_encoding(encoding) or "")
+        msg, bad = None, "encoding"
+        if cls is not None:
+            try:
+                msg, bad = decode(data, cls), None
+            except DecodeError as exc:
+                bad = f"decode_{exc.reason}"
+        if msg is not None and run_id is not None and msg.run_id != run_id:
+            return msg, FOREIGN
         cid = self.channel(topic, encoding)
         self.sequence[cid] += 1
         self.writer.add_message(
@@ -132,13 +145,8 @@ class RecordingWriter:
         )
         self.messages += 1
         self.unflushed += 1
-        cls = BY_SCHEMA_NAME.get(schema_from_encoding(encoding) or "")
-        if cls is None:
-            return None, "encoding"
-        try:
-            msg = decode(data, cls)
-        except DecodeError as exc:
-            return None, f"decode_{exc.reason}"
+        if bad:
+            return None, bad
         if cls is Potentials:
             self.tracks.setdefault(topic, StepTrack()).see(int(msg.step))
         return msg, None
@@ -162,6 +170,7 @@ class RecordingWriter:
                 "seed": str(info.seed),
                 "prefix": prefix,
                 "version": info.version,
+                "run_id": info.run_id,
                 "started_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             },
         )
@@ -186,6 +195,9 @@ class RecordingWriter:
         log(f"wrote {self.path}")
         return True
 
+
+# Why add() did not write a sample: a valid message of another run.
+FOREIGN = "foreign_run"
 
 # On a signal, how long to wait for the plant's last samples and its "stopped" event.
 SIGNAL_WAIT_S = 3.0
@@ -238,6 +250,15 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
     info = runinfo.plant_runinfo(node.session, keys, args, node.stop, node.reject, node.log)
     if isinstance(info, int):
         return info
+    node.run_id = info.run_id
+    other = runinfo.other_node(node.session, keys, NODE)
+    if other:  # two files of one run, each missing what the other's start delayed
+        node.log(f"error: a recorder is already running on prefix {keys.prefix} (its liveliness token {other} is "
+                 "there); refusing to record a second copy")
+        return 1
+    if (why := runinfo.plant_of_run_gone(node.session, keys, info)) is not None:
+        node.log(f"error: {why}")
+        return 1
     rec.run_info(info, args.prefix)
     # Peers link pairwise: seeing the controller's token means its currents
     # reach this session directly, not only the plant's.  The plant starts
@@ -245,7 +266,10 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
     need = [n for n in (args.wait_for or [NodeName.CONTROLLER]) if n != "none"]
     if need:
         node.log(f"waiting for {', '.join(need)} (up to {args.wait_timeout:g} s)")
-        missing = runtime.wait_for_tokens(node.session, keys, need, args.wait_timeout, node.stop)
+        missing = wait_for_run(node, info, need)
+        if isinstance(missing, str):
+            node.log(f"error: {missing}")
+            return 1
         if node.stop.is_set():
             node.log("stopped by signal before the run started; the recording holds no steps")
             return 0
@@ -254,6 +278,20 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
             return 1
     node.declare_alive()
     return None
+
+
+def wait_for_run(node: runtime.Node, info, need: list[str]) -> list[str] | str:
+    """Wait for the run's nodes named in `need`: those still missing at the timeout, or why the run
+    is over already (its plant went away meanwhile: the nodes it waited for would join another run)."""
+    deadline = time.monotonic() + node.args.wait_timeout
+    while True:
+        left = deadline - time.monotonic()
+        missing = runtime.wait_for_tokens(node.session, node.keys, need, min(1.0, max(0.0, left)), node.stop,
+                                          run_id=info.run_id)
+        if not missing or node.stop.is_set() or left <= 0:
+            return missing
+        if (why := runinfo.plant_of_run_gone(node.session, node.keys, info)) is not None:
+            return why
 
 
 class Session:
@@ -266,7 +304,11 @@ class Session:
         self.plant_gone = False
 
     def record(self, m: runtime.Received):
-        msg, bad = self.rec.add(m.key, m.encoding, m.payload, m.recv_ns, m.sent_ns)
+        """Write one sample, unless it is a message of another run; returns the message (None if not one of ours)."""
+        msg, bad = self.rec.add(m.key, m.encoding, m.payload, m.recv_ns, m.sent_ns, self.node.run_id)
+        if bad == FOREIGN:
+            self.node.foreign(m.key, msg.run_id)
+            return None
         if bad:
             self.node.reject(m.key, bad)
         return msg
@@ -278,6 +320,11 @@ class Session:
             self.finish_at = time.monotonic() + (0.0 if self.plant_gone else SIGNAL_WAIT_S)
 
     def plant_liveliness(self, m: runtime.Received) -> None:
+        _, run = self.keys.parse_alive(m.key) or ("", "")
+        if run != self.node.run_id:
+            if m.kind == zenoh.SampleKind.PUT:
+                self.node.foreign(m.key, run, "a plant")
+            return
         if m.kind != zenoh.SampleKind.DELETE:
             return
         self.plant_gone = True
@@ -322,8 +369,9 @@ class Session:
         lost = sum(t.lost for t in rec.tracks.values())
         now, step = time.time_ns(), node.step or 0
         diag = node.counters.message(step, node.time_ms)
+        diag.run_id = node.run_id
         rec.add(self.keys.diagnostics_of(NODE), str(zenoh_encoding(Diagnostics)), encode(diag), now, now)
-        ev = Event(step, node.time_ms, NODE, EventKind.CONTINUITY, json.dumps(report, sort_keys=True))
+        ev = Event(step, node.time_ms, NODE, EventKind.CONTINUITY, json.dumps(report, sort_keys=True), node.run_id)
         rec.add(self.keys.events, str(zenoh_encoding(Event)), encode(ev), now, now)
         node.log(f"finished ({self.why}): {rec.messages} messages, {lost} potentials steps lost, "
                  f"counters {json.dumps(node.counters.counts)}; {json.dumps(report)}")
@@ -332,7 +380,7 @@ class Session:
 def record_run(node: runtime.Node, rec: "RecordingWriter") -> int:
     """Record until the plant ends the run; returns the exit status."""
     node.subscribe(node.keys.all, "data")
-    node.watch(node.keys.alive(NodeName.PLANT), "plant")
+    node.watch(node.keys.alive_any(NodeName.PLANT), "plant")
     status = start(node, rec)
     if status is not None:
         return status

@@ -33,7 +33,7 @@ import zenoh
 from spikeloop import messages
 from spikeloop.messages import (BY_SCHEMA_NAME, RUN_METADATA, RUN_OVER, Currents, DecodeError, Event, EventKind, Keys,
                                 NodeName, Potentials, RunInfo)
-from spikeloop.messages import decode, encode
+from spikeloop.messages import decode, encode, new_run_id
 from spikeloop import config as sl_config
 
 from . import options, runtime
@@ -102,6 +102,13 @@ def rewrite_prefix(topic: str, old: str, new: str) -> str:
     if topic == old or topic.startswith(old + "/"):
         return new + topic[len(old) :]
     return topic
+
+
+def recorded_fingerprint(rec: RecordingReader) -> str:
+    try:
+        return rec.run().fingerprint
+    except RecordingError:
+        return ""
 
 
 def recorded_prefix(rec: RecordingReader) -> str | None:
@@ -198,21 +205,45 @@ def wait_for_subscribers(node: runtime.Node, pubs: Publishers) -> None:
         node.log(f"warning: no subscriber for {', '.join(missing)} after {args.wait_timeout:g} s; replaying anyway")
 
 
-def send(plan: list[Record], pub_of: list, encodings: list, args: argparse.Namespace, stop: threading.Event) -> tuple[int, int]:
+def restamp(r: Record, run_id: str) -> bytes:
+    """The recorded sample as the replay publishes it: a spikeloop message under the replay's own run
+    id (so no live node takes it for its run's); anything else byte for byte as recorded."""
+    try:
+        msg = r.decode()
+    except DecodeError:
+        return r.data
+    if msg is None:
+        return r.data
+    msg.run_id = run_id
+    return encode(msg)
+
+
+def live_run(node: runtime.Node) -> str | None:
+    """Why this prefix is taken: a live plant announces a run on it (its token), or None."""
+    tokens = runtime.alive_tokens(node.session, node.keys, NodeName.PLANT)
+    if not tokens:
+        return None
+    runs = ", ".join(sorted(run or "no run id" for _, run in tokens))
+    return (f"a live run is on prefix {node.keys.prefix} (plant of run {runs}): replaying into it would mix a "
+            "recording into that run; give another --prefix")
+
+
+def send(plan: list[Record], payloads: list[bytes], pub_of: list, encodings: list, args: argparse.Namespace,
+         stop: threading.Event) -> tuple[int, int]:
     """Publish the plan with its recorded timing (scaled by --rate), once or in a loop; (samples, rounds)."""
     scale = 0.0 if args.as_fast_as_possible else 1.0 / (args.rate or 1.0)
     base = plan[0].log_time
     sent, rounds = 0, 0
     while not stop.is_set():
         t0 = time.monotonic()
-        for r, pub, enc in zip(plan, pub_of, encodings):
+        for r, data, pub, enc in zip(plan, payloads, pub_of, encodings):
             if scale:
                 delay = t0 + (r.log_time - base) * 1e-9 * scale - time.monotonic()
                 if delay > 0 and stop.wait(delay):
                     break
             elif stop.is_set():
                 break
-            pub.put(r.data, encoding=enc)
+            pub.put(data, encoding=enc)
             sent += 1
         rounds += 1
         if not args.loop:
@@ -249,14 +280,24 @@ def replay(rec: RecordingReader, args: argparse.Namespace) -> int:
         return 2
     encodings = [zenoh_encoding_of(r) for r in plan]
     with runtime.Node(NODE, args, prefix=new) as node:
+        if (why := live_run(node)) is not None:
+            log(f"error: {why}")
+            return 2
+        node.run_id = new_run_id(recorded_fingerprint(rec))
+        payloads = [restamp(r, node.run_id) for r in plan]
         pubs = Publishers(node.session)
         pub_of = [pubs.get(key) for key in out_keys]
         node.declare_alive()
         wait_for_subscribers(node, pubs)
+        # again: a plant linked to this session only while it waited (gossip) is found now
+        if (why := live_run(node)) is not None:
+            log(f"error: {why}")
+            return 2
         t_begin = time.monotonic()
-        sent, rounds = send(plan, pub_of, encodings, args, node.stop)
+        sent, rounds = send(plan, payloads, pub_of, encodings, args, node.stop)
         wall = time.monotonic() - t_begin
-        log(f"replayed {sent} samples on {len(pubs.pubs)} keys in {wall:.3f} s ({rounds} round(s), prefix {new})")
+        log(f"replayed {sent} samples on {len(pubs.pubs)} keys in {wall:.3f} s ({rounds} round(s), prefix {new}, "
+            f"as run {node.run_id})")
         if args.linger > 0:
             time.sleep(args.linger)
         return 0
@@ -285,7 +326,8 @@ def served_runinfo(rec: RecordingReader, args: argparse.Namespace) -> RunInfo:
         (sec, key), value = sl_config.parse_override(text)
         data.setdefault(sec, {})[key] = value
     cfg = sl_config.from_dict(data)
-    return RunInfo(cfg.to_json(), info.network_json, info.fingerprint, info.seed, info.version)
+    return RunInfo(cfg.to_json(), info.network_json, info.fingerprint, info.seed, info.version,
+                   new_run_id(info.fingerprint))
 
 
 STOPPED_BY_SIGNAL = "stopped by signal"
@@ -365,7 +407,8 @@ def spawn_controller(node: runtime.Node, listen: list[str]) -> subprocess.Popen:
 def controller_ready(node: runtime.Node, pot_pub) -> bool:
     """Whether a controller's token and its potentials subscriber showed up within --wait-timeout."""
     args, stop = node.args, node.stop
-    missing = runtime.wait_for_tokens(node.session, node.keys, [NodeName.CONTROLLER], args.wait_timeout, stop)
+    missing = runtime.wait_for_tokens(node.session, node.keys, [NodeName.CONTROLLER], args.wait_timeout, stop,
+                                      run_id=node.run_id)
     deadline = time.monotonic() + args.wait_timeout
     while not pot_pub.matching_status.matching and time.monotonic() < deadline and not stop.is_set():
         stop.wait(0.02)
@@ -378,7 +421,7 @@ def recorded_steps(feed, recorded_keys: Keys) -> list[int]:
     for r, _ev in feed:
         if r.topic == recorded_keys.potentials and r.schema_name == Potentials.SCHEMA_NAME:
             try:
-                steps.append(int(decode(r.data, Potentials).step))
+                steps.append(int(r.decode().step))
             except DecodeError:
                 continue
     return list(dict.fromkeys(steps))
@@ -392,7 +435,7 @@ def end_without_plant(node: runtime.Node, pubs: Publishers, steps: list[int], k0
     step = last + 1
     node.log(f"the recording ends at plant step {last} without the plant's end event (cut short): "
              "the replayed plant stops the run there")
-    ev = Event(step, (step - k0) * dt, NodeName.PLANT, EventKind.STOPPED, "replay: the recording ends here")
+    ev = Event(step, (step - k0) * dt, NodeName.PLANT, EventKind.STOPPED, "replay: the recording ends here", node.run_id)
     pubs.get(node.keys.events).put(encode(ev), encoding=messages.zenoh_encoding(Event))
 
 
@@ -403,12 +446,12 @@ def feed_lockstep(node: runtime.Node, feed, pubs: Publishers, recorded_keys: Key
     for r, _ev in feed:
         if node.stop.is_set():
             return STOPPED_BY_SIGNAL
-        data = info_bytes if r.topic == recorded_keys.runinfo else r.data
+        data = info_bytes if r.topic == recorded_keys.runinfo else restamp(r, node.run_id)
         pubs.get(rewrite_prefix(r.topic, old, new)).put(data, encoding=zenoh_encoding_of(r))
         if r.topic != recorded_keys.potentials or r.schema_name != Potentials.SCHEMA_NAME:
             continue
         try:
-            step = int(decode(r.data, Potentials).step)
+            step = int(r.decode().step)
         except DecodeError:
             continue
         if k0 <= step < k0 + n_steps and (failure := _await_currents(node, live, step, node.args.step_timeout)):
@@ -436,9 +479,13 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
     child, live, failure, wall = None, {}, None, 0.0
     with runtime.Node(NODE, args, prefix=args.prefix or meta.prefix) as node:
         keys = node.keys
+        if (why := live_run(node)) is not None:
+            node.log(f"error: {why}")
+            return 2
+        node.run_id = info.run_id
         try:
             node.subscribe(keys.currents, "currents")
-            node.watch(keys.alive(NodeName.CONTROLLER), "controller")
+            node.watch(keys.alive(NodeName.CONTROLLER, info.run_id), "controller")
             node.serve(keys.runinfo, lambda q: q.reply(keys.runinfo, info_bytes, encoding=messages.zenoh_encoding(RunInfo)))
             pubs = Publishers(node.session)
             for r, _ in feed:
@@ -448,7 +495,7 @@ def replace_plant(rec: RecordingReader, args: argparse.Namespace) -> int:
             if args.spawn_controller:
                 child = spawn_controller(node, listen)
             else:
-                node.log(f"waiting for a controller on {keys.alive(NodeName.CONTROLLER)} (up to {args.wait_timeout:g} s)")
+                node.log(f"waiting for a controller on {keys.alive(NodeName.CONTROLLER, info.run_id)} (up to {args.wait_timeout:g} s)")
             if not controller_ready(node, pubs.get(keys.potentials)):
                 if node.stop.is_set():
                     node.log("stopped by signal while waiting for a controller")
@@ -537,7 +584,8 @@ def _await_currents(node: runtime.Node, live: dict[int, Currents], step: int, ti
             cur = decode(m.payload, Currents, encoding=m.encoding)
         except DecodeError:
             continue
-        live.setdefault(int(cur.step), cur)
+        if not node.foreign(m.key, cur.run_id, "currents"):
+            live.setdefault(int(cur.step), cur)
     return None
 
 

@@ -15,6 +15,7 @@ import zenoh
 
 from spikeloop.messages import DecodeError, Keys, NodeName, RunInfo, decode
 
+from . import runtime
 from .options import overrides
 
 
@@ -63,11 +64,27 @@ def runinfo_replies(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) 
 
 
 def other_node(session: zenoh.Session, keys: Keys, node: str) -> str | None:
-    """The key of a `node`'s liveliness token already on this prefix, or None."""
-    for r in session.liveliness().get(keys.alive(node), timeout=1.0):
+    """The key of a `node`'s liveliness token already on this prefix (of any run), or None."""
+    for r in session.liveliness().get(keys.alive_any(node), timeout=1.0):
         if r.ok is not None:
             return str(r.ok.key_expr)
     return None
+
+
+def plant_of_run_gone(session: zenoh.Session, keys: Keys, info: RunInfo) -> str | None:
+    """Why the run `info` describes is over before this node joined it (its plant's token is gone), or None.
+
+    A node takes seconds between the plant's answer and its own start (a
+    controller builds its model): a plant killed meanwhile, and another one
+    started on the prefix, must not be taken for it.
+    """
+    runs = {run for _, run in runtime.alive_tokens(session, keys, NodeName.PLANT)}
+    if info.run_id in runs:
+        return None
+    others = sorted(runs)
+    now = f"; a plant of another run ({', '.join(r or 'no run id' for r in others)}) is there now" if others else ""
+    return (f"the plant of run {info.run_id} (network {info.fingerprint}, seed {info.seed}) went away before the run "
+            f"started{now}: start this node again to join a new run")
 
 
 def other_plant(session: zenoh.Session, keys: Keys) -> str | None:
@@ -214,6 +231,7 @@ def plant_runinfo(
         log(f"error: {len(infos)} plants answer on {keys.runinfo} ({seeds}); refusing to proceed: one plant per --prefix")
         return 1
     info = infos[0]
+    log(f"the plant answered: run {info.run_id or '(no run id)'}, network {info.fingerprint}, seed {info.seed}")
     from spikeloop.config import ConfigError
 
     try:

@@ -185,14 +185,22 @@ def stop_on_signals(on_stop=None) -> threading.Event:
     return stop
 
 
+def alive_tokens(session: zenoh.Session, keys: Keys, node: str = "") -> list[tuple[str, str]]:
+    """(node, run id) of every liveliness token on the prefix (of `node` only, when given)."""
+    key = keys.alive_any(node) if node else keys.alive_all
+    found = (keys.parse_alive(str(r.ok.key_expr)) for r in session.liveliness().get(key, timeout=1.0) if r.ok is not None)
+    return [t for t in found if t is not None]
+
+
 def wait_for_tokens(
-    session: zenoh.Session, keys: Keys, nodes: list[str], timeout_s: float, stop: threading.Event | None = None
+    session: zenoh.Session, keys: Keys, nodes: list[str], timeout_s: float, stop: threading.Event | None = None,
+    run_id: str = "",
 ) -> list[str]:
-    """Wait until every named node's liveliness token is present; returns those still missing."""
+    """Wait until every named node's liveliness token of run `run_id` is present; returns those still missing."""
     deadline = time.monotonic() + timeout_s
     missing = list(nodes)
     while missing and time.monotonic() < deadline and not (stop and stop.is_set()):
-        alive = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(keys.alive_all, timeout=1.0) if r.ok}
+        alive = {n for n, run in alive_tokens(session, keys) if run == run_id}
         missing = [n for n in nodes if n not in alive]
         if missing:
             time.sleep(0.05)
@@ -283,13 +291,16 @@ class Out:
     recorder must keep and the loop must not lose.
     """
 
-    def __init__(self, session: zenoh.Session, key: str, cls: type, express: bool = False):
-        self.session, self.key = session, key
+    def __init__(self, session: zenoh.Session, key: str, cls: type, express: bool = False, run=lambda: ""):
+        self.session, self.key, self.run = session, key, run
         self.pub = session.declare_publisher(
             key, encoding=zenoh_encoding(cls), congestion_control=zenoh.CongestionControl.BLOCK, express=express
         )
 
     def put(self, msg: Any) -> None:
+        """Publish `msg`, stamped with the run of the node that sends it (unless it names one)."""
+        if not msg.run_id:
+            msg.run_id = self.run()
         self.pub.put(encode(msg), timestamp=self.session.new_timestamp())
 
     @property
@@ -362,6 +373,10 @@ class Node:
         self.rejections = RejectLog(self.log)
         self.step: int | None = None  # where the node is: stamps its log lines and Diagnostics
         self.time_ms = 0.0
+        # The run this node belongs to: minted by the plant, taken from its RunInfo by the others.
+        # Everything it publishes carries it; a sample of another run is foreign (see foreign()).
+        self.run_id = ""
+        self._foreign_runs: set[str] = set()
 
     def _wake_on_stop(self) -> None:
         # Called in a signal handler, which may interrupt this thread inside the
@@ -386,12 +401,24 @@ class Node:
         self._held.append(self.session.declare_queryable(key, handler))
 
     def declare_alive(self, name: str | None = None) -> None:
-        """The liveliness token others wait for (this node's, or `name`'s for a stand-in): declare it
-        only once ready for what they send."""
-        self._held.append(self.session.liveliness().declare_token(self.keys.alive(name or self.name)))
+        """The liveliness token others wait for (this node's, or `name`'s for a stand-in), bound to the
+        node's run: declare it only once ready for what they send."""
+        self._held.append(self.session.liveliness().declare_token(self.keys.alive(name or self.name, self.run_id)))
 
     def publisher(self, key: str, cls: type, express: bool = False) -> "Out":
-        return Out(self.session, key, cls, express=express)
+        return Out(self.session, key, cls, express=express, run=lambda: self.run_id)
+
+    def foreign(self, key: str, run_id: str, what: str = "samples") -> bool:
+        """Whether `run_id` (a sample's, or a token's) is another run than this node's: such input is
+        counted (foreign_run) and never used, and each other run is logged once."""
+        if run_id == self.run_id:
+            return False
+        self.count("foreign_run")
+        if run_id not in self._foreign_runs:
+            self._foreign_runs.add(run_id)
+            self.log(f"ignoring {what} of another run ({run_id or 'no run id'}) on {key}: this node belongs to run "
+                     f"{self.run_id}; a second plant on prefix {self.keys.prefix}?")
+        return True
 
     # -- bookkeeping -----------------------------------------------------------
 

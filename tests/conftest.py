@@ -132,3 +132,17 @@ def n15():
 @pytest.fixture(scope="module")
 def n30():
     return config.load("paper-n30")
+
+
+def plant_run_id(session, keys, timeout: float = 90.0) -> str:
+    """The run id of the plant on `keys`' prefix, asked as a controller does: what a test that plays
+    the controller must stamp on its currents and its liveliness token to be taken for the run's."""
+    from spikeloop.messages import RunInfo, decode
+    from spikeloop.nodes.runinfo import runinfo_replies
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for _, payload, encoding in runinfo_replies(session, keys):
+            return decode(payload, RunInfo, encoding=encoding).run_id
+        time.sleep(0.1)
+    raise AssertionError(f"no plant answered on {keys.runinfo} within {timeout} s")

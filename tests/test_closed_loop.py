@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, decode
+from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, decode, encode
 from spikeloop import config, episode
 from spikeloop.network import generate
 from spikeloop.objective import fire_counts
@@ -96,10 +96,21 @@ def test_two_lockstep_runs_have_identical_payloads(paper_run):
     assert rc == 0, err[-3000:]
     _, _, a = read(paper_run["path"])
     _, _, b = read(d / "b.mcap")
-    assert [m.data for _, m in by_suffix(a, "plant/potentials")] == [m.data for _, m in by_suffix(b, "plant/potentials")]
+    # Byte for byte but for the run id (each run mints its own) and solve_ms (a wall-clock measurement).
+    def payloads(topics, suffix, cls):
+        out = []
+        for _, m in by_suffix(topics, suffix):
+            msg = decode(m.data, cls)
+            assert msg.run_id
+            msg.run_id = ""
+            if cls is Currents:
+                msg.solve_ms = 0.0
+            out.append(encode(msg))
+        return out
+
+    assert payloads(a, "plant/potentials", Potentials) == payloads(b, "plant/potentials", Potentials)
     for suffix in ("controller/currents", "plant/applied"):
-        # solve_ms, the last field, is a wall-clock measurement: 8 bytes that may differ.
-        da, db = ([m.data[:-8] for _, m in by_suffix(t, suffix)] for t in (a, b))
+        da, db = (payloads(t, suffix, Currents) for t in (a, b))
         assert da == db and len(da) > 0
 
 

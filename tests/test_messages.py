@@ -194,7 +194,8 @@ def test_schema_texts_match_the_contract():
     }
     for cls, field_list in expected.items():
         lines = [ln.split("#")[0].split() for ln in m.schema_text(cls).splitlines()]
-        assert [tuple(ln) for ln in lines if ln] == field_list
+        # every message says which run it belongs to, as its last field
+        assert [tuple(ln) for ln in lines if ln] == field_list + [("string", "run_id")]
         assert cls.SCHEMA_NAME == f"spikeloop_msgs/msg/{cls.__name__}"
         name, encoding, data = m.schema_record(cls)
         assert (name, encoding, data.decode()) == (cls.SCHEMA_NAME, "ros2msg", m.schema_text(cls))
@@ -266,8 +267,8 @@ def test_padding_count_in_header_options_is_accepted():
 
 
 def test_empty_string_with_length_zero_is_accepted():
-    # step, time_ms, then node/kind/detail with length 0 and no NUL.
-    data = b"\x00\x01\x00\x00" + struct.pack("<Qd", 1, 2.0) + struct.pack("<III", 0, 0, 0)
+    # step, time_ms, then node/kind/detail/run_id with length 0 and no NUL.
+    data = b"\x00\x01\x00\x00" + struct.pack("<Qd", 1, 2.0) + struct.pack("<IIII", 0, 0, 0, 0)
     assert m.decode(data, m.Event) == m.Event(step=1, time_ms=2.0, node="", kind="", detail="")
 
 
@@ -315,7 +316,7 @@ def test_reason_length():
     assert reason_of(potentials_with_length(2**32 - 1), m.Potentials) == "length"
     assert reason_of(potentials_with_length(MAX_ELEMENTS + 1, b"\x00" * 64), m.Potentials) == "length"
     assert reason_of(potentials_with_length(3, b"\x00" * 16), m.Potentials) == "length"
-    assert m.decode(potentials_with_length(3, b"\x00" * 24), m.Potentials).v.shape == (3,)
+    assert m.decode(potentials_with_length(3, b"\x00" * 24 + b"\x00" * 4), m.Potentials).v.shape == (3,)  # then run_id ""
     huge_string = b"\x00\x01\x00\x00" + struct.pack("<QdI", 1, 0.0, 2**32 - 1) + b"abc\x00"
     assert reason_of(huge_string, m.Event) == "length"
     many_strings = (
@@ -341,6 +342,7 @@ def test_reason_oversized():
 def test_reason_utf8():
     prefix = b"\x00\x01\x00\x00" + struct.pack("<Qd", 1, 0.0)
     tail = struct.pack("<I", 1) + b"\x00" + b"\x00" * 3 + struct.pack("<I", 1) + b"\x00"
+    tail += b"\x00" * 3 + struct.pack("<I", 1) + b"\x00"  # run_id ""
     assert reason_of(prefix + struct.pack("<I", 3) + b"\xff\xfe\x00" + b"\x00" + tail, m.Event) == "utf8"
     assert reason_of(prefix + struct.pack("<I", 3) + b"abc" + b"\x00" + tail, m.Event) == "utf8"
     assert reason_of(prefix + struct.pack("<I", 3) + b"a\x00\x00" + b"\x00" + tail, m.Event) == "utf8"
@@ -463,7 +465,12 @@ def test_default_keys():
     assert k.runinfo == "spikeloop/plant/runinfo"
     assert k.all == "spikeloop/**"
     assert k.alive("plant") == "spikeloop/alive/plant"
-    assert k.alive_all == "spikeloop/alive/*"
+    assert k.alive("plant", "abc-01") == "spikeloop/alive/plant/abc-01"
+    assert k.alive_any("plant") == "spikeloop/alive/plant/**"
+    assert k.alive_all == "spikeloop/alive/**"
+    assert k.parse_alive("spikeloop/alive/plant/abc-01") == ("plant", "abc-01")
+    assert k.parse_alive("spikeloop/alive/view") == ("view", "")
+    assert k.parse_alive("spikeloop/alive/a/b/c") is None and k.parse_alive("other/alive/plant") is None
     assert m.Keys("spikeloop") == k and hash(m.Keys("spikeloop")) == hash(k)
 
 
@@ -562,3 +569,41 @@ def test_diagnostics_match_reference(node, names, time_ms):
     theirs = ref_decode(data)
     assert (theirs.node, theirs.names, theirs.counts) == (node, names, list(range(len(names))))
     assert not math.isnan(theirs.time_ms)
+
+
+def test_run_ids_are_single_chunks_and_differ():
+    a, b = m.new_run_id("3ded34b3ce98129b"), m.new_run_id("3ded34b3ce98129b")
+    assert a != b and a.startswith("3ded34b3ce98129b-")
+    assert m.Keys().alive("plant", a).count("/") == 3
+    with pytest.raises(ValueError, match="run id"):
+        m.Keys().alive("plant", "a/b")
+
+
+# The definitions before run ids were appended (main at 4e6d44e): what recordings of then hold.
+OLD_DEFINITIONS = {
+    cls: "".join(ln + "\n" for ln in cls.MSG_DEFINITION.splitlines() if "run_id" not in ln and "run this sample" not in ln
+                 and "one run treats" not in ln)
+    for cls in m.ALL_TYPES
+}
+
+
+@pytest.mark.parametrize(("cls", "msg"), ALL_SAMPLES, ids=SAMPLE_IDS)
+def test_an_older_definition_still_decodes(cls, msg):
+    """A payload written with the definition of before run ids (by the ROS 2 reference serializer)
+    decodes by that recorded definition, run_id empty; today's layout alone refuses it."""
+    old = OLD_DEFINITIONS[cls]
+    assert "run_id" not in old and old.strip()
+    plain = {k: v for k, v in as_plain(msg).items() if k != "run_id"}
+    legacy = serialize_dynamic(cls.SCHEMA_NAME, old)[cls.SCHEMA_NAME](plain)
+    got = m.decode(legacy, cls, definition=old)
+    assert got.run_id == ""
+    for name, value in plain.items():
+        assert same_value(getattr(got, name), value), name
+    with pytest.raises(m.DecodeError):
+        m.decode(legacy, cls)
+    # a definition that is no older form of today's (a field renamed) is refused, not guessed at
+    first = next(ln for ln in old.splitlines() if ln and not ln.startswith("#"))
+    renamed = old.replace(first, first + "x", 1)
+    with pytest.raises(m.DecodeError) as info:
+        m.decode(legacy, cls, definition=renamed)
+    assert info.value.reason == "schema"

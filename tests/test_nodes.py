@@ -19,6 +19,8 @@ from spikeloop.nodes import runtime
 from spikeloop import config, safety
 from spikeloop.network import generate
 
+from .conftest import plant_run_id
+
 pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
 
 CTRL = np.array([0, 1, 2, 3, 4])
@@ -105,12 +107,13 @@ def test_plant_rejects_bad_input_and_gives_up_when_no_valid_input_comes(spawn, p
         inbox = runtime.Inbox()
         subs = [inbox.subscribe(ses, k.potentials, "pot"), inbox.subscribe(ses, k.applied, "applied"),
                 inbox.subscribe(ses, k.diagnostics, "diag")]
-        out = runtime.Out(ses, k.currents, Currents)
         plant = spawn.node(
             "plant", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder",
             "--set", "clock.step_timeout_s=2", "--wait-timeout", "60",
         )
-        token = ses.liveliness().declare_token(k.alive("controller"))
+        run_id = plant_run_id(ses, k)
+        out = runtime.Out(ses, k.currents, Currents, run=lambda: run_id)
+        token = ses.liveliness().declare_token(k.alive("controller", run_id))
         good = np.full(5, 5.0)
         applied, diag = {}, None
         deadline = time.monotonic() + 90
@@ -300,12 +303,13 @@ def test_realtime_hold_stops_at_staleness_and_the_counters_add_up(spawn, port, p
         inbox = runtime.Inbox()
         subs = [inbox.subscribe(ses, k.potentials, "pot"), inbox.subscribe(ses, k.applied, "applied"),  # noqa: F841
                 inbox.subscribe(ses, k.events, "events")]
-        out = runtime.Out(ses, k.currents, Currents)
         plant = spawn.node(
             "plant", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder", "--progress", "0",
             *(a for s in sets for a in ("--set", s)),
         )
-        token = ses.liveliness().declare_token(k.alive("controller"))  # noqa: F841
+        run_id = plant_run_id(ses, k)
+        out = runtime.Out(ses, k.currents, Currents, run=lambda: run_id)
+        token = ses.liveliness().declare_token(k.alive("controller", run_id))  # noqa: F841
         applied, end = {}, None
         deadline = time.monotonic() + 120
         # Applied and events are two publishers: the end event may overtake the last applied.

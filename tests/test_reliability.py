@@ -23,7 +23,7 @@ import pytest
 import zenoh
 
 from spikeloop.tools import cli
-from spikeloop.messages import Currents, Diagnostics, Event, Keys, Potentials, RunInfo, encode, zenoh_encoding
+from spikeloop.messages import Currents, DecodeError, Diagnostics, Event, Keys, Potentials, RunInfo, decode, encode, zenoh_encoding
 from spikeloop.nodes import runtime
 from spikeloop.nodes import recorder
 from spikeloop import config
@@ -140,25 +140,28 @@ def garbage(k: Keys) -> list[tuple[str, bytes, str]]:
         (b"", cur_enc),
     ]
     ctrl = np.array(CTRL, dtype=np.uint32)
-    # Built at send time for the step the plant awaits, so the value checks (not the step check) refuse them.
+    # Built at send time for the step the plant awaits and under its run id (RunInfo tells anyone), so
+    # the value checks (not the step or the run check) refuse them.
     bad_values = [
-        lambda s: Currents(s, ctrl, np.array([1, 2, np.nan, 4, 5.0])),
-        lambda s: Currents(s, ctrl, np.array([1, 2, np.inf, 4, 5.0])),
-        lambda s: Currents(s, np.array([0, 1, 2, 3, 99], dtype=np.uint32), np.ones(5)),
-        lambda s: Currents(s, np.array([0, 1, 2, 3, 7], dtype=np.uint32), np.ones(5)),
-        lambda s: Currents(s, ctrl, np.full(5, CFG.controller.u_max * 10)),
-        lambda s: Currents(s, ctrl, np.full(5, CFG.controller.u_min - 1.0)),
-        lambda s: Currents(s, np.array([0, 1], dtype=np.uint32), np.ones(2) * np.nan),
-        lambda s: Currents(2**62, ctrl, np.ones(5)),  # far future
+        lambda s, r: Currents(s, ctrl, np.array([1, 2, np.nan, 4, 5.0]), run_id=r),
+        lambda s, r: Currents(s, ctrl, np.array([1, 2, np.inf, 4, 5.0]), run_id=r),
+        lambda s, r: Currents(s, np.array([0, 1, 2, 3, 99], dtype=np.uint32), np.ones(5), run_id=r),
+        lambda s, r: Currents(s, np.array([0, 1, 2, 3, 7], dtype=np.uint32), np.ones(5), run_id=r),
+        lambda s, r: Currents(s, ctrl, np.full(5, CFG.controller.u_max * 10), run_id=r),
+        lambda s, r: Currents(s, ctrl, np.full(5, CFG.controller.u_min - 1.0), run_id=r),
+        lambda s, r: Currents(s, np.array([0, 1], dtype=np.uint32), np.ones(2) * np.nan, run_id=r),
+        lambda s, r: Currents(2**62, ctrl, np.ones(5), run_id=r),  # far future
         # a step already gone (always in the past: a valid message for the awaited step from a stranger
         # would be applied, which only the secure profile prevents)
-        lambda s: Currents(max(s - 1, 0), ctrl, np.ones(5)),
+        lambda s, r: Currents(max(s - 1, 0), ctrl, np.ones(5), run_id=r),
+        # another run's: never applied, whatever its values
+        lambda s, r: Currents(s, ctrl, np.ones(5), run_id="another-run"),
     ]
     out = [(k.currents, d, e) for d, e in items] + [(k.currents, m, cur_enc) for m in bad_values]
     out += [
         (k.potentials, b"\x00\x01\x00\x00garbage", pot_enc),
-        (k.potentials, encode(Potentials(0, 0.0, np.zeros(3))), pot_enc),  # wrong size
-        (k.potentials, encode(Potentials(0, 0.0, np.full(15, np.nan))), pot_enc),
+        (k.potentials, lambda s, r: Potentials(0, 0.0, np.zeros(3), run_id=r), pot_enc),  # wrong size
+        (k.potentials, lambda s, r: Potentials(0, 0.0, np.full(15, np.nan), run_id=r), pot_enc),
         (k.potentials, b"\x01\x02", "application/octet-stream"),
         (k.events, b"\x00\x01\x00\x00\xff\xff\xff\xff", ev_enc),
         (k.events, b"not cdr at all", ev_enc),
@@ -166,9 +169,14 @@ def garbage(k: Keys) -> list[tuple[str, bytes, str]]:
     return out
 
 
-def step_of(sample) -> int:
-    data = sample.payload.to_bytes()
-    return int.from_bytes(data[4:12], "little") if len(data) >= 12 else 0
+def watch_plant(awaited: list, sample) -> None:
+    """The step the plant awaits and its run id, from its potentials (this session's own junk aside)."""
+    try:
+        pot = decode(sample.payload.to_bytes(), Potentials)
+    except DecodeError:
+        return
+    if pot.run_id:
+        awaited[:] = [int(pot.step), pot.run_id]
 
 
 def test_garbage_from_an_independent_session_is_counted_recorded_and_never_applied(spawn, tmp_path, prefix, port):
@@ -180,7 +188,7 @@ def test_garbage_from_an_independent_session_is_counted_recorded_and_never_appli
     items = garbage(k)
     sent: dict[str, list[bytes]] = {}
     stop, sent_n = threading.Event(), [0]
-    awaited = [0]
+    awaited = [0, ""]
     # Undecodable bytes, or a RunInfo that decodes but holds no config.
     junk = [b"\x00\x01\x00\x00junk", encode(RunInfo("{not json", "{}", "0", 0, "x"))]
     pick = random.Random(RNG.random())
@@ -190,7 +198,7 @@ def test_garbage_from_an_independent_session_is_counted_recorded_and_never_appli
         while not stop.is_set() and sent_n[0] < 3000:
             key, data, enc = items[i % len(items)]
             if callable(data):
-                data = encode(data(awaited[0]))
+                data = encode(data(*awaited))
             ses.put(key, data, encoding=enc)
             sent.setdefault(key, []).append(data)
             sent_n[0] += 1
@@ -201,7 +209,7 @@ def test_garbage_from_an_independent_session_is_counted_recorded_and_never_appli
     t = threading.Thread(target=inject, daemon=True)
     junk_q = ses.declare_queryable(k.runinfo, lambda q: q.reply(k.runinfo, pick.choice(junk), encoding=zenoh_encoding(RunInfo)))
     # The plant answers the query as well, and its potentials tell which step it awaits.
-    watch = ses.declare_subscriber(k.potentials, lambda smp: awaited.__setitem__(0, step_of(smp)))
+    watch = ses.declare_subscriber(k.potentials, lambda smp: watch_plant(awaited, smp))
     try:
         rec = spawn.node("recorder", "--connect", ep, "--prefix", prefix, "--out", str(path))
         ctl = spawn.node("controller", "--connect", ep, "--prefix", prefix)
@@ -232,7 +240,7 @@ def test_garbage_from_an_independent_session_is_counted_recorded_and_never_appli
                    "decode_empty", "non_finite", "neuron_out_of_range", "neuron_not_ctrl", "out_of_bounds",
                    "future_step"):
         assert plant_c.get(f"rejected.{reason}", 0) > 0, (reason, plant_c)
-    assert plant_c["accepted"] > 0
+    assert plant_c["accepted"] > 0 and plant_c["foreign_run"] > 0
     ctl_c = counters(topics, "controller/diagnostics")
     for reason in ("decode_header", "wrong_size", "non_finite", "decode_encoding", "decode_length", "runinfo_config"):
         assert ctl_c.get(f"rejected.{reason}", 0) > 0, (reason, ctl_c)

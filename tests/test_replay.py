@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from spikeloop.messages import Currents, Plan
+from spikeloop.messages import ALL_TYPES, BY_SCHEMA_NAME, Currents, DecodeError, Plan, decode, encode, schema_from_encoding
 from spikeloop.nodes.runtime import free_port, zenoh_config
 from spikeloop.tools.recording import open_recording
 from tests.test_recordings import spikeloop_run, write_recording
@@ -80,6 +80,33 @@ def listener():
     lst.close()
 
 
+def unstamped(data: bytes, encoding: str | None = None) -> bytes:
+    """A spikeloop message without its run id (anything else as it is): what a replay keeps of a sample."""
+    for cls in ALL_TYPES:
+        if encoding is not None and schema_from_encoding(encoding) != cls.SCHEMA_NAME:
+            continue
+        try:
+            msg = decode(data, cls)
+        except DecodeError:
+            continue
+        msg.run_id = ""
+        return encode(msg)
+    return data
+
+
+def as_replayed(got) -> list[tuple[str, bytes]]:
+    """(key, bytes without the run id) of what a listener got, after checking that every spikeloop
+    message came under one run id of the replay's own (not the recording's, which has none)."""
+    runs = set()
+    for _, d, enc, _ in got:
+        try:
+            runs.add(decode(d, BY_SCHEMA_NAME[schema_from_encoding(enc)]).run_id)
+        except (KeyError, DecodeError):
+            continue  # not a spikeloop message: byte for byte
+    assert len(runs) <= 1 and "" not in runs, runs
+    return [(k, unstamped(d, e)) for k, d, e, _ in got]
+
+
 def spikeloop(*argv: str, timeout: float = 90) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.run([sys.executable, "-m", "spikeloop", *argv], capture_output=True, text=True,
@@ -93,7 +120,7 @@ def test_rate_one_keeps_the_recorded_spacing(tmp_path, listener):
     out = spikeloop("replay", str(path), "--rate", "1", "--connect", listener.endpoint, "--listen", "tcp/127.0.0.1:0")
     assert out.returncode == 0, out.stderr
     got = listener.wait_for(len(rec.records))
-    assert [(k, d) for k, d, _, _ in got] == [(r.topic, r.data) for r in rec.records]
+    assert as_replayed(got) == [(r.topic, unstamped(r.data)) for r in rec.records]
     expected = np.array([r.log_time for r in rec.records], dtype=np.float64)
     arrived = np.array([t for *_, t in got], dtype=np.float64)
     lag = (arrived - arrived[0]) - (expected - expected[0])
@@ -131,7 +158,7 @@ def test_as_fast_as_possible_loses_nothing(tmp_path, listener):
     assert out.returncode == 0, out.stderr
     got = listener.wait_for(len(rec.records))
     assert time.monotonic() - t0 < 30
-    assert [(k, d) for k, d, _, _ in got] == [(r.topic, r.data) for r in rec.records]
+    assert as_replayed(got) == [(r.topic, unstamped(r.data)) for r in rec.records]
 
 
 def test_encodings_prefix_rewrite_and_topic_filter(tmp_path, listener):
@@ -144,7 +171,7 @@ def test_encodings_prefix_rewrite_and_topic_filter(tmp_path, listener):
     want = [r for r in rec.records if r.topic in ("lab/run1/plant/potentials", "lab/run1/notes")]
     listener.wait_for(len(want))
     time.sleep(0.2)  # nothing beyond the selection may follow
-    assert [(k, d) for k, d, _, _ in listener.got] == [(r.topic.replace("lab/run1", "lab/run2"), r.data) for r in want]
+    assert as_replayed(listener.got) == [(r.topic.replace("lab/run1", "lab/run2"), unstamped(r.data)) for r in want]
     encodings = {k: e for k, _, e, _ in listener.got}
     assert encodings["lab/run2/plant/potentials"] == "application/cdr;spikeloop_msgs/msg/Potentials"
     assert encodings["lab/run2/notes"] == "text/plain;charset=utf-8"
@@ -163,7 +190,7 @@ def test_start_end_window(tmp_path, listener):
     listener.wait_for(len(want))
     time.sleep(0.2)  # nothing beyond the window may follow
     assert 0 < len(want) < len(rec.records)
-    assert [d for _, d, _, _ in listener.got] == [r.data for r in want]
+    assert [d for _, d in as_replayed(listener.got)] == [unstamped(r.data) for r in want]
 
 
 def test_a_selection_that_cannot_select_is_named_before_anything_is_sent(tmp_path):
@@ -182,7 +209,7 @@ def test_a_selection_that_cannot_select_is_named_before_anything_is_sent(tmp_pat
 def test_loop_starts_over_until_interrupted(tmp_path, listener):
     path = tmp_path / "loop.mcap"
     write_recording(path, overrides=("task.t_e=10", "task.t_s=5"))
-    want = [(r.topic, r.data) for r in open_recording(path).records]
+    want = [(r.topic, unstamped(r.data)) for r in open_recording(path).records]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     p = subprocess.Popen([sys.executable, "-m", "spikeloop", "replay", str(path), "--as-fast-as-possible",
                           "--loop", "--connect", listener.endpoint], cwd=ROOT, env=env,
@@ -200,7 +227,7 @@ def test_loop_starts_over_until_interrupted(tmp_path, listener):
     got = listener.wait_for(int(sent))
     assert len(got) == int(sent) and int(rounds) >= 3 and len(got) >= 3 * len(want), (len(got), err)
     # Round after round, the whole recording in its order; the last round may be cut by the interrupt.
-    assert [(k, d) for k, d, _, _ in got] == (want * (len(got) // len(want) + 1))[: len(got)]
+    assert as_replayed(got) == (want * (len(got) // len(want) + 1))[: len(got)]
 
 
 def _replace_plant(path: Path, *extra: str, controller_args: tuple[str, ...] = ()) -> tuple[subprocess.CompletedProcess, int]:

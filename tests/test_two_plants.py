@@ -13,6 +13,8 @@ from spikeloop import __version__
 from spikeloop.network import generate
 from spikeloop.nodes import runtime
 
+from .conftest import plant_run_id
+
 pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
 
 # Generous: other people's load on the machine slows start-up, never the verdict.
@@ -47,9 +49,10 @@ def test_a_plant_refuses_to_step_when_another_answers_beside_it(spawn, port, pre
     p.wait_for_text("waiting for controller", START_S)
     ses = zenoh.open(runtime.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
     try:
+        run_id = plant_run_id(ses, k)
         q = ses.declare_queryable(k.runinfo, lambda qq: qq.reply(k.runinfo, other, encoding=zenoh_encoding(RunInfo)))  # noqa: F841
         sub = ses.declare_subscriber(k.potentials, lambda s: None)  # noqa: F841
-        token = ses.liveliness().declare_token(k.alive("controller"))  # noqa: F841
+        token = ses.liveliness().declare_token(k.alive("controller", run_id))  # noqa: F841
         assert p.wait(START_S) == 1, p.err
     finally:
         ses.close()

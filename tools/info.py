@@ -71,6 +71,7 @@ def summarize(path: str) -> dict[str, Any]:
         "prefix": meta.prefix,
         "fingerprint": meta.fingerprint,
         "version": meta.version,
+        "run_id": meta.run_id,
         "started_at": meta.started_at,
         "controller": cfg.controller.name,
         "synapse": None if private else cfg.synapse.model,
@@ -93,6 +94,8 @@ def summarize(path: str) -> dict[str, Any]:
         "expected_control": cfg.n_steps,
         "missing": sorted(set(range(cfg.n_steps + 1)) - set(control)),
     }
+    out["run_ids"] = r.run_ids
+    out["mixed_runs"] = r.mixed_runs()
     out["counters"] = r.counters()
     out["plan_age"] = plan_age_stats(out["counters"].get("controller", {}))
     out["end"] = r.end_summary()
@@ -105,6 +108,8 @@ def render(s: dict[str, Any]) -> str:
         lines.append("file: finished (indexed)")
     else:
         lines.append(f"file: TRUNCATED ({s['stopped']}; {s['lost_bytes']} bytes unreadable) - `spikeloop recover` rewrites it")
+    if s.get("mixed_runs"):
+        lines.append(f"file: {s['mixed_runs']}: its numbers mix those runs")
     run = s.get("run")
     if run:
         if run.get("private"):
@@ -122,6 +127,7 @@ def render(s: dict[str, Any]) -> str:
             f"     T_s {run['t_s_ms']:g} ms, T_e {run['t_e_ms']:g} ms, dt {run['dt_ms']:g} ms, "
             f"input bounds [{run['inputs'][0]:g}, {run['inputs'][1]:g}] (controller.u_min, u_max), "
             f"prefix {run['prefix']}, fingerprint {run['fingerprint']}, version {run['version']}"
+            + (f", run {run['run_id']}" if run.get("run_id") else "")
         )
         st = s["steps"]
         missing = st["missing"]

@@ -78,10 +78,12 @@ class SpikeloopDecoderFactory(DecoderFactory):
         cls = BY_SCHEMA_NAME.get(schema.name) if schema is not None else None
         if cls is None or message_encoding != messages.ENCODING:
             return _undecodable
+        # A recording made before a field was appended holds the older definition: decoded by it.
+        definition = _definition(schema)
 
         def decode(data: bytes) -> Any:
             try:
-                return messages.decode(data, cls)
+                return messages.decode(data, cls, definition=definition)
             except messages.DecodeError:
                 return None
 
@@ -89,6 +91,13 @@ class SpikeloopDecoderFactory(DecoderFactory):
 
 
 DECODERS = SpikeloopDecoderFactory()
+
+
+def _definition(schema: Schema | None) -> str | None:
+    try:
+        return bytes(schema.data).decode("utf-8") if schema is not None else None
+    except UnicodeDecodeError:
+        return ""  # no definition at all: decodes as nothing
 
 
 @dataclass(frozen=True)
@@ -102,6 +111,7 @@ class Record:
     publish_time: int
     sequence: int
     data: bytes
+    definition: str | None = None  # the schema text it was recorded with
 
     def decode(self) -> Any:
         """The message, or None for a schema this version does not know.
@@ -110,7 +120,7 @@ class Record:
         """
         if self.schema_name not in BY_SCHEMA_NAME or self.encoding != messages.ENCODING:
             return None
-        return messages.decode_any(self.schema_name, self.data)
+        return messages.decode_any(self.schema_name, self.data, self.definition)
 
 
 # --- the front-to-back scan -------------------------------------------------------
@@ -349,6 +359,7 @@ class RunMeta:
     fingerprint: str = ""
     version: str = ""
     started_at: str = ""
+    run_id: str = ""  # empty for recordings made before run ids
     source: str = RUN_METADATA  # where it came from: the metadata record, or the RunInfo sample
 
 
@@ -522,6 +533,7 @@ class RecordingReader:
         return Record(
             topic=ch.topic, schema_name=self._schema_name(ch), encoding=ch.message_encoding,
             log_time=m.log_time, publish_time=m.publish_time, sequence=m.sequence, data=bytes(m.data),
+            definition=_definition(self.schemas.get(ch.schema_id) if ch.schema_id else None),
         )
 
     def iter_records(self, topics: Iterable[str] | str | None = None) -> Iterator[Record]:
@@ -625,6 +637,7 @@ class RecordingReader:
                     fingerprint=md.get("fingerprint", ""),
                     version=md.get("version", ""),
                     started_at=md.get("started_at", ""),
+                    run_id=md.get("run_id", ""),
                 )
             except (KeyError, ValueError) as exc:
                 raise RecordingError(f"{self.path}: metadata {RUN_METADATA!r} is unusable: {exc}") from None
@@ -637,12 +650,32 @@ class RecordingReader:
                 prefix=r.topic[: -len("/plant/runinfo")],
                 fingerprint=info.fingerprint,
                 version=info.version,
+                run_id=info.run_id,
                 source="runinfo sample",
             )
         raise RecordingError(f"{self.path}: no {RUN_METADATA!r} metadata and no RunInfo sample")
 
     def keys(self) -> Keys:
         return Keys(self.run().prefix)
+
+    @cached_property
+    def run_ids(self) -> dict[str, int]:
+        """How many messages of each run id the file holds (streamed once).  A recorder writes one run
+        only: more than one id means samples of another run got in (a file written by something else,
+        or pieced together); recordings made before run ids hold only the empty one."""
+        out: dict[str, int] = {}
+        for msg in self._messages():
+            out[msg.run_id] = out.get(msg.run_id, 0) + 1
+        return out
+
+    def mixed_runs(self) -> str | None:
+        """A one-line warning when the file holds messages of more than one run, else None."""
+        ids = self.run_ids
+        if len(ids) <= 1:
+            return None
+        own = self.run().run_id
+        parts = [f"{rid or 'no run id'}: {n}{' (the run)' if rid and rid == own else ''}" for rid, n in sorted(ids.items())]
+        return f"MIXED RUNS: messages of {len(ids)} runs in one file ({', '.join(parts)})"
 
     def trajectory(self, meta: RunMeta | None = None) -> Trajectory:
         """Every recorded potential and current of the run, in one pass (memory: the whole trajectory)."""

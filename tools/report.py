@@ -76,6 +76,8 @@ def analyse(r: RecordingReader) -> dict[str, Any]:
         "path": str(r.path),
         "finished": r.finished,
         "complete": st.complete,
+        "run_id": meta.run_id,
+        "mixed_runs": r.mixed_runs(),
         "missing_steps": st.missing_potentials,
         "preset": cfg.name,
         "private": cfg.plant.private,
@@ -162,6 +164,7 @@ def render(a: dict[str, Any]) -> str:
         (f"{a['path']}: PRIVATE plant (network, neurons and seed withheld), N={a['n']}, controller {a['controller']}"
          if a.get("private") else f"{a['path']}: preset {a['preset']}, N={a['n']}, seed {a['seed']}, controller {a['controller']}")
         + ("" if a["complete"] else f"  [INCOMPLETE: {len(a['missing_steps'])} steps missing]"),
+        *([f"{a['mixed_runs']}: the numbers below mix those runs"] if a.get("mixed_runs") else []),
         "",
         "Numbers of fires in each of the modules (Table I)",
         f"{'Neuron No.':<{w0}}|{cols[0]:^{w1}}|{cols[1]:^{w2}}",
