@@ -14,7 +14,7 @@ from spikeloop.network import generate
 from spikeloop.tools.recording import open_recording
 from spikeloop.objective import fire_counts, period_success
 
-from .conftest import REPO
+from .conftest import REPO, plant_run_id
 
 pytestmark = pytest.mark.slow  # starts processes or Zenoh sessions
 
@@ -117,13 +117,14 @@ def test_the_plants_executor_applies_plans_to_their_steps_only(spawn, port, pref
     try:
         inbox = runtime.Inbox()
         subs = [inbox.subscribe(ses, k.potentials, "pot"), inbox.subscribe(ses, k.applied, "applied")]  # noqa: F841
-        out = runtime.Out(ses, k.plans, Plan)
         plant = spawn.node(
             "plant", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--no-recorder", "--clock", "realtime",
             "--set", f"task.t_e={n_steps}", "--set", "clock.executor=plant", "--set", "clock.speed=0.05",
             "--wait-timeout", "60", "--progress", "0", "--set", "clock.start_on_plan=false",
         )
-        token = ses.liveliness().declare_token(k.alive("controller"))  # noqa: F841
+        run_id = plant_run_id(ses, k)
+        out = runtime.Out(ses, k.plans, Plan, run=lambda: run_id)
+        token = ses.liveliness().declare_token(k.alive("controller", run_id))  # noqa: F841
         applied = {}
         s0 = init
         a = np.repeat(1.0 + np.arange(10)[:, None], 5, 1)  # plan A: steps s0+5 .. s0+14, row j = 1 + j

@@ -133,7 +133,8 @@ def garbage(k: Keys) -> list[tuple[str, bytes, str]]:
         (good[:9], cur_enc),  # truncated
         (good + b"\x01" * 9, cur_enc),  # oversized
         (b"\x00\x00\x00\x00" + good[4:], cur_enc),  # big-endian header
-        (hdr + b"\x07" + b"\x00" * 7 + b"\x02\x00\x00\x00" + b"\x00" * 8 + b"\x01\x00\x00\x00" + b"\x00" * 16, cur_enc),
+        # 2 neurons, 1 amplitude, solve_ms, an empty run_id
+        (hdr + b"\x07" + b"\x00" * 7 + b"\x02\x00\x00\x00" + b"\x00" * 8 + b"\x01\x00\x00\x00" + b"\x00" * 20, cur_enc),
         (good, "text/plain"),  # wrong encoding
         (good, pot_enc),  # claims another type
         (b"\xde\xad\xbe\xef" * 5, cur_enc),
