@@ -20,14 +20,17 @@ finished; an existing FILE.mcap (or FILE.mcap.part) is refused unless
 ever stepped) is removed rather than named.  The open chunk is closed at least
 every CHUNK_SECONDS, so a recorder killed outright leaves FILE.mcap.part, which
 ``spikeloop recover FILE.mcap FIXED.mcap`` restores up to about that long
-before the kill.  Exit status: 0 when the plant ends or stops the run, 1 on
-an error, including a plant that goes away (liveliness) before its end event
-(the file is finished either way), 2 when FILE.mcap cannot be written.
+before the kill.  A write that fails (a full disk) ends the recorder with one
+line, and what FILE.mcap.part holds up to then is left for recover.  Exit
+status: 0 when the plant ends or stops the run, 1 on an error, including a
+plant that goes away (liveliness) before its end event (the file is finished
+either way) and a write that fails, 2 when FILE.mcap cannot be written at all.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
 import json
 import sys
@@ -82,6 +85,10 @@ class StepTrack:
         }
 
 
+class WriteFailed(Exception):
+    """The file could not be written on (a full disk): the recording ends there."""
+
+
 class RecordingWriter:
     """The file being recorded: NAME.part until it is finished, then NAME if it holds a step."""
 
@@ -98,6 +105,15 @@ class RecordingWriter:
         self.messages = 0
         self.unflushed = 0
         self.flushed_at = time.monotonic()
+        self.failed: str | None = None  # why a write failed; nothing is written after it
+
+    @contextlib.contextmanager
+    def writing(self):
+        try:
+            yield
+        except OSError as exc:
+            self.failed = exc.strerror or str(exc)
+            raise WriteFailed(self.failed) from None
 
     def channel(self, topic: str, encoding: str) -> int:
         cid = self.channels.get((topic, encoding))
@@ -124,12 +140,13 @@ class RecordingWriter:
 
     def add(self, topic: str, encoding: str, data: bytes, log_ns: int, pub_ns: int | None) -> tuple[object, str | None]:
         """Record one sample as it came; returns (the decoded message or None, why it is invalid or None)."""
-        cid = self.channel(topic, encoding)
-        self.sequence[cid] += 1
-        self.writer.add_message(
-            channel_id=cid, log_time=log_ns, data=data,
-            publish_time=pub_ns if pub_ns is not None else log_ns, sequence=self.sequence[cid],
-        )
+        with self.writing():
+            cid = self.channel(topic, encoding)
+            self.sequence[cid] += 1
+            self.writer.add_message(
+                channel_id=cid, log_time=log_ns, data=data,
+                publish_time=pub_ns if pub_ns is not None else log_ns, sequence=self.sequence[cid],
+            )
         self.messages += 1
         self.unflushed += 1
         cls = BY_SCHEMA_NAME.get(schema_from_encoding(encoding) or "")
@@ -147,7 +164,8 @@ class RecordingWriter:
         if self.unflushed and time.monotonic() - self.flushed_at >= CHUNK_SECONDS:
             # Writer.flush() closes the open chunk (compressed, indexed) and
             # writes it out: the time bound on what a crash can lose.
-            self.writer.flush()
+            with self.writing():
+                self.writer.flush()
             self.unflushed = 0
             self.flushed_at = time.monotonic()
 
@@ -172,16 +190,27 @@ class RecordingWriter:
 
     def finish(self, log) -> bool:
         """Close the file; it takes its name only if it holds a step of the run.  Returns whether it did."""
-        self.writer.finish()
+        if self.failed is None:
+            with contextlib.suppress(WriteFailed), self.writing():
+                self.writer.finish()
         if not self.tracks:
             # no plant step: nothing a report or replay could use, so no file
             self.output.discard()
-            log(f"no potentials recorded; {self.path} not written")
+            log(f"error: cannot write {self.output.tmp}: {self.failed}; no potentials were recorded, nothing is kept"
+                if self.failed else f"no potentials recorded; {self.path} not written")
             return False
-        try:
-            self.output.commit()
-        except OutputError as exc:
-            log(f"error: {exc}")
+        if self.failed is None:
+            try:
+                with contextlib.suppress(WriteFailed), self.writing():
+                    self.output.commit()
+            except OutputError as exc:
+                log(f"error: {exc}")
+                return False
+        if self.failed is not None:
+            self.output.abandon()
+            last = max(t.last for t in self.tracks.values())
+            log(f"error: cannot write {self.output.tmp}: {self.failed} (at step {last}); what it holds up to then: "
+                f"spikeloop recover {self.path} FIXED.mcap")
             return False
         log(f"wrote {self.path}")
         return True
@@ -225,6 +254,8 @@ def main(args: argparse.Namespace) -> int:
         status = 1
         try:
             status = record_run(node, rec)
+        except WriteFailed:
+            pass  # status 1: finish() says what failed and what the file kept
         finally:
             if not rec.finish(node.log) and rec.tracks:
                 status = 1  # a recording that could not take its name
@@ -238,7 +269,8 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
     info = runinfo.plant_runinfo(node.session, keys, args, node.stop, node.reject, node.log)
     if isinstance(info, int):
         return info
-    rec.run_info(info, args.prefix)
+    with rec.writing():
+        rec.run_info(info, args.prefix)
     # Peers link pairwise: seeing the controller's token means its currents
     # reach this session directly, not only the plant's.  The plant starts
     # on this node's token, so nothing the controller sends is missed.

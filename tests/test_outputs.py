@@ -9,6 +9,7 @@ error and a non-zero exit, never a traceback.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -272,6 +273,59 @@ def test_report_plots_into_a_file_is_a_one_line_error(recording, tmp_path):
     assert p.returncode == 2
     one_line_error(p.stderr, str(plots), "not a folder")
     assert plots.read_bytes() == PRECIOUS
+
+
+# --- a full disk ----------------------------------------------------------------------
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A file system of 300 kB of its own (a tmpfs): a disk that fills up."""
+    d = tmp_path / "small"
+    d.mkdir()
+    try:
+        p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(d)], capture_output=True, text=True)
+    except FileNotFoundError:
+        pytest.skip("no mount command here")
+    if p.returncode:
+        pytest.skip(f"mounting a tmpfs is not permitted here: {p.stderr.strip()}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", str(d)], check=True)
+
+
+def fill(folder: Path) -> None:
+    fd = os.open(folder / "filler", os.O_WRONLY | os.O_CREAT)
+    try:
+        while os.write(fd, bytes(65536)):
+            pass
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def test_a_recorder_on_a_full_disk_ends_in_one_line_and_leaves_what_it_wrote_to_recover(small_disk, tmp_path, capsys):
+    out = small_disk / "x.mcap"
+    # far longer than 300 kB of recording; the plant stops when the recorder goes
+    rc, stdout, stderr = launch(["paper-n15", "--controller", "random", "--t-end", "100000", "--out", str(out),
+                                 "--set", "faults.on_recorder_lost=stop"], 120, tmp_path)
+    assert rc == 1 and "Traceback" not in stdout + stderr, stderr[-3000:]
+    said = [ln for ln in stderr.splitlines() if ln.startswith("recorder   | error:")]
+    assert len(said) == 1 and "No space left on device" in said[0] and "spikeloop recover" in said[0], stderr[-3000:]
+    assert "first to fail: recorder" in stderr
+    assert cli.main(["recover", str(out), str(tmp_path / "fixed.mcap")]) == 0
+    assert "plant/potentials" in capsys.readouterr().out
+
+
+def test_identify_and_report_on_a_full_disk_say_so_in_one_line_and_leave_nothing(recording, small_disk, capsys):
+    fill(small_disk)
+    assert cli.main(["identify", str(recording), "--out", str(small_disk / "m.json")]) == 2
+    one_line_error(capsys.readouterr().err, str(small_disk / "m.json"), "No space left on device")
+    assert cli.main(["report", str(recording), "--plots", str(small_disk / "plots")]) == 2
+    one_line_error(capsys.readouterr().err, "No space left on device")
+    assert sorted(p.name for p in small_disk.rglob("*")) == ["filler", "plots"]
 
 
 # --- replay of an MCAP file spikeloop did not write ---------------------------------

@@ -146,11 +146,13 @@ def main(args: argparse.Namespace) -> int:
             truth, params = truth_of(args, net.n)
             out["truth_of"] = args.truth
             out["truth"] = identify.compare(fit.model, truth, params, min_fires=3, fires=fit.fires)
-        with output.open() as f:
-            d = fit.model.to_dict()
-            d["fit"] = fit.quality
-            f.write((json.dumps(d, indent=1, sort_keys=True) + "\n").encode())
-        output.commit()
+        d = fit.model.to_dict()
+        d["fit"] = fit.quality
+        try:
+            with output as f:
+                f.write((json.dumps(d, indent=1, sort_keys=True) + "\n").encode())
+        except OSError as exc:  # a full disk: the half-written model went with its temporary file
+            raise OutputError(f"cannot write {args.out}: {exc.strerror or exc}") from None
     except (OutputError, RecordingError, config.ConfigError, ValueError) as exc:
         print(f"spikeloop identify: {exc}", file=sys.stderr)
         return 2

@@ -11,10 +11,14 @@ The recorder's temporary file has a fixed name, ``NAME.part`` (see
 :func:`part_path`): a recorder killed outright leaves its data there, where
 ``spikeloop recover NAME FIXED`` finds it.  Other writers use a unique hidden
 name, so two of them never share a temporary file.
+
+A write that fails (a full disk) removes the temporary file, except the
+recorder's: what it holds up to then is for ``spikeloop recover``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import tempfile
@@ -134,14 +138,24 @@ class Output:
 
     def _close(self) -> None:
         if self.file is not None and not self.file.closed:
-            self.file.close()
+            # closing flushes the buffer, which fails again on a full disk; the file is closed regardless
+            with contextlib.suppress(OSError):
+                self.file.close()
 
     def commit(self) -> Path:
-        """Give the finished file its name; returns that name."""
+        """Give the finished file its name; returns that name.
+
+        OSError where the last bytes cannot be written (the temporary file
+        is removed, the recorder's kept); OutputError where it cannot be named.
+        """
         assert self.tmp is not None, "commit before open"
-        if self.file is not None and not self.file.closed:
-            self.file.flush()
-            os.fsync(self.file.fileno())
+        try:
+            if self.file is not None and not self.file.closed:
+                self.file.flush()
+                os.fsync(self.file.fileno())
+        except OSError:
+            self.abandon()
+            raise
         self._close()
         try:
             if self.overwrite:
@@ -151,6 +165,13 @@ class Output:
         except OSError as exc:
             raise OutputError(f"cannot write {self.path}: {_why(exc)}; the data is in {self.tmp}") from None
         return self.path
+
+    def abandon(self) -> None:
+        """After a failed write: remove the temporary file, but keep the recorder's (recover reads it)."""
+        if self.fixed_part:
+            self._close()
+        else:
+            self.discard()
 
     def _link_into_place(self) -> None:
         # A rename would replace a file that appeared since the check; a hard

@@ -300,8 +300,11 @@ def _save(fig, out: Path, name: str, formats: tuple[str, ...] = ("png",)) -> lis
             path = out / f"{name}.{fmt}"
             # plots() refused existing figures up front (or was told to replace
             # them); the temporary file keeps a half-drawn one from taking the name
-            with Output(path, overwrite=True) as f:
-                fig.savefig(f, dpi=DPI, format=fmt)
+            try:
+                with Output(path, overwrite=True) as f:
+                    fig.savefig(f, dpi=DPI, format=fmt)
+            except OSError as exc:  # a full disk, deep inside the image library
+                raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
             paths.append(str(path))
     finally:
         plt.close(fig)
