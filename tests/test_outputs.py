@@ -383,6 +383,23 @@ def test_an_output_that_fails_while_written_leaves_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_second_recorder_with_overwrite_refuses_the_file_a_running_one_writes(tmp_path):
+    from spikeloop.tools.outputs import Output, OutputError, check
+
+    target = tmp_path / "c.mcap"
+    first = Output(target, fixed_part=True)
+    first.open().write(b"the first recording")
+    for second in (lambda: check(target, True, part=True), lambda: Output(target, True, fixed_part=True).open()):
+        with pytest.raises(OutputError, match="being written by another recorder"):
+            second()
+    assert first.commit() == target and target.read_bytes() == b"the first recording"
+    # a killed recorder's part holds no lock: --overwrite takes it over
+    precious(tmp_path / "k.mcap.part")
+    with Output(tmp_path / "k.mcap", True, fixed_part=True) as f:
+        f.write(b"new")
+    assert (tmp_path / "k.mcap").read_bytes() == b"new" and leftovers(tmp_path) == []
+
+
 def test_info_on_a_killed_recorders_name_points_at_its_unfinished_file(recording, tmp_path):
     name = tmp_path / "k.mcap"
     broken_copy(recording, tmp_path / "k.mcap.part")

@@ -9,8 +9,11 @@ user passed ``--overwrite``.
 
 The recorder's temporary file has a fixed name, ``NAME.part`` (see
 :func:`part_path`): a recorder killed outright leaves its data there, where
-``spikeloop recover NAME FIXED`` finds it.  Other writers use a unique hidden
-name, so two of them never share a temporary file.
+``spikeloop recover NAME FIXED`` finds it.  The recorder holds a lock on it
+while it writes, so a second recorder told --overwrite refuses it rather than
+removing a file still being written (and the first then naming the second's
+file as its recording).  Other writers use a unique hidden name, so two of
+them never share a temporary file.
 
 A write that fails (a full disk) removes the temporary file, except the
 recorder's: what it holds up to then is for ``spikeloop recover``.
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import os
 import tempfile
 from pathlib import Path
@@ -37,6 +41,43 @@ def part_path(path: Path) -> Path:
     """Where the recorder writes ``path`` until it is finished."""
     path = Path(path)
     return path.with_name(path.name + PART_SUFFIX)
+
+
+def _lock(fd: int, how: int) -> bool:
+    """Take a flock without waiting; False only where another open file holds it."""
+    try:
+        fcntl.flock(fd, how | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    except OSError:  # a file system without locks: nothing to tell a running writer by
+        return True
+    return True
+
+
+def _same_file(fd: int, path: Path) -> bool:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False
+    mine = os.fstat(fd)
+    return (st.st_dev, st.st_ino) == (mine.st_dev, mine.st_ino)
+
+
+def _being_written(part: Path) -> bool:
+    """Whether a running recorder holds ``part`` (it keeps it locked until it is finished)."""
+    try:
+        fd = os.open(part, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        return not _lock(fd, fcntl.LOCK_SH)
+    finally:
+        os.close(fd)
+
+
+def _busy(part: Path) -> OutputError:
+    return OutputError(f"{part} is being written by another recorder; not replaced (give another --out, "
+                       "or wait for that one to finish)")
 
 
 def _folder_problem(folder: Path) -> str | None:
@@ -68,7 +109,8 @@ def check(path: Path, overwrite: bool = False, *, part: bool = False) -> None:
     """Raise OutputError when ``path`` cannot be written as a new output.
 
     ``part``: the output is written through ``part_path(path)``, which must
-    not hold a killed recorder's data either.
+    not hold a killed recorder's data either (nor, even with ``overwrite``, a
+    running recorder's).
     """
     path = Path(path)
     if path.is_dir():
@@ -82,6 +124,8 @@ def check(path: Path, overwrite: bool = False, *, part: bool = False) -> None:
                 f"{p} exists: an unfinished recording (`spikeloop recover {path} FIXED.mcap` reads it); "
                 "move it away or pass --overwrite to discard it"
             )
+    if part and overwrite and _being_written(part_path(path)):
+        raise _busy(part_path(path))
     problem = _folder_problem(path.parent)
     if problem:
         raise OutputError(problem)
@@ -122,9 +166,12 @@ class Output:
             if self.fixed_part:
                 self.tmp = part_path(self.path)
                 if self.overwrite:
-                    # unlinked, not truncated: a process still writing it keeps its own file
-                    self.tmp.unlink(missing_ok=True)
+                    _remove_unless_written(self.tmp)
                 fd = os.open(self.tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+                # another recorder that removed the file between its creation and this lock
+                if not (_lock(fd, fcntl.LOCK_EX) and _same_file(fd, self.tmp)):
+                    os.close(fd)
+                    raise _busy(self.tmp)
             else:
                 fd, name = tempfile.mkstemp(dir=folder, prefix=f".{self.path.name}.", suffix=PART_SUFFIX)
                 self.tmp = Path(name)
@@ -156,14 +203,18 @@ class Output:
         except OSError:
             self.abandon()
             raise
-        self._close()
         try:
+            # still open, so still locked: no recorder takes the part over before it is named
+            if self.fixed_part and not _same_file(self.file.fileno(), self.tmp):
+                raise OutputError(f"{self.tmp} was replaced by another file while it was written; this recording is lost")
             if self.overwrite:
                 os.replace(self.tmp, self.path)
             else:
                 self._link_into_place()
         except OSError as exc:
             raise OutputError(f"cannot write {self.path}: {_why(exc)}; the data is in {self.tmp}") from None
+        finally:
+            self._close()
         return self.path
 
     def abandon(self) -> None:
@@ -211,6 +262,22 @@ class Output:
             self.commit()
         else:
             self.discard()
+
+
+def _remove_unless_written(part: Path) -> None:
+    """--overwrite: remove a killed recorder's ``part``, refusing one a running recorder holds."""
+    try:
+        fd = os.open(part, os.O_RDONLY)
+    except FileNotFoundError:
+        return
+    try:
+        if not _lock(fd, fcntl.LOCK_EX):
+            raise _busy(part)
+        # unlinked, not truncated: had anything still been writing it, it would keep its own file
+        if _same_file(fd, part):
+            os.unlink(part)
+    finally:
+        os.close(fd)
 
 
 def _umask() -> int:
