@@ -569,6 +569,8 @@ def render_comparison(r: dict[str, Any], n_steps: int) -> str:
 def main(args: argparse.Namespace) -> int:
     try:
         rec = open_recording(args.recording)
+        if rec.truncated:
+            runtime.Log(NODE)(f"warning: {rec.path} is {rec.truncated}: replaying the samples before the cut")
         if args.replace == "plant":
             return replace_plant(rec, args)
         return replay(rec, args)

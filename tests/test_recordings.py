@@ -385,6 +385,27 @@ def test_truncated_recording_reads_as_far_as_it_goes(rec, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["complete"] is False
 
 
+def test_identify_and_replay_flag_a_truncated_recording_as_info_does(tmp_path, capsys, prefix):
+    path = tmp_path / "long.mcap"
+    write_recording(path, overrides=("task.t_s=60", "task.t_e=120"), chunk_size=4096)
+    whole = path.read_bytes()
+    cut = tmp_path / "half.mcap"
+    cut.write_bytes(whole[: len(whole) // 2])
+    assert cli.main(["info", str(cut)]) == 0
+    flag = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("file: "))[6:].split(" - ")[0]
+    assert flag.startswith("TRUNCATED (")
+    model = tmp_path / "m.json"
+    assert cli.main(["identify", str(cut), "--out", str(model)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and flag in err[0] and "--allow-truncated" in err[0], err
+    assert not model.exists()
+    assert cli.main(["identify", str(cut), "--out", str(model), "--allow-truncated"]) == 0
+    assert flag in capsys.readouterr().out and model.exists()
+    assert cli.main(["replay", str(cut), "--prefix", prefix, "--no-wait", "--linger", "0", "--as-fast-as-possible"]) == 0
+    said = capsys.readouterr().err
+    assert f"warning: {cut} is {flag}" in said and "replayed " in said, said
+
+
 def test_a_damaged_chunk_behind_a_valid_index_is_an_error_not_a_wrong_report(rec, tmp_path, capsys):
     path, _ = rec
     data = bytearray(path.read_bytes())

@@ -9,7 +9,9 @@ fit and predicts v one step ahead, the fit quality printed.  With --truth
 (a recording of a plant that is not private, or a preset with --seed) the
 model is compared with the true network: edge precision and recall, weight
 and parameter errors.  MODEL.json is what ``spikeloop controller --model``
-and ``spikeloop run --model`` plan with.
+and ``spikeloop run --model`` plan with.  A recording its recorder did not
+finish (`info` says TRUNCATED) is refused unless --allow-truncated is given:
+its model would come from the part of the run before the cut.
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=options.seed_arg, default=None, help="--truth PRESET: its network seed (default 0)")
     p.add_argument("--truth-set", dest="truth_sets", action="append", default=[], metavar="FIELD=VALUE",
                    help="--truth PRESET: the plant's --set overrides (e.g. neuron.jitter=0.1), so its neurons are the plant's")
+    p.add_argument("--allow-truncated", action="store_true",
+                   help="fit a recording its recorder did not finish (a killed recorder, a cut copy): the steps it holds")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
 
 
@@ -100,6 +104,8 @@ def render(out: dict) -> str:
     q = out["fit"]
     lines = [f"model of {out['n']} neurons from {out['steps']} steps: {q['edges']} edges "
              f"(fitted on {q['fit_steps']} steps), written to {out['model']}"]
+    if out.get("truncated"):
+        lines.append(f"the recording is {out['truncated']}: the steps before the cut only")
     if "holdout_rmse_mv" not in q:
         why = ("--holdout 0" if "holdout_steps" not in q else
                f"its {q['holdout_steps']} held-out steps are too few: the model's u needs 100 to settle")
@@ -136,12 +142,16 @@ def main(args: argparse.Namespace) -> int:
         if Path(args.out).resolve() == Path(args.recording).resolve():
             raise OutputError("--out must not be the recording it reads")
         output = Output(args.out, args.overwrite)
-        v, i_ext, meta = measured(open_recording(args.recording))
+        rec = open_recording(args.recording)
+        if rec.truncated and not args.allow_truncated:
+            raise RecordingError(f"{rec.path} is {rec.truncated}: a model of the part of the run it holds; "
+                                 "pass --allow-truncated to fit that")
+        v, i_ext, meta = measured(rec)
         cfg, net = meta.config, meta.network
         fit = identify.identify(v, i_ext, net.ctrl, net.v1, net.v2, v_peak=cfg.neuron.v_peak, dt=cfg.neuron.dt,
                                 synapse=izhikevich.synapse_from(cfg), holdout=args.holdout)
         out = {"model": str(args.out), "n": int(net.n), "steps": int(i_ext.shape[0]), "fit": fit.quality,
-               "stimulated_start": identify.stimulated_start(cfg.init)}
+               "stimulated_start": identify.stimulated_start(cfg.init), "truncated": rec.truncated}
         if args.truth:
             truth, params = truth_of(args, net.n)
             out["truth_of"] = args.truth

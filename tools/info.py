@@ -21,7 +21,7 @@ from spikeloop.messages import Keys, Potentials
 from spikeloop import executor
 from spikeloop.anytime import plan_age_stats
 
-from .recording import RecordingError, open_recording
+from .recording import RecordingError, open_recording, truncation
 from .report import realtime_lines
 
 
@@ -104,7 +104,7 @@ def render(s: dict[str, Any]) -> str:
     if s["finished"]:
         lines.append("file: finished (indexed)")
     else:
-        lines.append(f"file: TRUNCATED ({s['stopped']}; {s['lost_bytes']} bytes unreadable) - `spikeloop recover` rewrites it")
+        lines.append(f"file: {truncation(s['stopped'], s['lost_bytes'])} - `spikeloop recover` rewrites it")
     run = s.get("run")
     if run:
         if run.get("private"):

@@ -462,6 +462,11 @@ class RecordingReader:
     # the framed file when it is read without an index; None: through its summary
     scanned: Scan | None = field(default=None, repr=False)
 
+    @property
+    def truncated(self) -> str | None:
+        """The flag `info` shows for a file its writer did not finish (a killed recorder, a cut copy), or None."""
+        return None if self.finished else truncation(self.stopped, self.lost_bytes)
+
     # --- messages, streamed -------------------------------------------------------
 
     def _channel_ids(self, topics: Iterable[str] | str | None = None, schema: str | None = None) -> set[int] | None:
@@ -768,6 +773,10 @@ def _end_detail(ev: Event) -> dict[str, Any] | None:
     except ValueError:
         return None
     return detail if isinstance(detail, dict) else None
+
+
+def truncation(stopped: str | None, lost_bytes: int) -> str:
+    return f"TRUNCATED ({stopped}; {lost_bytes} bytes unreadable)"
 
 
 def _open_indexed(path: Path) -> RecordingReader | None:
