@@ -601,6 +601,15 @@ _RULES: dict[str, dict[str, tuple]] = {
 _RULES["neuron"]["jitter"] = (lambda x: _finite(x) and 0 <= x < 1, "in [0, 1)")
 
 
+# The longest run, in plant steps (init.steps + control steps).  Per-step
+# arrays are sized for the whole run up front: the plant keeps three timings
+# a step for its summary (24 bytes a step, 240 MB at the bound), `report` and
+# `identify` the potentials of every step (8 bytes a neuron a step, 1.2 GB at
+# N = 15), and the plant draws init.steps x N init currents at once.  At
+# dt = 1 ms the bound is 2.8 hours of run time.
+MAX_STEPS = 10_000_000
+
+
 def whole_steps(t: float, dt: float) -> bool:
     """Whether t is a whole number of dt steps (to a relative 1e-9)."""
     n = t / dt
@@ -622,6 +631,12 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"task.{key} must be a whole number (>= 1) of neuron.dt = {neu.dt:g} ms steps (got {t!r})")
     if not task.t_s < task.t_e:
         raise ConfigError(f"task needs t_s < t_e: task.t_s is {task.t_s!r}, task.t_e {task.t_e!r}")
+    total = cfg.init.steps + cfg.n_steps
+    if total > MAX_STEPS:
+        what = f"init.steps = {cfg.init.steps}" if cfg.init.steps > cfg.n_steps else f"task.t_e = {task.t_e:g} ms"
+        raise ConfigError(
+            f"{what} makes a run of {total:.4g} steps (init.steps + task.t_e / neuron.dt); at most {MAX_STEPS:,}, "
+            f"{MAX_STEPS * neu.dt / 3.6e6:.3g} h at neuron.dt = {neu.dt:g} ms (the plant and report hold arrays of every step)")
     if cfg.controller.u_min > cfg.controller.u_max:
         raise ConfigError("controller.u_min must be <= controller.u_max")
     if net.ctrl or net.v1 or net.v2:

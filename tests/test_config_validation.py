@@ -70,6 +70,9 @@ MINIMUM = {
         ("task.t_e=0.5", "task.t_e"),
         ("task.t_e=20.5", "task.t_e"),
         ("task.t_s=9.5", "task.t_s"),
+        ("task.t_e=1e12", "task.t_e = 1e+12 ms"),
+        ("task.t_e=1e300", "task.t_e = 1e+300 ms"),
+        ("init.steps=20000000", "init.steps = 20000000"),
         ("init.steps=-3", "init.steps"),
         ("init.amplitude=-1", "init.amplitude"),
         ("init.amplitude=nan", "init.amplitude"),
@@ -95,6 +98,13 @@ def test_reported_values_are_refused_naming_the_field(override, field):
     with pytest.raises(ConfigError) as exc:
         config.load("paper-n15", [override])
     assert field in str(exc.value) and "\n" not in str(exc.value), str(exc.value)
+
+
+def test_a_run_up_to_the_longest_loads():
+    longest = config.MAX_STEPS - config.load("paper-n15").init.steps
+    assert config.load("paper-n15", [f"task.t_e={longest}"]).n_steps == longest
+    with pytest.raises(ConfigError, match=f"at most {config.MAX_STEPS:,}"):
+        config.load("paper-n15", [f"task.t_e={longest + 1}"])
 
 
 def test_whole_step_times_still_load():
