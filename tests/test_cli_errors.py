@@ -138,6 +138,23 @@ def test_run_on_a_port_in_use_fails_before_starting_a_node(busy_port, tmp_path):
     assert time.monotonic() - t0 < CLI_S
 
 
+def test_a_port_whose_last_connection_is_in_time_wait_is_not_in_use(busy_port):
+    from spikeloop.tools.run import port_in_use
+
+    assert "in use" in port_in_use(busy_port)
+    with socket.socket() as srv:
+        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the plant's (Zenoh's) listener
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        port = srv.getsockname()[1]
+        client = socket.create_connection(("127.0.0.1", port))
+        conn, _ = srv.accept()
+    conn.close()  # the plant's side closes first: its end of the connection, on `port`, goes to TIME-WAIT
+    client.recv(1)
+    client.close()
+    assert port_in_use(port) is None
+
+
 @pytest.mark.parametrize("port", ["0", "99999", "-5", "x"])
 def test_run_refuses_a_port_out_of_range(capsys, port):
     assert "--port" in parse_error(capsys, "run", "paper-n15", "--port", port)

@@ -77,6 +77,9 @@ def port_arg(text: str) -> int:
 def port_in_use(port: int) -> str | None:
     """Why the plant could not listen on 127.0.0.1:port, or None."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        # as Zenoh's listener does: the connections of a run that just ended,
+        # in TIME-WAIT on this port, do not keep it from listening, a listener does
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
         except OSError as exc:
