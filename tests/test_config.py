@@ -160,3 +160,17 @@ def test_a_nodes_set_is_checked_against_the_plant_as_load_would_resolve_it():
     why = check_runinfo(args("network.module_sizes=[5,5,5]"), info)
     assert why is not None and "more of the run than network.module_sizes" in why
     assert "the plant runs network.p_in = 0.5" in check_runinfo(args("network.p_in=0.4"), info)
+
+
+# Measured time of one generation of the first solve's evolutionary search where it finds no plan
+# (`spikeloop run scale-10k --t-end 12 --set task.t_s=6`; the slowest machine seen at N = 10,000).
+EVOLVE_MS = {"scale-1k": 11, "scale-10k": 57}
+
+
+@pytest.mark.parametrize("preset", sorted(EVOLVE_MS))
+def test_a_scale_presets_first_solve_keeps_a_run_to_seconds_where_its_plan_fails(preset):
+    c = config.load(preset).controller
+    # the searches going on, restarting and searching I1 alone take minutes at this size
+    assert (c.rescue_rounds, c.rescue_restarts, c.head_rounds, c.pulse_keep) == (0, 0, 0, 0)
+    # the evolutionary search is kept (it finds the successful plans there), in a few seconds
+    assert 0 < c.evolve_rounds * EVOLVE_MS[preset] <= 6000, c.evolve_rounds
