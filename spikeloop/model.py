@@ -75,23 +75,26 @@ class ModelNetwork(Network):
         fields = {f: getattr(base, f) for f in ("n", "ctrl", "v1", "v2", "inhibitory", "src", "dst", "i_ex", "i_in")}
         weight = None
         if "weights" in d:
-            weight = np.asarray(d["weights"], dtype=np.float64)
+            try:
+                weight = np.asarray(d["weights"], dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError("weights must be a list of numbers, one per edge") from None
             if weight.shape != base.src.shape:
                 raise ValueError(f"a model needs one weight per edge: {weight.size} weights, {base.src.size} edges")
             if not np.isfinite(weight).all():
                 raise ValueError("weights must be finite numbers")
         params = None
         if "neuron" in d:
-            nd = d["neuron"]
+            nd = _section(d, "neuron", "a, b, c, d (one value or one per neuron), v_peak and dt")
             vals = {}
             for k in ("a", "b", "c", "d"):
-                x = np.asarray(nd[k], dtype=np.float64)
+                x = _values(nd, "neuron", k, per_neuron=True)
                 if x.ndim and x.shape != (base.n,):
                     raise ValueError(f"neuron.{k} needs one value or one per neuron ({base.n})")
                 if not np.isfinite(x).all():
                     raise ValueError(f"neuron.{k} must be finite")
                 vals[k] = float(x) if x.ndim == 0 else x
-            v_peak, dt = float(nd.get("v_peak", 30.0)), float(nd.get("dt", 1.0))
+            v_peak, dt = _values(nd, "neuron", "v_peak", default=30.0), _values(nd, "neuron", "dt", default=1.0)
             if not np.isfinite(v_peak):
                 raise ValueError("neuron.v_peak must be finite")
             if not (np.isfinite(dt) and dt > 0):
@@ -99,11 +102,35 @@ class ModelNetwork(Network):
             params = izh.IzhikevichParams(v_peak=v_peak, dt=dt, **vals)
         syn = None
         if "synapse" in d:
-            sigma, v_half = float(d["synapse"]["sigma"]), float(d["synapse"]["v_half"])
+            sd = _section(d, "synapse", "sigma and v_half")
+            sigma, v_half = _values(sd, "synapse", "sigma"), _values(sd, "synapse", "v_half")
             if not (np.isfinite(sigma) and sigma > 0) or not np.isfinite(v_half):
                 raise ValueError("synapse.sigma must be a finite number > 0 and synapse.v_half finite")
             syn = izh.SoftSynapse(sigma=sigma, v_half=v_half)
         return cls(**fields, weight=weight, params=params, synapse=syn)
+
+
+def _section(d: dict[str, Any], name: str, holds: str) -> dict[str, Any]:
+    if not isinstance(d[name], dict):
+        raise ValueError(f"{name} must be an object of {holds} (got {type(d[name]).__name__})")
+    return d[name]
+
+
+def _values(section: dict[str, Any], name: str, key: str, per_neuron: bool = False, default: float | None = None):
+    """section[key] as a float, or with ``per_neuron`` a float64 array (one value, or one per neuron);
+    ValueError naming name.key."""
+    if key not in section:
+        if default is None:
+            raise ValueError(f"{name}.{key} is missing")
+        return default
+    try:
+        x = np.asarray(section[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        x = None
+    if x is None or x.ndim > int(per_neuron):
+        raise ValueError(f"{name}.{key} must be {'a number or a list of numbers' if per_neuron else 'a number'} "
+                         f"(got {section[key]!r:.40})")
+    return x if per_neuron else float(x)
 
 
 def _plain(x):

@@ -187,6 +187,9 @@ def test_a_short_recording_tells_no_noise():
     (lambda d: d["edges"][0].__setitem__(0, 0.5), "edges must name neurons by integer index"),
     (lambda d: d["ctrl"].__setitem__(0, 1.5), "ctrl must name neurons"),
     (lambda d: d.update(i_ex=float("nan")), "i_ex and i_in must be finite"),
+    (lambda d: d.update(neuron=[1, 2]), "neuron must be an object of a, b, c, d"),
+    (lambda d: d["neuron"].pop("b"), "neuron.b is missing"),
+    (lambda d: d["synapse"].update(sigma=[1, 2]), "synapse.sigma must be a number"),
 ])
 def test_a_model_file_with_values_no_plant_could_have_is_refused(tmp_path, change, what):
     cfg = config.load("paper-n15")
