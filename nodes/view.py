@@ -31,7 +31,7 @@ from . import options, runtime
 NODE = NodeName.VIEW
 # Samples the forwarder may lag behind before the oldest are dropped: about 0.3 s of a paper-n30 run.
 RING = 1024
-INSTALL_HINT = "spikeloop view needs the foxglove-sdk package: pip install 'spikeloop[view]'"
+INSTALL_HINT = "it needs the foxglove-sdk package: pip install 'spikeloop[view]'"
 
 
 class Bridge:

@@ -219,4 +219,4 @@ def test_view_without_the_sdk_names_the_extra(tmp_path):
             "from spikeloop.tools import cli; sys.exit(cli.main(['view']))")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2
-    assert p.stderr.strip() == "spikeloop view: spikeloop view needs the foxglove-sdk package: pip install 'spikeloop[view]'"
+    assert p.stderr.strip() == "spikeloop view: it needs the foxglove-sdk package: pip install 'spikeloop[view]'"
