@@ -294,7 +294,7 @@ class Out:
 
     @property
     def matched(self) -> bool:
-        return bool(self.pub.matching_status)
+        return self.pub.matching_status.matching
 
 
 class Counters:
