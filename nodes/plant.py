@@ -288,8 +288,12 @@ class PlantNode:
             self.log(f"waiting for {', '.join(self.expect)} (up to {self.args.wait_timeout:g} s)")
         while not ready():
             if time.monotonic() >= deadline:
-                missing = [n for n in self.expect if n not in self.alive] or ["a matching subscriber"]
-                raise Failure(f"gave up after {self.args.wait_timeout:g} s waiting for {', '.join(missing)}")
+                missing = [n for n in self.expect if n not in self.alive]
+                if NodeName.CONTROLLER in missing and NodeName.RECORDER in missing and self.out_applied.matched:
+                    missing.remove(NodeName.RECORDER)  # subscribed, it waits for the controller to declare itself
+                hint = runtime.prefix_hint(self.node.session, self.keys) if missing else ""
+                raise Failure(f"gave up after {self.args.wait_timeout:g} s waiting for "
+                              f"{', '.join(missing) or 'a matching subscriber'}{hint}")
             self.pump(min(deadline, time.monotonic() + 0.05))
 
     def control_input(self, s: int, take_at: float | None) -> tuple[np.ndarray, float]:

@@ -199,6 +199,24 @@ def wait_for_tokens(
     return missing
 
 
+def prefix_hint(session: zenoh.Session, keys: Keys) -> str:
+    """For a node that waited in vain for others: the nodes alive under other prefixes, or that there are none."""
+    others: dict[str, list[str]] = {}
+    try:
+        replies = session.liveliness().get("**/alive/*", timeout=1.0)
+        for r in replies:
+            if r.ok:
+                prefix, _, name = str(r.ok.key_expr).rpartition("/alive/")
+                if prefix != keys.prefix:
+                    others.setdefault(prefix, []).append(name)
+    except zenoh.ZError:  # a secure profile's access rules may not let it look beyond its prefix
+        return ""
+    if not others:
+        return f" (no node is alive under another prefix either: are they started, connected here, with --prefix {keys.prefix}?)"
+    seen = "; ".join(f"{', '.join(sorted(names))} under {prefix}" for prefix, names in sorted(others.items()))
+    return f" (alive under other prefixes: {seen}; the nodes of one run need one --prefix, here {keys.prefix})"
+
+
 def free_port() -> int:
     """A TCP port free on loopback right now (for tests and the launcher)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

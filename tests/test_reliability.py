@@ -404,8 +404,22 @@ def test_recorder_killed_with_on_recorder_lost_stop_ends_the_run(run, tmp_path):
 def test_plant_gives_up_waiting_for_peers_that_never_come(spawn, port, prefix):
     plant = spawn.node("plant", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--wait-timeout", "2")
     assert plant.wait(60) == 1
-    assert "error: gave up after 2 s waiting for controller, recorder" in plant.err, plant.err[-2000:]
+    assert (f"error: gave up after 2 s waiting for controller, recorder (no node is alive under another prefix "
+            f"either: are they started, connected here, with --prefix {prefix}?)") in plant.err, plant.err[-2000:]
     assert "Traceback" not in plant.err and "stepping:" not in plant.err
+
+
+def test_a_plant_whose_controller_is_on_another_prefix_names_it_and_not_the_waiting_recorder(spawn, port, prefix, tmp_path):
+    ep = f"tcp/127.0.0.1:{port}"
+    plant = spawn.node("plant", "--listen", ep, "--prefix", prefix, "--wait-timeout", "8")
+    rec = spawn.node("recorder", "--connect", ep, "--prefix", prefix, "--out", str(tmp_path / "r.mcap"))
+    with zenoh.open(runtime.zenoh_config(connect=[ep])) as s:
+        token = s.liveliness().declare_token(Keys(f"{prefix}-b").alive("controller"))  # noqa: F841 - dropped, it is undeclared
+        rec.wait_for_text("waiting for controller", 60)  # subscribed; no token until it sees the controller
+        assert plant.wait(60) == 1
+    said = [ln for ln in plant.err.splitlines() if "error:" in ln]
+    assert said == [f"[plant] error: gave up after 8 s waiting for controller (alive under other prefixes: controller "
+                    f"under {prefix}-b; the nodes of one run need one --prefix, here {prefix})"], plant.err[-2000:]
 
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
