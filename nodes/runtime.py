@@ -211,12 +211,12 @@ def prefix_hint(session: zenoh.Session, keys: Keys) -> str:
     """For a node that waited in vain for others: the nodes alive under other prefixes, or that there are none."""
     others: dict[str, list[str]] = {}
     try:
-        replies = session.liveliness().get("**/alive/*", timeout=1.0)
+        replies = session.liveliness().get("**/alive/**", timeout=1.0)
         for r in replies:
             if r.ok:
                 prefix, _, name = str(r.ok.key_expr).rpartition("/alive/")
                 if prefix != keys.prefix:
-                    others.setdefault(prefix, []).append(name)
+                    others.setdefault(prefix, []).append(name.split("/", 1)[0])  # the node, not its run id
     except zenoh.ZError:  # a secure profile's access rules may not let it look beyond its prefix
         return ""
     if not others:
