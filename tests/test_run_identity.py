@@ -206,3 +206,22 @@ def test_a_file_with_samples_of_two_runs_is_flagged(tmp_path, capsys):
     assert "MIXED RUNS: messages of 2 runs" in text and "run-b: 20" in text, text
     assert cli_main(["report", str(path)]) == 0
     assert "MIXED RUNS" in capsys.readouterr().out
+
+
+def test_a_second_recorder_on_a_prefix_refuses_to_start(spawn, port, prefix, tmp_path):
+    at = ("--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix)
+    p = plant(spawn, prefix, 0, "--listen", f"tcp/127.0.0.1:{port}", extra=("--t-end", "20000", "--progress", "0"))
+    first = spawn.node("recorder", *at, "--out", str(tmp_path / "a.mcap"), label="recorder-a")
+    ctl = spawn.node("controller", *at, "--controller", "random")
+    p.wait_for_text("stepping:", START_S)
+    second = spawn.node("recorder", *at, "--out", str(tmp_path / "b.mcap"), label="recorder-b")
+    assert second.wait(START_S) == 1, second.err
+    lines = error_lines(second.err)
+    assert len(lines) == 1 and "a recorder is already running" in lines[0], second.err
+    assert not (tmp_path / "b.mcap").exists() and not (tmp_path / "b.mcap.part").exists()
+    assert first.popen.poll() is None and p.popen.poll() is None  # the run goes on
+    p.interrupt()
+    assert p.wait(START_S) == 130, p.err  # stopped by the signal
+    first.wait(START_S)
+    assert (tmp_path / "a.mcap").exists(), first.err  # the first recorder finished its file
+    ctl.close()
