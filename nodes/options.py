@@ -1,7 +1,9 @@
 """Command-line options shared by the nodes and the tools: argparse types and option groups.
 
 Nodes are Zenoh peers listening on loopback only, with multicast scouting off,
-unless told otherwise (``--listen`` / ``--connect`` / ``--zenoh-config``).
+unless told otherwise (``--listen`` / ``--connect`` / ``--zenoh-config``); a
+node given one ``--connect`` and no ``--listen`` is a client of that endpoint
+(runtime.node_mode).
 """
 
 from __future__ import annotations
@@ -175,7 +177,8 @@ def add_common_args(parser: argparse.ArgumentParser, *, config: bool = True, exp
         help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_LISTEN})",
     )
     parser.add_argument(
-        "--connect", action="append", type=endpoint, default=[], metavar="ENDPOINT", help="Zenoh endpoint to connect to"
+        "--connect", action="append", type=endpoint, default=[], metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to (repeatable; one and no --listen: this node is a client of it)",
     )
     parser.add_argument(
         "--zenoh-config", type=existing_file, default=None, metavar="FILE", help="a Zenoh JSON5 config file (secure profile)"

@@ -239,9 +239,10 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
     if isinstance(info, int):
         return info
     rec.run_info(info, args.prefix)
-    # Peers link pairwise: seeing the controller's token means its currents
-    # reach this session directly, not only the plant's.  The plant starts
-    # on this node's token, so nothing the controller sends is missed.
+    # Seeing the controller's token means its currents reach this session
+    # (directly between peers, or through the router or node both are
+    # clients of), not only the plant's.  The plant starts on this node's
+    # token, so nothing the controller sends is missed.
     need = [n for n in (args.wait_for or [NodeName.CONTROLLER]) if n != "none"]
     if need:
         node.log(f"waiting for {', '.join(need)} (up to {args.wait_timeout:g} s)")

@@ -1,8 +1,9 @@
 """`spikeloop router`: a Zenoh router, for nodes on several hosts.
 
-Nodes stay peers; pointing each at the router (--connect) lets them find each
-other across hosts where multicast scouting is off.  The router listens on
-loopback unless told otherwise, and runs until SIGINT / SIGTERM.
+A node given the router as its one --connect (and no --listen) is its Zenoh
+client, and the router carries everything between them, whichever host each
+runs on.  The router listens on loopback unless told otherwise, and runs until
+SIGINT / SIGTERM.
 """
 
 from __future__ import annotations

@@ -34,22 +34,52 @@ from .options import DEFAULT_LISTEN
 # configure listens on loopback, so either side can reach the other.
 GOSSIP_AUTOCONNECT = {"to_router": "always", "to_peer": "greater-zid"}
 
+# How long a client waits for its endpoint in silence before it says so.
+HINT_AFTER_S = 5.0
+
+# One try of a client to reach its endpoint: long enough for a TCP or TLS handshake across a lab network.
+CLIENT_TRY_MS = 1000
+
+
+def node_mode(listen: list[str] | None, connect: list[str] | None) -> str:
+    """The Zenoh mode of a node given these endpoints (and no config file).
+
+    One --connect and no --listen: a client.  It talks through the one endpoint
+    it was told about (a router, or a node that listens), which routes for it.
+    As a peer it would also have to be dialled back on the locators gossip hands
+    out, a loopback port of its own that no other host can reach, and a router
+    does not carry traffic between peers: the two-host recipes never linked.
+    Several --connect, or a --listen: a peer, linked to each endpoint itself.
+    """
+    return "client" if connect and len(connect) == 1 and not listen else "peer"
+
 
 def zenoh_config(
     listen: list[str] | None = None,
     connect: list[str] | None = None,
-    mode: str = "peer",
+    mode: str | None = None,
     file: str | None = None,
 ) -> zenoh.Config:
+    """A session's config: `mode` (default: the file's, else peer) with our scouting and endpoint defaults.
+
+    A peer or router listens on DEFAULT_LISTEN unless told otherwise; a client listens on nothing.
+    """
     conf = zenoh.Config.from_file(file) if file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
+    if mode is not None or not file:
+        conf.insert_json5("mode", json.dumps(mode or "peer"))
+    client = mode_of(conf) == "client"
     if not file:
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/autoconnect_strategy", json.dumps(GOSSIP_AUTOCONNECT))
-    if listen or not file:
+    if listen or not (file or client):
         conf.insert_json5("listen/endpoints", json.dumps(list(listen or [DEFAULT_LISTEN])))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if client:
+        # A client's session opens only once linked.  Each open is one bounded try and
+        # open_session retries, so that a signal is seen between tries and the node can say
+        # what it waits for.
+        conf.insert_json5("connect/timeout_ms", json.dumps(CLIENT_TRY_MS))
     return conf
 
 
@@ -61,15 +91,73 @@ def zenoh_reason(exc: Exception) -> str:
     return re.sub(r" at /\S+:\d+:?\d*\.?\]?", "", text).strip() or type(exc).__name__
 
 
-def open_session(args: argparse.Namespace, mode: str = "peer", node: str | None = None) -> zenoh.Session:
-    """The node's session; a config or endpoint Zenoh refuses ends the process with a one-line error."""
+def mode_of(conf: zenoh.Config) -> str:
+    return json.loads(conf.get_json("mode")) or "peer"
+
+
+def endpoints(conf: zenoh.Config, which: str) -> list[str]:
+    """A config's listen or connect endpoints (a per-mode value read for the config's mode)."""
+    value = json.loads(conf.get_json(f"{which}/endpoints") or "[]")
+    if isinstance(value, dict):
+        value = value.get(mode_of(conf), [])
+    return list(value or [])
+
+
+def session_config(args: argparse.Namespace, mode: str | None = None, node: str | None = None) -> zenoh.Config:
+    """A node's config from its options; without a config file the mode follows the endpoints (node_mode).
+    A file Zenoh refuses ends the process with a one-line error."""
+    if mode is None and not args.zenoh_config:
+        mode = node_mode(args.listen, args.connect)
     try:
-        return zenoh.open(zenoh_config(args.listen, args.connect, mode=mode, file=args.zenoh_config))
+        return zenoh_config(args.listen, args.connect, mode=mode, file=args.zenoh_config)
+    except zenoh.ZError as exc:
+        tag = f"[{node}] " if node else ""
+        raise SystemExit(f"{tag}error: cannot open the Zenoh session (--zenoh-config {args.zenoh_config}): {zenoh_reason(exc)}") from None
+
+
+def open_session(
+    args: argparse.Namespace, conf: zenoh.Config, node: str | None = None, stop: threading.Event | None = None
+) -> zenoh.Session:
+    """The node's session; a config or endpoint Zenoh refuses ends the process with a one-line error.
+
+    A client retries its endpoint until the node's --wait-timeout (60 s where
+    it has none), saying once after HINT_AFTER_S that nothing answers there yet.
+    """
+    tag = f"[{node}] " if node else ""
+    try:
+        if mode_of(conf) == "client":
+            return _open_client(conf, args, tag, Log(node or "spikeloop"), stop)
+        return zenoh.open(conf)
     except zenoh.ZError as exc:
         where = [f"--listen {' '.join(args.listen)}"] if args.listen else []
         where += [f"--zenoh-config {args.zenoh_config}"] if args.zenoh_config else []
-        tag = f"[{node}] " if node else ""
         raise SystemExit(f"{tag}error: cannot open the Zenoh session ({', '.join(where) or 'defaults'}): {zenoh_reason(exc)}") from None
+
+
+REACH = "a router, or a node started with --listen, must be up there, reachable from this host and accept this node"
+
+
+def _open_client(conf: zenoh.Config, args: argparse.Namespace, tag: str, log: "Log", stop: threading.Event | None) -> zenoh.Session:
+    where = ", ".join(endpoints(conf, "connect")) or "no endpoint"
+    wait_s = float(getattr(args, "wait_timeout", None) or 60.0)
+    start, hinted = time.monotonic(), False
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            reason = zenoh_reason(exc)
+            if "Unable to connect" not in reason:
+                raise SystemExit(f"{tag}error: cannot open the Zenoh session (a client of {where}): {reason}") from None
+        if stop is not None and stop.is_set():
+            log(f"stopped by signal before {where} answered")
+            raise SystemExit(128 + (signalled() or signal.SIGINT))
+        waited = time.monotonic() - start
+        if waited >= wait_s:
+            raise SystemExit(f"{tag}error: nothing answered on {where} within {wait_s:g} s ({REACH})")
+        if not hinted and waited >= HINT_AFTER_S:
+            hinted = True
+            log(f"warning: nothing answers on {where} yet ({REACH}); trying for up to {wait_s:g} s")
+        (stop.wait if stop is not None else time.sleep)(0.2)
 
 
 class Log:
@@ -348,14 +436,15 @@ class Node:
                 ...
     """
 
-    def __init__(self, name: str, args: argparse.Namespace, *, prefix: str | None = None, mode: str = "peer",
+    def __init__(self, name: str, args: argparse.Namespace, *, prefix: str | None = None, mode: str | None = None,
                  counters_every_s: float = 0.5, counters_start: tuple[str, ...] = ()):
         self.name, self.args = str(name), args
         self.keys = Keys(prefix or args.prefix)
         self.log = Log(self.name)
         self.inbox = Inbox()
         self.stop = stop_on_signals(self._wake_on_stop)
-        self.session = open_session(args, mode=mode, node=self.name)
+        self.conf = session_config(args, mode, self.name)
+        self.session = open_session(args, self.conf, node=self.name, stop=self.stop)
         self._held: list[Any] = []
         self.counters = Counters(self.name, self.publisher(self.keys.diagnostics_of(self.name), Diagnostics),
                                  every_s=counters_every_s, start=counters_start)

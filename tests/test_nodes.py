@@ -237,6 +237,15 @@ def test_router_serves_until_sigint(spawn, port):
     assert router.wait(10) == 130  # stopped by Ctrl-C, as a shell tells it
 
 
+def test_a_client_whose_endpoint_never_answers_says_so_then_gives_up_in_one_line(spawn, port, prefix):
+    ctl = spawn.node("controller", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", prefix, "--wait-timeout", "7")
+    assert ctl.wait(30) == 1, ctl.err
+    lines = ctl.err.strip().splitlines()
+    assert len(lines) == 2, ctl.err
+    assert lines[0].startswith(f"[controller] warning: nothing answers on tcp/127.0.0.1:{port} yet"), ctl.err
+    assert lines[1].startswith(f"[controller] error: nothing answered on tcp/127.0.0.1:{port} within 7 s"), ctl.err
+
+
 def test_recent_steps_forgets_old_steps_but_never_lets_them_through():
     recent = safety.RecentSteps(maxlen=3)
     for s in range(10, 15):

@@ -49,6 +49,17 @@ def test_default_session_listens_on_loopback_only_without_multicast():
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
 
 
+def test_a_node_with_one_connect_and_no_listen_is_a_client_listening_on_nothing():
+    assert runtime.node_mode([], ["tcp/127.0.0.1:1"]) == "client"
+    # a --listen, or several --connect (each linked to itself): a peer
+    assert runtime.node_mode(["tcp/127.0.0.1:0"], ["tcp/127.0.0.1:1"]) == "peer"
+    assert runtime.node_mode([], ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]) == "peer"
+    assert runtime.node_mode([], []) == "peer"
+    conf = runtime.zenoh_config(connect=["tcp/127.0.0.1:1"], mode="client")
+    assert runtime.mode_of(conf) == "client" and runtime.endpoints(conf, "listen") == []
+    assert runtime.endpoints(conf, "connect") == ["tcp/127.0.0.1:1"]
+
+
 # -- helpers ---------------------------------------------------------------------
 
 
