@@ -328,7 +328,8 @@ def main(args: argparse.Namespace) -> int:
     closers: list = []
     with runtime.Node(NODE, args) as node:
         try:
-            info = runinfo.plant_runinfo(node.session, node.keys, args, node.stop, node.reject, node.log, own=OWN)
+            info = runinfo.plant_runinfo(node.session, node.keys, args, node.stop, node.reject, node.log, own=OWN,
+                                         hint=node.hint(f"no plant has answered on {node.keys.runinfo}"))
             if isinstance(info, int):
                 return info
             other = runinfo.other_node(node.session, node.keys, NodeName.CONTROLLER)

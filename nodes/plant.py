@@ -286,10 +286,12 @@ class PlantNode:
 
         if self.expect:
             self.log(f"waiting for {', '.join(self.expect)} (up to {self.args.wait_timeout:g} s)")
+        hint = self.node.hint(f"still waiting for {', '.join(self.expect)}")
         while not ready():
             if time.monotonic() >= deadline:
                 missing = [n for n in self.expect if n not in self.alive] or ["a matching subscriber"]
                 raise Failure(f"gave up after {self.args.wait_timeout:g} s waiting for {', '.join(missing)}")
+            hint()
             self.pump(min(deadline, time.monotonic() + 0.05))
 
     def control_input(self, s: int, take_at: float | None) -> tuple[np.ndarray, float]:

@@ -235,7 +235,8 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
     """Ask the plant for the run and wait for the nodes to record; an exit status if there is no run."""
     args, keys = node.args, node.keys
     node.log(f"recording {keys.all} to {args.out}")
-    info = runinfo.plant_runinfo(node.session, keys, args, node.stop, node.reject, node.log)
+    info = runinfo.plant_runinfo(node.session, keys, args, node.stop, node.reject, node.log,
+                                 hint=node.hint(f"no plant has answered on {keys.runinfo}"))
     if isinstance(info, int):
         return info
     rec.run_info(info, args.prefix)
@@ -246,7 +247,8 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
     need = [n for n in (args.wait_for or [NodeName.CONTROLLER]) if n != "none"]
     if need:
         node.log(f"waiting for {', '.join(need)} (up to {args.wait_timeout:g} s)")
-        missing = runtime.wait_for_tokens(node.session, keys, need, args.wait_timeout, node.stop)
+        missing = runtime.wait_for_tokens(node.session, keys, need, args.wait_timeout, node.stop,
+                                          node.hint(f"no token of {', '.join(need)} yet"))
         if node.stop.is_set():
             node.log("stopped by signal before the run started; the recording holds no steps")
             return 0

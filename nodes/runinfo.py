@@ -99,14 +99,15 @@ def valid_runinfos(session: zenoh.Session, keys: Keys, reject=None) -> list[RunI
 
 
 def fetch_runinfos(
-    session: zenoh.Session, keys: Keys, timeout_s: float, stop: threading.Event | None = None, reject=None
+    session: zenoh.Session, keys: Keys, timeout_s: float, stop: threading.Event | None = None, reject=None, hint=None
 ) -> list[RunInfo]:
     """Ask the plant what it runs, retrying until one answers; [] on timeout or stop.
 
     Every valid answer of the first query that has one is returned: more than
     one means more than one plant on the prefix.  A reply that is not a valid
     RunInfo is skipped and passed to `reject(key, reason)`, so a stranger
-    answering the query can delay the start but not choose the run.
+    answering the query can delay the start but not choose the run.  `hint`
+    (Node.hint) is called while none has answered.
     """
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not (stop and stop.is_set()):
@@ -117,6 +118,8 @@ def fetch_runinfos(
                 return []
             again = valid_runinfos(session, keys)  # a bad reply was counted once already
             return again if len(again) > len(infos) else infos
+        if hint is not None:
+            hint()
         time.sleep(0.1)
     return []
 
@@ -194,7 +197,8 @@ def local_config(args: argparse.Namespace, info: RunInfo, own: tuple[str, ...]):
 
 
 def plant_runinfo(
-    session: zenoh.Session, keys: Keys, args: argparse.Namespace, stop, reject, log, own: tuple[str, ...] = ()
+    session: zenoh.Session, keys: Keys, args: argparse.Namespace, stop, reject, log, own: tuple[str, ...] = (),
+    hint=None,
 ) -> RunInfo | int:
     """The plant's RunInfo, checked against --config/--seed/--set; or the exit status when there is none.
 
@@ -202,7 +206,7 @@ def plant_runinfo(
     interleave and this node's currents would reach both.
     """
     log(f"asking the plant on {keys.runinfo} (up to {args.wait_timeout:g} s)")
-    infos = fetch_runinfos(session, keys, args.wait_timeout, stop, reject)
+    infos = fetch_runinfos(session, keys, args.wait_timeout, stop, reject, hint)
     if not infos:
         if stop.is_set():
             log("stopped by signal before the plant answered")

@@ -34,7 +34,7 @@ from .options import DEFAULT_LISTEN
 # configure listens on loopback, so either side can reach the other.
 GOSSIP_AUTOCONNECT = {"to_router": "always", "to_peer": "greater-zid"}
 
-# How long a client waits for its endpoint in silence before it says so.
+# How long a node waits in silence before it says what it reaches the bus through.
 HINT_AFTER_S = 5.0
 
 # One try of a client to reach its endpoint: long enough for a TCP or TLS handshake across a lab network.
@@ -274,15 +274,19 @@ def stop_on_signals(on_stop=None) -> threading.Event:
 
 
 def wait_for_tokens(
-    session: zenoh.Session, keys: Keys, nodes: list[str], timeout_s: float, stop: threading.Event | None = None
+    session: zenoh.Session, keys: Keys, nodes: list[str], timeout_s: float, stop: threading.Event | None = None,
+    hint=None,
 ) -> list[str]:
-    """Wait until every named node's liveliness token is present; returns those still missing."""
+    """Wait until every named node's liveliness token is present; returns those still missing.
+    `hint` (Node.hint) is called while they are."""
     deadline = time.monotonic() + timeout_s
     missing = list(nodes)
     while missing and time.monotonic() < deadline and not (stop and stop.is_set()):
         alive = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(keys.alive_all, timeout=1.0) if r.ok}
         missing = [n for n in nodes if n not in alive]
         if missing:
+            if hint is not None:
+                hint()
             time.sleep(0.05)
     return missing
 
@@ -481,6 +485,35 @@ class Node:
 
     def publisher(self, key: str, cls: type, express: bool = False) -> "Out":
         return Out(self.session, key, cls, express=express)
+
+    # -- what a wait that takes long says ---------------------------------------
+
+    def reach(self) -> str:
+        """How this node's session reaches the bus: its endpoints, what it is linked to now, its prefix."""
+        info = self.session.info
+        routers, peers = len(info.routers_zid()), len(info.peers_zid())
+        connect, listen = ", ".join(endpoints(self.conf, "connect")), ", ".join(endpoints(self.conf, "listen"))
+        on = f"prefix {self.keys.prefix}"
+        if mode_of(self.conf) == "client":
+            through = "a router" if routers else "a node listening there" if peers else "nothing yet"
+            return f"this node reaches the bus only through {connect} ({through}), {on}: the others must be linked there too"
+        text = f"this node listens on {listen or 'nothing'}" + (f" and connects to {connect}" if connect else "")
+        text += f", linked to {routers} router(s) and {peers} peer(s), {on}"
+        if routers and not peers:
+            # how the two-host recipes failed when every node was a peer: gossip named loopback ports
+            text += "; a router carries no traffic between peers: give a node one --connect and no --listen to make it the router's client"
+        return text
+
+    def hint(self, waiting: str):
+        """A callable for a wait's loop: once HINT_AFTER_S have passed, it logs `waiting` and how the node reaches the bus."""
+        due, said = time.monotonic() + HINT_AFTER_S, []
+
+        def maybe() -> None:
+            if not said and time.monotonic() >= due:
+                said.append(True)
+                self.log(f"{waiting} after {HINT_AFTER_S:g} s; {self.reach()}")
+
+        return maybe
 
     # -- bookkeeping -----------------------------------------------------------
 

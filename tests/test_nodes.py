@@ -246,6 +246,21 @@ def test_a_client_whose_endpoint_never_answers_says_so_then_gives_up_in_one_line
     assert lines[1].startswith(f"[controller] error: nothing answered on tcp/127.0.0.1:{port} within 7 s"), ctl.err
 
 
+def test_nodes_waiting_behind_a_router_say_how_they_reach_the_bus(spawn, port, prefix):
+    """A client of a router with no plant on its prefix, and a peer linked to nothing but the router (what
+    every node was before: a router carries no traffic between peers), each say so after a few seconds."""
+    router = spawn.node("router", "--listen", f"tcp/127.0.0.1:{port}")
+    router.wait_for_text("routing on", 30)
+    at = ("--connect", f"tcp/127.0.0.1:{port}", "--wait-timeout", "7")
+    ctl = spawn.node("controller", *at, "--prefix", prefix)
+    plant = spawn.node("plant", *at, "--prefix", f"{prefix}-elsewhere", "--listen", "tcp/127.0.0.1:0", "--progress", "0")
+    assert ctl.wait(30) == 1 and plant.wait(30) == 1, ctl.err + plant.err
+    assert (f"no plant has answered on {prefix}/plant/runinfo after 5 s; this node reaches the bus only through "
+            f"tcp/127.0.0.1:{port} (a router), prefix {prefix}") in ctl.err, ctl.err
+    assert "still waiting for controller, recorder after 5 s; this node listens on tcp/127.0.0.1:0" in plant.err, plant.err
+    assert "linked to 1 router(s) and 0 peer(s)" in plant.err and "a router carries no traffic between peers" in plant.err
+
+
 def test_recent_steps_forgets_old_steps_but_never_lets_them_through():
     recent = safety.RecentSteps(maxlen=3)
     for s in range(10, 15):
