@@ -604,7 +604,11 @@ def main(args: argparse.Namespace) -> int:
         runtime.Log(NODE)(f"error: {exc}")
         return 2
     start = REALTIME_COUNTERS if cfg.clock.mode == "realtime" else ()
-    with runtime.Node(NODE, args, counters_every_s=0.0, counters_start=start) as node:
+    # A put to a link that takes nothing (the controller's host dropped off the network) holds the
+    # loop until Zenoh closes that link (5 s by default): on the real-time clock no longer than a
+    # lost controller may take to be noticed.
+    block_s = cfg.faults.controller_timeout_s if cfg.clock.mode == "realtime" else None
+    with runtime.Node(NODE, args, counters_every_s=0.0, counters_start=start, block_close_s=block_s) as node:
         other = runinfo.other_plant(node.session, node.keys)
         if other:
             node.log(f"error: a plant is already running on prefix {args.prefix} (its liveliness token {other} is there); "

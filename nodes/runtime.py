@@ -103,13 +103,22 @@ def endpoints(conf: zenoh.Config, which: str) -> list[str]:
     return list(value or [])
 
 
-def session_config(args: argparse.Namespace, mode: str | None = None, node: str | None = None) -> zenoh.Config:
+BLOCK_CLOSE = "transport/link/tx/queue/congestion_control/block/wait_before_close"  # in microseconds
+
+
+def session_config(args: argparse.Namespace, mode: str | None = None, node: str | None = None,
+                   block_close_s: float | None = None) -> zenoh.Config:
     """A node's config from its options; without a config file the mode follows the endpoints (node_mode).
-    A file Zenoh refuses ends the process with a one-line error."""
+    `block_close_s` caps how long a put (BLOCK) waits on a link that takes nothing before Zenoh closes
+    that link.  A file Zenoh refuses ends the process with a one-line error."""
     if mode is None and not args.zenoh_config:
         mode = node_mode(args.listen, args.connect)
     try:
-        return zenoh_config(args.listen, args.connect, mode=mode, file=args.zenoh_config)
+        conf = zenoh_config(args.listen, args.connect, mode=mode, file=args.zenoh_config)
+        if block_close_s is not None:
+            us = min(int(block_close_s * 1e6), int(json.loads(conf.get_json(BLOCK_CLOSE))))
+            conf.insert_json5(BLOCK_CLOSE, json.dumps(max(1, us)))
+        return conf
     except zenoh.ZError as exc:
         tag = f"[{node}] " if node else ""
         raise SystemExit(f"{tag}error: cannot open the Zenoh session (--zenoh-config {args.zenoh_config}): {zenoh_reason(exc)}") from None
@@ -441,13 +450,13 @@ class Node:
     """
 
     def __init__(self, name: str, args: argparse.Namespace, *, prefix: str | None = None, mode: str | None = None,
-                 counters_every_s: float = 0.5, counters_start: tuple[str, ...] = ()):
+                 counters_every_s: float = 0.5, counters_start: tuple[str, ...] = (), block_close_s: float | None = None):
         self.name, self.args = str(name), args
         self.keys = Keys(prefix or args.prefix)
         self.log = Log(self.name)
         self.inbox = Inbox()
         self.stop = stop_on_signals(self._wake_on_stop)
-        self.conf = session_config(args, mode, self.name)
+        self.conf = session_config(args, mode, self.name, block_close_s)
         self.session = open_session(args, self.conf, node=self.name, stop=self.stop)
         self._held: list[Any] = []
         self.counters = Counters(self.name, self.publisher(self.keys.diagnostics_of(self.name), Diagnostics),
@@ -563,7 +572,10 @@ class Node:
         if self.session is None:
             return
         session, self.session = self.session, None
-        session.close()
+        try:
+            session.close()
+        except zenoh.ZError as exc:  # a link to a host gone from the network cannot be flushed
+            self.log(f"warning: the Zenoh session did not close cleanly: {zenoh_reason(exc)}")
         self._held.clear()
 
     def __enter__(self) -> "Node":
