@@ -40,13 +40,20 @@ def test_generated_files_are_private_and_every_config_loads(tmp_path):
     for node, path in paths.items():
         conf = runtime.zenoh_config(file=str(path))
         listen = json.loads(conf.get_json("listen/endpoints"))
-        assert all(e.startswith("tls/127.0.0.1:") for e in listen)
+        if node == "plant":
+            assert json.loads(conf.get_json("mode")) == "peer" and listen == ["tls/127.0.0.1:17447"]
+            assert json.loads(conf.get_json("scouting/gossip/autoconnect_strategy"))["to_peer"] == "greater-zid"
+        else:
+            # a client of the plant: dialled by no one
+            assert json.loads(conf.get_json("mode")) == "client" and listen == []
+            assert json.loads(conf.get_json("connect/endpoints")) == ["tls/127.0.0.1:17447"]
         assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
-        assert json.loads(conf.get_json("scouting/gossip/autoconnect_strategy"))["to_peer"] == "greater-zid"
         acl = json.loads(conf.get_json("access_control"))
         assert acl["enabled"] and acl["default_permission"] == "deny"
         (rule,) = [r for r in acl["rules"] if r["id"] == "controller-puts"]
         assert rule["key_exprs"] == ["lab/x/controller/**"]
+        # only the plant's clients take what it forwards
+        assert any(r["id"] == "relayed" for r in acl["rules"]) == (node != "plant")
 
 
 def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_path):
@@ -56,14 +63,17 @@ def test_only_the_controller_gets_a_current_applied(spawn, port, prefix, tmp_pat
     plant = spawn.node("plant", "--zenoh-config", str(paths["plant"]), "--prefix", prefix,
                        "--t-end", "2500", "--set", "controller.name=constant", "--progress", "0")
     plant.wait_for_text("waiting for", 60)
-    # The strangers join before the recorder and the controller, so that the
-    # peers' links to them are up by the time the run goes (the probes below
-    # reach the recorder only over a direct link).
+    # The strangers join before the recorder and the controller, so that their
+    # links are up by the time the run goes (the probes below reach the
+    # recorder through the plant, as the controller's currents do).
     # A node of this CA, but not the controller: it links up, and its puts on currents are denied.
     intruder = session(paths["recorder"])
-    # No certificate at all, and the wrong password: neither gets a link.
+    # No certificate at all, and the wrong password: neither gets a link.  As
+    # clients they are refused at once; as peers they keep trying all run.
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        session(paths["recorder"], **{"transport/auth/usrpwd/password": "guess"})
     plain = zenoh.open(runtime.zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
-    wrong = session(paths["recorder"], **{"transport/auth/usrpwd/password": "guess"})
+    wrong = session(paths["recorder"], **{"mode": "peer", "transport/auth/usrpwd/password": "guess"})
     # A second controller identity: it may put currents, but nothing under plant/.
     posing = session(paths["controller"])
     rec = spawn.node("recorder", "--zenoh-config", str(paths["recorder"]), "--prefix", prefix, "--out", str(path))

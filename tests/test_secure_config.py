@@ -77,6 +77,8 @@ def test_every_file_is_0600_even_where_one_was_world_readable(capsys, tmp_path):
         (["--days", "0"], "--days"),
         (["--days", "99999999"], "--days"),
         (["--prefix", "a/*"], "prefix"),
+        (["--host", "lab host"], "--host"),
+        (["--host", "HOST_A"], "--host"),  # the README's placeholder, left in
     ],
 )
 def test_bad_options_are_refused_before_anything_is_created(capsys, tmp_path, argv, fragment):
@@ -93,3 +95,16 @@ def test_a_file_in_place_of_the_folder_is_refused(capsys, tmp_path):
     rc, text = run(capsys, str(out))
     assert rc != 0 and "not a folder" in text, text
     assert out.read_text() == "not a folder"
+
+
+def test_a_host_of_the_lab_is_in_every_certificate_and_the_plant_listens_beyond_loopback(tmp_path):
+    from cryptography import x509
+
+    paths = secure_config.generate(tmp_path / "sec", "demo", 7447, host="10.213.0.1")
+    for node in secure_config.NODES:
+        cert = x509.load_pem_x509_certificate((tmp_path / "sec" / f"{node}.pem").read_bytes())
+        sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert {str(a) for a in sans.get_values_for_type(x509.IPAddress)} == {"127.0.0.1", "10.213.0.1"}
+    text = {node: path.read_text() for node, path in paths.items()}
+    assert '"tls/0.0.0.0:7447"' in text["plant"]
+    assert all('"tls/10.213.0.1:7447"' in text[n] for n in ("controller", "recorder"))
