@@ -32,13 +32,16 @@ def prefix(request) -> str:
 
 
 class Proc:
-    def __init__(self, name: str, argv: list[str], logdir: Path):
-        self.name = name
+    """A process with its output in files; `group`: it leads a process group of its own, all of which
+    close() kills (what it started too, e.g. the controller's planner)."""
+
+    def __init__(self, name: str, argv: list[str], logdir: Path, cwd: Path = REPO, group: bool = False):
+        self.name, self.group = name, group
         self.out_path, self.err_path = logdir / f"{name}.out", logdir / f"{name}.err"
         # Files, not pipes: a test that reads nothing must not stall a chatty node.
         self._out, self._err = open(self.out_path, "w"), open(self.err_path, "w")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.popen = subprocess.Popen(argv, stdout=self._out, stderr=self._err, cwd=REPO, env=env)
+        self.popen = subprocess.Popen(argv, stdout=self._out, stderr=self._err, cwd=cwd, env=env, start_new_session=group)
 
     @property
     def out(self) -> str:
@@ -76,6 +79,11 @@ class Proc:
             except subprocess.TimeoutExpired:
                 self.popen.kill()
                 self.popen.wait()
+        if self.group:
+            try:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+            except ProcessLookupError:  # nothing of the group left
+                pass
         self._out.close()
         self._err.close()
 
