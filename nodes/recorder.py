@@ -278,7 +278,8 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
     """Ask the plant for the run and wait for the nodes to record; an exit status if there is no run."""
     args, keys = node.args, node.keys
     node.log(f"recording {keys.all} to {args.out}")
-    info = runinfo.plant_runinfo(node.session, keys, args, node.stop, node.reject, node.log)
+    info = runinfo.plant_runinfo(node.session, keys, args, node.stop, node.reject, node.log,
+                                 hint=node.hint(f"no plant has answered on {keys.runinfo}"))
     if isinstance(info, int):
         return info
     node.run_id = info.run_id
@@ -292,13 +293,14 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
         return 1
     with rec.writing():
         rec.run_info(info, args.prefix)
-    # Peers link pairwise: seeing the controller's token means its currents
-    # reach this session directly, not only the plant's.  The plant starts
-    # on this node's token, so nothing the controller sends is missed.
+    # Seeing the controller's token means its currents reach this session
+    # (directly between peers, or through the router or node both are
+    # clients of), not only the plant's.  The plant starts on this node's
+    # token, so nothing the controller sends is missed.
     need = [n for n in (args.wait_for or [NodeName.CONTROLLER]) if n != "none"]
     if need:
         node.log(f"waiting for {', '.join(need)} (up to {args.wait_timeout:g} s)")
-        missing = wait_for_run(node, info, need)
+        missing = wait_for_run(node, info, need, node.hint(f"no token of {', '.join(need)} yet"))
         if isinstance(missing, str):
             node.log(f"error: {missing}")
             return 1
@@ -312,14 +314,14 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
     return None
 
 
-def wait_for_run(node: runtime.Node, info, need: list[str]) -> list[str] | str:
+def wait_for_run(node: runtime.Node, info, need: list[str], hint=None) -> list[str] | str:
     """Wait for the run's nodes named in `need`: those still missing at the timeout, or why the run
     is over already (its plant went away meanwhile: the nodes it waited for would join another run)."""
     deadline = time.monotonic() + node.args.wait_timeout
     while True:
         left = deadline - time.monotonic()
         missing = runtime.wait_for_tokens(node.session, node.keys, need, min(1.0, max(0.0, left)), node.stop,
-                                          run_id=info.run_id)
+                                          run_id=info.run_id, hint=hint)
         if not missing or node.stop.is_set() or left <= 0:
             return missing
         if (why := runinfo.plant_of_run_gone(node.session, node.keys, info)) is not None:

@@ -34,22 +34,52 @@ from .options import DEFAULT_LISTEN
 # configure listens on loopback, so either side can reach the other.
 GOSSIP_AUTOCONNECT = {"to_router": "always", "to_peer": "greater-zid"}
 
+# How long a node waits in silence before it says what it reaches the bus through.
+HINT_AFTER_S = 5.0
+
+# One try of a client to reach its endpoint: long enough for a TCP or TLS handshake across a lab network.
+CLIENT_TRY_MS = 1000
+
+
+def node_mode(listen: list[str] | None, connect: list[str] | None) -> str:
+    """The Zenoh mode of a node given these endpoints (and no config file).
+
+    One --connect and no --listen: a client.  It talks through the one endpoint
+    it was told about (a router, or a node that listens), which routes for it.
+    As a peer it would also have to be dialled back on the locators gossip hands
+    out, a loopback port of its own that no other host can reach, and a router
+    does not carry traffic between peers: the two-host recipes never linked.
+    Several --connect, or a --listen: a peer, linked to each endpoint itself.
+    """
+    return "client" if connect and len(connect) == 1 and not listen else "peer"
+
 
 def zenoh_config(
     listen: list[str] | None = None,
     connect: list[str] | None = None,
-    mode: str = "peer",
+    mode: str | None = None,
     file: str | None = None,
 ) -> zenoh.Config:
+    """A session's config: `mode` (default: the file's, else peer) with our scouting and endpoint defaults.
+
+    A peer or router listens on DEFAULT_LISTEN unless told otherwise; a client listens on nothing.
+    """
     conf = zenoh.Config.from_file(file) if file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
+    if mode is not None or not file:
+        conf.insert_json5("mode", json.dumps(mode or "peer"))
+    client = mode_of(conf) == "client"
     if not file:
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/autoconnect_strategy", json.dumps(GOSSIP_AUTOCONNECT))
-    if listen or not file:
+    if listen or not (file or client):
         conf.insert_json5("listen/endpoints", json.dumps(list(listen or [DEFAULT_LISTEN])))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if client:
+        # A client's session opens only once linked.  Each open is one bounded try and
+        # open_session retries, so that a signal is seen between tries and the node can say
+        # what it waits for.
+        conf.insert_json5("connect/timeout_ms", json.dumps(CLIENT_TRY_MS))
     return conf
 
 
@@ -61,15 +91,82 @@ def zenoh_reason(exc: Exception) -> str:
     return re.sub(r" at /\S+:\d+:?\d*\.?\]?", "", text).strip() or type(exc).__name__
 
 
-def open_session(args: argparse.Namespace, mode: str = "peer", node: str | None = None) -> zenoh.Session:
-    """The node's session; a config or endpoint Zenoh refuses ends the process with a one-line error."""
+def mode_of(conf: zenoh.Config) -> str:
+    return json.loads(conf.get_json("mode")) or "peer"
+
+
+def endpoints(conf: zenoh.Config, which: str) -> list[str]:
+    """A config's listen or connect endpoints (a per-mode value read for the config's mode)."""
+    value = json.loads(conf.get_json(f"{which}/endpoints") or "[]")
+    if isinstance(value, dict):
+        value = value.get(mode_of(conf), [])
+    return list(value or [])
+
+
+BLOCK_CLOSE = "transport/link/tx/queue/congestion_control/block/wait_before_close"  # in microseconds
+
+
+def session_config(args: argparse.Namespace, mode: str | None = None, node: str | None = None,
+                   block_close_s: float | None = None) -> zenoh.Config:
+    """A node's config from its options; without a config file the mode follows the endpoints (node_mode).
+    `block_close_s` caps how long a put (BLOCK) waits on a link that takes nothing before Zenoh closes
+    that link.  A file Zenoh refuses ends the process with a one-line error."""
+    if mode is None and not args.zenoh_config:
+        mode = node_mode(args.listen, args.connect)
     try:
-        return zenoh.open(zenoh_config(args.listen, args.connect, mode=mode, file=args.zenoh_config))
+        conf = zenoh_config(args.listen, args.connect, mode=mode, file=args.zenoh_config)
+        if block_close_s is not None:
+            us = min(int(block_close_s * 1e6), int(json.loads(conf.get_json(BLOCK_CLOSE))))
+            conf.insert_json5(BLOCK_CLOSE, json.dumps(max(1, us)))
+        return conf
+    except zenoh.ZError as exc:
+        tag = f"[{node}] " if node else ""
+        raise SystemExit(f"{tag}error: cannot open the Zenoh session (--zenoh-config {args.zenoh_config}): {zenoh_reason(exc)}") from None
+
+
+def open_session(
+    args: argparse.Namespace, conf: zenoh.Config, node: str | None = None, stop: threading.Event | None = None
+) -> zenoh.Session:
+    """The node's session; a config or endpoint Zenoh refuses ends the process with a one-line error.
+
+    A client retries its endpoint until the node's --wait-timeout (60 s where
+    it has none), saying once after HINT_AFTER_S that nothing answers there yet.
+    """
+    tag = f"[{node}] " if node else ""
+    try:
+        if mode_of(conf) == "client":
+            return _open_client(conf, args, tag, Log(node or "spikeloop"), stop)
+        return zenoh.open(conf)
     except zenoh.ZError as exc:
         where = [f"--listen {' '.join(args.listen)}"] if args.listen else []
         where += [f"--zenoh-config {args.zenoh_config}"] if args.zenoh_config else []
-        tag = f"[{node}] " if node else ""
         raise SystemExit(f"{tag}error: cannot open the Zenoh session ({', '.join(where) or 'defaults'}): {zenoh_reason(exc)}") from None
+
+
+REACH = "a router, or a node started with --listen, must be up there, reachable from this host and accept this node"
+
+
+def _open_client(conf: zenoh.Config, args: argparse.Namespace, tag: str, log: "Log", stop: threading.Event | None) -> zenoh.Session:
+    where = ", ".join(endpoints(conf, "connect")) or "no endpoint"
+    wait_s = float(getattr(args, "wait_timeout", None) or 60.0)
+    start, hinted = time.monotonic(), False
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            reason = zenoh_reason(exc)
+            if "Unable to connect" not in reason:
+                raise SystemExit(f"{tag}error: cannot open the Zenoh session (a client of {where}): {reason}") from None
+        if stop is not None and stop.is_set():
+            log(f"stopped by signal before {where} answered")
+            raise SystemExit(128 + (signalled() or signal.SIGINT))
+        waited = time.monotonic() - start
+        if waited >= wait_s:
+            raise SystemExit(f"{tag}error: nothing answered on {where} within {wait_s:g} s ({REACH})")
+        if not hinted and waited >= HINT_AFTER_S:
+            hinted = True
+            log(f"warning: nothing answers on {where} yet ({REACH}); trying for up to {wait_s:g} s")
+        (stop.wait if stop is not None else time.sleep)(0.2)
 
 
 class Log:
@@ -194,15 +291,18 @@ def alive_tokens(session: zenoh.Session, keys: Keys, node: str = "") -> list[tup
 
 def wait_for_tokens(
     session: zenoh.Session, keys: Keys, nodes: list[str], timeout_s: float, stop: threading.Event | None = None,
-    run_id: str = "",
+    run_id: str = "", hint=None,
 ) -> list[str]:
-    """Wait until every named node's liveliness token of run `run_id` is present; returns those still missing."""
+    """Wait until every named node's liveliness token of run `run_id` is present; returns those still missing.
+    `hint` (Node.hint) is called while they are."""
     deadline = time.monotonic() + timeout_s
     missing = list(nodes)
     while missing and time.monotonic() < deadline and not (stop and stop.is_set()):
         alive = {n for n, run in alive_tokens(session, keys) if run == run_id}
         missing = [n for n in nodes if n not in alive]
         if missing:
+            if hint is not None:
+                hint()
             time.sleep(0.05)
     return missing
 
@@ -377,14 +477,15 @@ class Node:
                 ...
     """
 
-    def __init__(self, name: str, args: argparse.Namespace, *, prefix: str | None = None, mode: str = "peer",
-                 counters_every_s: float = 0.5, counters_start: tuple[str, ...] = ()):
+    def __init__(self, name: str, args: argparse.Namespace, *, prefix: str | None = None, mode: str | None = None,
+                 counters_every_s: float = 0.5, counters_start: tuple[str, ...] = (), block_close_s: float | None = None):
         self.name, self.args = str(name), args
         self.keys = Keys(prefix or args.prefix)
         self.log = Log(self.name)
         self.inbox = Inbox()
         self.stop = stop_on_signals(self._wake_on_stop)
-        self.session = open_session(args, mode=mode, node=self.name)
+        self.conf = session_config(args, mode, self.name, block_close_s)
+        self.session = open_session(args, self.conf, node=self.name, stop=self.stop)
         self._held: list[Any] = []
         self.counters = Counters(self.name, self.publisher(self.keys.diagnostics_of(self.name), Diagnostics),
                                  every_s=counters_every_s, start=counters_start)
@@ -438,6 +539,35 @@ class Node:
                      f"{self.run_id}; a second plant on prefix {self.keys.prefix}?")
         return True
 
+    # -- what a wait that takes long says ---------------------------------------
+
+    def reach(self) -> str:
+        """How this node's session reaches the bus: its endpoints, what it is linked to now, its prefix."""
+        info = self.session.info
+        routers, peers = len(info.routers_zid()), len(info.peers_zid())
+        connect, listen = ", ".join(endpoints(self.conf, "connect")), ", ".join(endpoints(self.conf, "listen"))
+        on = f"prefix {self.keys.prefix}"
+        if mode_of(self.conf) == "client":
+            through = "a router" if routers else "a node listening there" if peers else "nothing yet"
+            return f"this node reaches the bus only through {connect} ({through}), {on}: the others must be linked there too"
+        text = f"this node listens on {listen or 'nothing'}" + (f" and connects to {connect}" if connect else "")
+        text += f", linked to {routers} router(s) and {peers} peer(s), {on}"
+        if routers and not peers:
+            # how the two-host recipes failed when every node was a peer: gossip named loopback ports
+            text += "; a router carries no traffic between peers: give a node one --connect and no --listen to make it the router's client"
+        return text
+
+    def hint(self, waiting: str):
+        """A callable for a wait's loop: once HINT_AFTER_S have passed, it logs `waiting` and how the node reaches the bus."""
+        due, said = time.monotonic() + HINT_AFTER_S, []
+
+        def maybe() -> None:
+            if not said and time.monotonic() >= due:
+                said.append(True)
+                self.log(f"{waiting} after {HINT_AFTER_S:g} s; {self.reach()}")
+
+        return maybe
+
     # -- bookkeeping -----------------------------------------------------------
 
     def count(self, name: str, notify: bool = True) -> int:
@@ -486,7 +616,10 @@ class Node:
         if self.session is None:
             return
         session, self.session = self.session, None
-        session.close()
+        try:
+            session.close()
+        except zenoh.ZError as exc:  # a link to a host gone from the network cannot be flushed
+            self.log(f"warning: the Zenoh session did not close cleanly: {zenoh_reason(exc)}")
         self._held.clear()
 
     def __enter__(self) -> "Node":
