@@ -71,6 +71,9 @@ def other_node(session: zenoh.Session, keys: Keys, node: str) -> str | None:
     return None
 
 
+GONE_QUERIES = 3
+
+
 def plant_of_run_gone(session: zenoh.Session, keys: Keys, info: RunInfo) -> str | None:
     """Why the run `info` describes is over before this node joined it (its plant's token is gone), or None.
 
@@ -78,9 +81,14 @@ def plant_of_run_gone(session: zenoh.Session, keys: Keys, info: RunInfo) -> str 
     controller builds its model): a plant killed meanwhile, and another one
     started on the prefix, must not be taken for it.
     """
-    runs = {run for _, run in runtime.alive_tokens(session, keys, NodeName.PLANT)}
-    if info.run_id in runs:
-        return None
+    # A liveliness query can come back empty while the token is there (seen through a client's link
+    # under load): absent three times in a row, 0.2 s apart, is gone.
+    for attempt in range(GONE_QUERIES):
+        runs = {run for _, run in runtime.alive_tokens(session, keys, NodeName.PLANT)}
+        if info.run_id in runs:
+            return None
+        if attempt + 1 < GONE_QUERIES:
+            time.sleep(0.2)
     others = sorted(runs)
     now = f"; a plant of another run ({', '.join(r or 'no run id' for r in others)}) is there now" if others else ""
     return (f"the plant of run {info.run_id} (network {info.fingerprint}, seed {info.seed}) went away before the run "
