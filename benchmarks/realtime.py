@@ -67,7 +67,6 @@ def resolved_executor(preset: str, executor: str = "auto", controller: str | Non
 def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, executor: str = "auto",
                  controller: str | None = None, sets: tuple[str, ...] = ()) -> dict:
     from spikeloop.anytime import plan_age_stats
-    from spikeloop.tools.recording import open_recording
 
     cmd = [sys.executable, "-m", "spikeloop", "run", preset, "--clock", "realtime", "--t-end", f"{seconds * 1e3:g}",
            "--seed", str(seed), "--out", str(out), "--progress", "0"]
@@ -103,20 +102,11 @@ def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, ex
     row.update(exit=p.returncode, wall_s=time.monotonic() - t0)
     if p.returncode != 0 and log:
         log(f"realtime: {preset} seed {seed} exit {p.returncode}: {p.stderr.strip().splitlines()[-1:]}")
-    try:
-        r = open_recording(out)
-    except Exception as exc:  # a run that left no readable file is reported, not fatal
-        row["error"] = f"{type(exc).__name__}: {exc}"
+    r = clock_of(out, row)
+    if r is None:
         return row
     end = r.end_summary() or {}
-    c = end.get("counters", {})
-    n = end.get("n_steps") or 0
     row.update(
-        steps=n,
-        late=c.get("late", 0), missing=c.get("missing", 0), held=c.get("held", 0), zeroed=c.get("zeroed", 0),
-        overrun=c.get("overrun", 0),
-        late_missing_pct=100.0 * (c.get("late", 0) + c.get("missing", 0)) / n if n else None,
-        latency_ms=end.get("latency_ms", {}),
         step_busy_ms=end.get("step_busy_ms", {}),
         plan_lead=end.get("plan_lead_steps", {}),
         periods=end.get("periods", {}),
@@ -127,6 +117,29 @@ def realtime_run(preset: str, seed: int, seconds: float, out: Path, log=None, ex
     if row["executor"] == "plant" and end.get("plan_age_steps"):
         row["plan_age"] = end["plan_age_steps"]  # measured where the plan is applied
     return row
+
+
+def clock_of(out: Path, row: dict):
+    """The recording of a real-time run, its clock's counts (steps, late, missing, held, zeroed,
+    overrun, their share, answer latency) added to `row`; None, with row["error"], when it left no
+    readable file (reported, not fatal)."""
+    from spikeloop.tools.recording import open_recording
+
+    try:
+        r = open_recording(out)
+    except Exception as exc:  # noqa: BLE001 - whatever the run left, the row says it
+        row["error"] = f"{type(exc).__name__}: {exc}"
+        return None
+    end = r.end_summary() or {}
+    c, n = end.get("counters", {}), end.get("n_steps") or 0
+    row.update(
+        steps=n,
+        late=c.get("late", 0), missing=c.get("missing", 0), held=c.get("held", 0), zeroed=c.get("zeroed", 0),
+        overrun=c.get("overrun", 0),
+        late_missing_pct=100.0 * (c.get("late", 0) + c.get("missing", 0)) / n if n else None,
+        latency_ms=end.get("latency_ms", {}),
+    )
+    return r
 
 
 def bench(seeds: range, seconds: float, baseline_ms: float = 2000.0, presets=PRESETS, log=None,

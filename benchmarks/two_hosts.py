@@ -30,6 +30,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from . import realtime
+
 A_ADDR, B_ADDR = "10.213.0.1", "10.213.0.2"
 PORT = 7447
 
@@ -119,8 +121,6 @@ def loop_commands(seconds: float, controller: str, out: Path, host_a: str) -> di
 
 def run_loop(hosts: Hosts, where: dict[str, str], seconds: float, controller: str, out: Path, log=None) -> dict:
     """One run with each node on the host `where` names; the row read back from its recording."""
-    from spikeloop.tools.recording import open_recording
-
     across = where["controller"] != where["plant"]
     cmds = loop_commands(seconds, controller, out, A_ADDR if across else "127.0.0.1")
     row: dict = {"hosts": "A -> B (veth)" if across else "A (loopback)",
@@ -147,18 +147,11 @@ def run_loop(hosts: Hosts, where: dict[str, str], seconds: float, controller: st
     if log and any(row.get(f"exit_{n}") for n in cmds):
         log(f"two_hosts: {row['hosts']}: exits " + ", ".join(f"{n} {row.get(f'exit_{n}')}" for n in cmds)
             + "; plant: " + " | ".join(out.with_suffix(".plant.err").read_text().strip().splitlines()[-2:]))
-    try:
-        r = open_recording(out)
-    except Exception as exc:  # a run that left no readable file is reported, not fatal
-        row["error"] = f"{type(exc).__name__}: {exc}"
+    r = realtime.clock_of(out, row)
+    if r is None:
         return row
-    end = r.end_summary() or {}
-    c, n = end.get("counters", {}), end.get("n_steps") or 0
     cont = [json.loads(e.detail) for e in r.events() if e.kind == "continuity"]
-    row.update(steps=n, late=c.get("late", 0), missing=c.get("missing", 0), overrun=c.get("overrun", 0),
-               late_missing_pct=100.0 * (c.get("late", 0) + c.get("missing", 0)) / n if n else None,
-               latency_ms=end.get("latency_ms", {}),
-               lost=sum(t["lost"] for t in cont[0].values()) if cont else None)
+    row["lost"] = sum(t["lost"] for t in cont[0].values()) if cont else None
     return row
 
 

@@ -302,9 +302,9 @@ class PlantNode:
                 missing = [n for n in self.expect if n not in self.alive]
                 if NodeName.CONTROLLER in missing and NodeName.RECORDER in missing and self.out_applied.matched:
                     missing.remove(NodeName.RECORDER)  # subscribed, it waits for the controller to declare itself
-                hint = runtime.prefix_hint(self.node.session, self.keys) if missing else ""
+                elsewhere = runtime.prefix_hint(self.node.session, self.keys) if missing else ""
                 raise Failure(f"gave up after {self.args.wait_timeout:g} s waiting for "
-                              f"{', '.join(missing) or 'a matching subscriber'}{hint}")
+                              f"{', '.join(missing) or 'a matching subscriber'}{elsewhere}")
             hint()
             self.pump(min(deadline, time.monotonic() + 0.05))
 

@@ -534,11 +534,16 @@ class RecordingReader:
                     f"spikeloop recover keeps what precedes the damaged chunk"
                 ) from None
 
+    @cached_property
+    def _definitions(self) -> dict[int, str | None]:
+        """Each schema's text by id, read once rather than for every record."""
+        return {sid: _definition(sc) for sid, sc in self.schemas.items()}
+
     def _record(self, ch: Channel, m: Message) -> Record:
         return Record(
             topic=ch.topic, schema_name=self._schema_name(ch), encoding=ch.message_encoding,
             log_time=m.log_time, publish_time=m.publish_time, sequence=m.sequence, data=bytes(m.data),
-            definition=_definition(self.schemas.get(ch.schema_id) if ch.schema_id else None),
+            definition=self._definitions.get(ch.schema_id),
         )
 
     def iter_records(self, topics: Iterable[str] | str | None = None) -> Iterator[Record]:
