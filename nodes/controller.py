@@ -343,6 +343,7 @@ def main(args: argparse.Namespace) -> int:
     closers: list = []
     with runtime.Node(NODE, args) as node:
         try:
+            plants = node.hold(runtime.Tokens(node.session, node.keys, NodeName.PLANT))  # before the plant is asked
             info = runinfo.plant_runinfo(node.session, node.keys, args, node.stop, node.reject, node.log, own=OWN,
                                          hint=node.hint(f"no plant has answered on {node.keys.runinfo}"))
             if isinstance(info, int):
@@ -385,7 +386,7 @@ def main(args: argparse.Namespace) -> int:
                 ctl.cancelled = lambda: node.stop.is_set() or gone.is_set()
             # The plant answered seconds ago: one that has gone since, and another run started on the
             # prefix, must not be taken for it (its going is only seen from now on, by the watch above).
-            if (why := runinfo.plant_of_run_gone(node.session, node.keys, info)) is not None:
+            if (why := runinfo.plant_of_run_gone(plants, info)) is not None:
                 node.log(f"error: {why}")
                 return 1
             # Only now: the plant starts stepping when it sees this token, and the

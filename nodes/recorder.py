@@ -274,7 +274,7 @@ def main(args: argparse.Namespace) -> int:
         return status
 
 
-def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
+def start(node: runtime.Node, rec: "RecordingWriter", plants: runtime.Tokens) -> int | None:
     """Ask the plant for the run and wait for the nodes to record; an exit status if there is no run."""
     args, keys = node.args, node.keys
     node.log(f"recording {keys.all} to {args.out}")
@@ -288,7 +288,7 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
         node.log(f"error: a recorder is already running on prefix {keys.prefix} (its liveliness token {other} is "
                  "there); refusing to record a second copy")
         return 1
-    if (why := runinfo.plant_of_run_gone(node.session, keys, info)) is not None:
+    if (why := runinfo.plant_of_run_gone(plants, info)) is not None:
         node.log(f"error: {why}")
         return 1
     with rec.writing():
@@ -300,7 +300,7 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
     need = [n for n in (args.wait_for or [NodeName.CONTROLLER]) if n != "none"]
     if need:
         node.log(f"waiting for {', '.join(need)} (up to {args.wait_timeout:g} s)")
-        missing = wait_for_run(node, info, need, node.hint(f"no token of {', '.join(need)} yet"))
+        missing = wait_for_run(node, info, plants, need, node.hint(f"no token of {', '.join(need)} yet"))
         if isinstance(missing, str):
             node.log(f"error: {missing}")
             return 1
@@ -314,7 +314,7 @@ def start(node: runtime.Node, rec: "RecordingWriter") -> int | None:
     return None
 
 
-def wait_for_run(node: runtime.Node, info, need: list[str], hint=None) -> list[str] | str:
+def wait_for_run(node: runtime.Node, info, plants: runtime.Tokens, need: list[str], hint=None) -> list[str] | str:
     """Wait for the run's nodes named in `need`: those still missing at the timeout, or why the run
     is over already (its plant went away meanwhile: the nodes it waited for would join another run)."""
     deadline = time.monotonic() + node.args.wait_timeout
@@ -324,7 +324,7 @@ def wait_for_run(node: runtime.Node, info, need: list[str], hint=None) -> list[s
                                           run_id=info.run_id, hint=hint)
         if not missing or node.stop.is_set() or left <= 0:
             return missing
-        if (why := runinfo.plant_of_run_gone(node.session, node.keys, info)) is not None:
+        if (why := runinfo.plant_of_run_gone(plants, info, wait_s=0.0)) is not None:
             return why
 
 
@@ -415,7 +415,7 @@ def record_run(node: runtime.Node, rec: "RecordingWriter") -> int:
     """Record until the plant ends the run; returns the exit status."""
     node.subscribe(node.keys.all, "data")
     node.watch(node.keys.alive_any(NodeName.PLANT), "plant")
-    status = start(node, rec)
+    status = start(node, rec, node.hold(runtime.Tokens(node.session, node.keys, NodeName.PLANT)))
     if status is not None:
         return status
     session = Session(node, rec)

@@ -218,12 +218,20 @@ def restamp(r: Record, run_id: str) -> bytes:
     return encode(msg)
 
 
+# How long a replay looks for a live plant's token before it publishes on a prefix.
+LIVE_WAIT_S = 0.5
+
+
 def live_run(node: runtime.Node) -> str | None:
     """Why this prefix is taken: a live plant announces a run on it (its token), or None."""
-    tokens = runtime.alive_tokens(node.session, node.keys, NodeName.PLANT)
-    if not tokens:
+    plants = runtime.Tokens(node.session, node.keys, NodeName.PLANT)
+    try:  # pushed tokens and a query: either may be the one that sees the plant first
+        found = plants.runs(LIVE_WAIT_S) | {run for _, run in runtime.alive_tokens(node.session, node.keys, NodeName.PLANT)}
+    finally:
+        plants.sub.undeclare()
+    if not found:
         return None
-    runs = ", ".join(sorted(run or "no run id" for _, run in tokens))
+    runs = ", ".join(sorted(run or "no run id" for run in found))
     return (f"a live run is on prefix {node.keys.prefix} (plant of run {runs}): replaying into it would mix a "
             "recording into that run; give another --prefix")
 

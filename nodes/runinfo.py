@@ -71,25 +71,22 @@ def other_node(session: zenoh.Session, keys: Keys, node: str) -> str | None:
     return None
 
 
-GONE_QUERIES = 3
+# How long a node that has the plant's RunInfo waits for that plant's liveliness token to show.
+GONE_WAIT_S = 3.0
 
 
-def plant_of_run_gone(session: zenoh.Session, keys: Keys, info: RunInfo) -> str | None:
-    """Why the run `info` describes is over before this node joined it (its plant's token is gone), or None.
+def plant_of_run_gone(plants: "runtime.Tokens", info: RunInfo, wait_s: float = GONE_WAIT_S) -> str | None:
+    """Why the run `info` describes is over before this node joined it (its plant went away), or None.
 
     A node takes seconds between the plant's answer and its own start (a
     controller builds its model): a plant killed meanwhile, and another one
-    started on the prefix, must not be taken for it.
+    started on the prefix, must not be taken for it.  `plants` watches the
+    plants' tokens from before the RunInfo query: one-shot liveliness queries
+    came back empty with the token there (through a client's link, under load).
     """
-    # A liveliness query can come back empty while the token is there (seen through a client's link
-    # under load): absent three times in a row, 0.2 s apart, is gone.
-    for attempt in range(GONE_QUERIES):
-        runs = {run for _, run in runtime.alive_tokens(session, keys, NodeName.PLANT)}
-        if info.run_id in runs:
-            return None
-        if attempt + 1 < GONE_QUERIES:
-            time.sleep(0.2)
-    others = sorted(runs)
+    if plants.present(info.run_id, wait_s):
+        return None
+    others = sorted(plants.runs())
     now = f"; a plant of another run ({', '.join(r or 'no run id' for r in others)}) is there now" if others else ""
     return (f"the plant of run {info.run_id} (network {info.fingerprint}, seed {info.seed}) went away before the run "
             f"started{now}: start this node again to join a new run")

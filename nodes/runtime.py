@@ -289,6 +289,39 @@ def alive_tokens(session: zenoh.Session, keys: Keys, node: str = "") -> list[tup
     return [t for t in found if t is not None]
 
 
+class Tokens:
+    """The run ids of one node's liveliness tokens on the prefix, as a liveliness subscriber (present
+    ones included) sees them: tokens are pushed to it, where a one-shot query can miss them."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, node: str):
+        self.keys = keys
+        self._alive: set[str] = set()
+        self._gone: set[str] = set()
+        self._cond = threading.Condition()
+        self.sub = session.liveliness().declare_subscriber(keys.alive_any(node), self._on, history=True)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        parsed = self.keys.parse_alive(str(sample.key_expr))
+        if parsed is None:
+            return
+        with self._cond:
+            (self._alive.add if sample.kind == zenoh.SampleKind.PUT else self._alive.discard)(parsed[1])
+            (self._gone.discard if sample.kind == zenoh.SampleKind.PUT else self._gone.add)(parsed[1])
+            self._cond.notify_all()
+
+    def present(self, run_id: str, wait_s: float) -> bool:
+        """Whether run `run_id`'s token is there, waiting up to `wait_s` for it to show (not once it went)."""
+        with self._cond:
+            self._cond.wait_for(lambda: run_id in self._alive or run_id in self._gone, wait_s)
+            return run_id in self._alive
+
+    def runs(self, wait_s: float = 0.0) -> set[str]:
+        """The runs whose token is there, waiting up to `wait_s` for a first one to show."""
+        with self._cond:
+            self._cond.wait_for(lambda: bool(self._alive), wait_s)
+            return set(self._alive)
+
+
 def wait_for_tokens(
     session: zenoh.Session, keys: Keys, nodes: list[str], timeout_s: float, stop: threading.Event | None = None,
     run_id: str = "", hint=None,
